@@ -1,0 +1,105 @@
+"""The skew core: density estimators, p^alpha weights, CDF sampling, input validation."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from skewfit_jax import skew
+
+
+def test_logmeanexp_estimator_is_log_of_mean_weight():
+    log_w = jnp.log(jnp.array([[1.0, 2.0, 3.0, 6.0]]))
+    np.testing.assert_allclose(skew.importance_log_density(log_w), np.log([3.0]), rtol=1e-6)
+
+
+def test_release_estimator_is_mean_of_log_weights_and_below_paper_estimator():
+    log_w = jax.random.normal(jax.random.key(0), (50, 10)) * 2.0
+    release = skew.importance_log_density(log_w, "mean_log_weight")
+    paper = skew.importance_log_density(log_w, "logmeanexp")
+    np.testing.assert_allclose(release, log_w.mean(-1), rtol=1e-6)
+    assert np.all(np.asarray(release) <= np.asarray(paper) + 1e-6)  # Jensen
+    assert np.any(np.asarray(release) < np.asarray(paper) - 1e-2)
+
+
+def test_unknown_estimator_is_rejected():
+    with pytest.raises(ValueError, match="estimator='median'"):
+        skew.importance_log_density(jnp.zeros((2, 3)), "median")
+
+
+def test_weights_are_proportional_to_density_power_alpha():
+    log_density = jnp.array([-1.0, -2.0, -4.0, 0.5])
+    alpha = -0.7
+    log_w = skew.skew_log_weights(log_density, alpha, jnp.ones(4, bool))
+    w = np.exp(np.asarray(log_w, np.float64))
+    expected = np.exp(alpha * np.asarray(log_density, np.float64))
+    np.testing.assert_allclose(w, expected / expected.sum(), rtol=1e-5)
+    np.testing.assert_allclose(w.sum(), 1.0, rtol=1e-6)
+
+
+def test_alpha_zero_gives_exactly_uniform_weights_and_uniform_samples():
+    log_density = jax.random.normal(jax.random.key(1), (1000,)) * 30.0
+    log_w = skew.skew_log_weights(log_density, 0.0, jnp.ones(1000, bool))
+    assert np.unique(np.asarray(log_w)).size == 1  # bit-identical weights
+    counts = np.bincount(np.asarray(skew.sample_indices(jax.random.key(2), skew.skew_cdf(log_w), 200_000)), minlength=1000)
+    # Chi-square against uniform: 999 dof, mean 999, sd ~45; 1200 is > 4 sd.
+    chi2 = np.sum((counts - 200.0) ** 2 / 200.0)
+    assert chi2 < 1200, chi2
+
+
+def test_invalid_slots_get_zero_weight_and_are_never_sampled():
+    log_density = jnp.array([jnp.nan, -1.0, 7.0, -3.0, jnp.inf])  # garbage only in invalid slots
+    mask = jnp.array([False, True, False, True, False])
+    log_w = skew.skew_log_weights(log_density, -1.0, mask)
+    assert np.all(np.isneginf(np.asarray(log_w)[~np.asarray(mask)]))
+    idx = np.asarray(skew.sample_indices(jax.random.key(3), skew.skew_cdf(log_w), 50_000))
+    assert set(np.unique(idx)) == {1, 3}
+    # p(1)/p(3) = exp(-1 * (-1)) / exp(-1 * (-3)) = e^-2
+    ratio = np.mean(idx == 1) / np.mean(idx == 3)
+    assert abs(ratio - np.exp(-2.0)) < 0.01
+
+
+def test_sampled_frequencies_match_weights():
+    rng = jax.random.key(4)
+    log_density = jax.random.normal(rng, (64,)) * 2.0
+    log_w = skew.skew_log_weights(log_density, -0.5, jnp.ones(64, bool))
+    counts = np.bincount(np.asarray(skew.sample_indices(jax.random.key(5), skew.skew_cdf(log_w), 400_000)), minlength=64)
+    np.testing.assert_allclose(counts / 400_000, np.exp(np.asarray(log_w)), atol=3e-3)
+
+
+def test_sampler_is_jittable_and_vmappable_over_alpha():
+    log_density = jnp.linspace(-5.0, 0.0, 100)
+    mask = jnp.ones(100, bool)
+
+    @jax.jit
+    def sample(alpha, key):
+        return skew.skewed_sample(key, log_density, alpha, mask, 4096)
+
+    alphas = jnp.array([0.0, -1.0])
+    idx = jax.vmap(sample)(alphas, jax.random.split(jax.random.key(6), 2))
+    assert idx.shape == (2, 4096) and idx.dtype == jnp.int32
+    # alpha = -1 favours low-density slots (low index), alpha = 0 is uniform.
+    assert float(jnp.mean(idx[1])) < float(jnp.mean(idx[0])) - 10
+
+
+@pytest.mark.parametrize("alpha", [0.1, -1.5, float("nan")])
+def test_alpha_outside_range_is_rejected(alpha):
+    with pytest.raises(ValueError, match=r"alpha=.*\[-1, 0\]"):
+        skew.skew_log_weights(jnp.zeros(3), alpha, jnp.ones(3, bool))
+
+
+@pytest.mark.parametrize("batch_size", [0, -3, 2.5])
+def test_non_positive_batch_size_is_rejected(batch_size):
+    with pytest.raises(ValueError, match="batch_size"):
+        skew.sample_indices(jax.random.key(0), jnp.ones(3), batch_size)
+
+
+def test_mask_without_valid_slot_is_rejected():
+    with pytest.raises(ValueError, match="valid_mask has no valid slot"):
+        skew.skew_log_weights(jnp.zeros(3), -0.5, jnp.zeros(3, bool))
+
+
+def test_non_finite_log_density_in_a_valid_slot_is_rejected_with_its_index():
+    with pytest.raises(ValueError, match=r"log_density\[2\]=nan"):
+        skew.skew_log_weights(jnp.array([0.0, 1.0, jnp.nan]), -0.5, jnp.ones(3, bool))
+    assert int(skew.count_nonfinite(jnp.array([0.0, jnp.inf, jnp.nan]), jnp.array([True, True, False]))) == 1
