@@ -1,0 +1,381 @@
+"""On-device ring replay buffer of uint8 frames for E parallel environments (SPEC §1.2, §1.5).
+
+Layout: time-major rows, one column per environment.
+    C = capacity_per_env = capacity // num_envs rows; row r, column e is one slot.
+    Every `add_step` writes one row (the E frames of one environment step) at
+    `write_row = steps_written % C`, overwriting the oldest row once the ring is full.
+    Flat slot index n = row · E + env (the arrays reshape to [C·E, ...] for free), so
+    skew weights / log-densities over the buffer are [N = C·E] vectors in that order.
+
+Per-slot storage (images stored once; there is no next_obs copy):
+    frames                 [C, E, 48, 48, 3] uint8   (or [C, E, D] float32 state observations
+                                               with ReplayConfig(image_shape=(D,),
+                                               observation_dtype="float32"))
+    actions                [C, E, A] float32   action taken at this frame (unused on the
+                                               last frame of an episode)
+    latents                [C, E, Z] float32   encoder mean of the frame (refreshed)
+    rollout_goal_latents   [C, E, Z] float32   goal the policy was pursuing at this frame
+    episode_ids            [C, E] int32        per-env episode counter (0, 1, 2, ...)
+    time_in_episode        [C, E] int32        0 on the first frame of an episode
+    has_successor          [C, E] bool         the next row of the same column holds the
+                                               next frame of the same episode
+    scored                 [C, E] bool         written before the last `refresh_latents`:
+                                               valid for skew weights (§1.2); slots written
+                                               since then get weight 0
+Per-env state: current_episode_ids [E], current_time_in_episode [E]; scalar steps_written.
+The env index of a slot is its column (flat index n % E); it is not stored.
+
+Index arithmetic. Because each column is written in time order, the transition stored at
+(r, e) has its next frame at ((r + 1) % C, e), and the frames of the same episode after it
+are rows (r + k) % C, k = 1 … L, where L is found by binary search (episode ids are
+non-decreasing along a column in write order) bounded by the newest written row, so a
+future goal never crosses an episode boundary and never lands on an unwritten or
+overwritten slot.
+
+Episodes. An episode of H actions is H + 1 frames: the caller writes its final frame too
+(its action is ignored and it has no successor), then the next episode's first frame with
+`episode_starts` True. The first frame written for an environment always starts an episode.
+
+Relabelled RL batches (`sample_rl_batch`), B transitions drawn uniformly over slots with a
+successor. Static counts n_sampled = floor(B · f_sampled), n_future = floor(B · f_future),
+n_rollout = B − n_sampled − n_future; rows [0, n_rollout) keep the rollout goal, rows
+[n_rollout, n_rollout + n_sampled) take the caller's sampled goals (from the skewed buffer
+or the VAE prior), the rest a future achieved state of the same episode, uniform over
+t+1 … end (inclusive). reward = −‖z_goal − z_next‖₂ on the buffer's current latents.
+Rollout goal latents are kept as written (they are not re-encoded by `refresh_latents`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from skewfit_jax.skew import sample_indices
+
+IMAGE_SHAPE: tuple[int, int, int] = (48, 48, 3)
+RELEASE_RELABEL_FRACTIONS: tuple[float, float, float] = (0.2, 0.5, 0.3)  # rollout, sampled, future
+OBSERVATION_DTYPES: tuple[str, ...] = ("uint8", "float32")
+
+
+# ----------------------------------------------------------------------------- config
+
+
+@dataclasses.dataclass(frozen=True)
+class ReplayConfig:
+    """capacity: total transitions (paper: 100,000), a multiple of num_envs with at least
+    2 rows per env. num_envs: E. action_dim: A. latent_dim: Z."""
+
+    capacity: int = 100_000
+    num_envs: int = 1
+    action_dim: int = 3
+    latent_dim: int = 16
+    image_shape: tuple[int, ...] = IMAGE_SHAPE
+    # Addition for low-dimensional observations (the point-mass states, [2] float32):
+    # the per-slot observation is `image_shape` of this dtype; images stay uint8.
+    observation_dtype: str = "uint8"
+
+    def __post_init__(self):
+        for name in ("capacity", "num_envs", "action_dim", "latent_dim"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"ReplayConfig.{name}={value!r} must be an int >= 1")
+        if self.capacity % self.num_envs != 0:
+            raise ValueError(
+                f"ReplayConfig.capacity={self.capacity} must be a multiple of num_envs={self.num_envs}"
+            )
+        if self.capacity // self.num_envs < 2:
+            raise ValueError(
+                f"ReplayConfig.capacity={self.capacity} must hold at least 2 rows per env "
+                f"(num_envs={self.num_envs}), i.e. capacity >= {2 * self.num_envs}"
+            )
+        if (not isinstance(self.image_shape, tuple) or len(self.image_shape) < 1
+                or any(not isinstance(d, int) or d < 1 for d in self.image_shape)):
+            raise ValueError(f"ReplayConfig.image_shape={self.image_shape!r} must be a non-empty tuple of ints >= 1 "
+                             "((H, W, C) for images, (D,) for state observations)")
+        if self.observation_dtype not in OBSERVATION_DTYPES:
+            raise ValueError(f"ReplayConfig.observation_dtype={self.observation_dtype!r} is not one of {OBSERVATION_DTYPES}")
+
+    @property
+    def capacity_per_env(self) -> int:
+        return self.capacity // self.num_envs
+
+
+def validate_relabel_fractions(fractions) -> tuple[float, float, float]:
+    """(rollout, sampled, future): three floats in [0, 1] summing to 1 (within 1e-6)."""
+    if len(fractions) != 3:
+        raise ValueError(f"fractions={fractions!r} must be (rollout, sampled, future)")
+    values = tuple(float(f) for f in fractions)
+    if any(not math.isfinite(f) or f < 0 or f > 1 for f in values) or abs(sum(values) - 1.0) > 1e-6:
+        raise ValueError(f"fractions={fractions!r} must be three numbers in [0, 1] summing to 1")
+    return values
+
+
+def relabel_counts(batch_size: int, fractions=RELEASE_RELABEL_FRACTIONS) -> tuple[int, int, int]:
+    """Static (n_rollout, n_sampled, n_future) for a batch of batch_size transitions."""
+    if not isinstance(batch_size, int) or isinstance(batch_size, bool) or batch_size < 1:
+        raise ValueError(f"batch_size={batch_size!r} must be a Python int >= 1")
+    _, sampled, future = validate_relabel_fractions(fractions)
+    n_sampled = int(math.floor(batch_size * sampled + 1e-9))
+    n_future = int(math.floor(batch_size * future + 1e-9))
+    return batch_size - n_sampled - n_future, n_sampled, n_future
+
+
+# ----------------------------------------------------------------------------- buffer
+
+
+@struct.dataclass
+class ReplayBuffer:
+    """See the module docstring for shapes. C rows × E envs."""
+
+    frames: jax.Array
+    actions: jax.Array
+    latents: jax.Array
+    rollout_goal_latents: jax.Array
+    episode_ids: jax.Array
+    time_in_episode: jax.Array
+    has_successor: jax.Array
+    scored: jax.Array
+    current_episode_ids: jax.Array
+    current_time_in_episode: jax.Array
+    steps_written: jax.Array  # [] int32, number of add_step calls so far
+
+    @property
+    def capacity_per_env(self) -> int:
+        return self.frames.shape[0]
+
+    @property
+    def num_envs(self) -> int:
+        return self.frames.shape[1]
+
+
+def init_replay_buffer(config: ReplayConfig) -> ReplayBuffer:
+    """Empty buffer (all slots unwritten)."""
+    rows, envs = config.capacity_per_env, config.num_envs
+    return ReplayBuffer(
+        frames=jnp.zeros((rows, envs) + tuple(config.image_shape), jnp.dtype(config.observation_dtype)),
+        actions=jnp.zeros((rows, envs, config.action_dim), jnp.float32),
+        latents=jnp.zeros((rows, envs, config.latent_dim), jnp.float32),
+        rollout_goal_latents=jnp.zeros((rows, envs, config.latent_dim), jnp.float32),
+        episode_ids=jnp.full((rows, envs), -1, jnp.int32),
+        time_in_episode=jnp.full((rows, envs), -1, jnp.int32),
+        has_successor=jnp.zeros((rows, envs), bool),
+        scored=jnp.zeros((rows, envs), bool),
+        current_episode_ids=jnp.full((envs,), -1, jnp.int32),
+        current_time_in_episode=jnp.full((envs,), -1, jnp.int32),
+        steps_written=jnp.zeros((), jnp.int32),
+    )
+
+
+def replay_memory_bytes(buffer_or_config) -> int:
+    """Bytes held by the buffer's arrays (works on a ReplayConfig without allocating)."""
+    if isinstance(buffer_or_config, ReplayConfig):
+        config = buffer_or_config
+        buffer_or_config = jax.eval_shape(lambda: init_replay_buffer(config))
+    return int(sum(math.prod(leaf.shape) * np.dtype(leaf.dtype).itemsize
+                   for leaf in jax.tree.leaves(buffer_or_config)))
+
+
+def add_step(
+    buffer: ReplayBuffer,
+    frames: jax.Array,
+    actions: jax.Array,
+    latents: jax.Array,
+    rollout_goal_latents: jax.Array,
+    episode_starts: jax.Array,
+) -> ReplayBuffer:
+    """Write one environment step of all E envs into row steps_written % C.
+
+    Args:
+      frames: [E, 48, 48, 3] uint8, the observation of each env at this step.
+      actions: [E, A] float32, the action taken from this frame (ignored on final frames).
+      latents: [E, Z] float32, encoder means of the frames.
+      rollout_goal_latents: [E, Z] float32, the goal each env is pursuing.
+      episode_starts: [E] bool, True where this frame is the first of a new episode.
+    """
+    if frames.dtype != buffer.frames.dtype or frames.shape != buffer.frames.shape[1:]:
+        raise ValueError(f"frames: {frames.shape} {frames.dtype} must be {buffer.frames.shape[1:]} {buffer.frames.dtype}")
+    for name, value, target in (
+        ("actions", actions, buffer.actions),
+        ("latents", latents, buffer.latents),
+        ("rollout_goal_latents", rollout_goal_latents, buffer.rollout_goal_latents),
+    ):
+        if value.shape != target.shape[1:]:
+            raise ValueError(f"{name}.shape={value.shape} must be {target.shape[1:]}")
+    if episode_starts.shape != (buffer.num_envs,):
+        raise ValueError(f"episode_starts.shape={episode_starts.shape} must be ({buffer.num_envs},)")
+
+    rows = buffer.capacity_per_env
+    row = buffer.steps_written % rows
+    previous_row = (row - 1) % rows
+    starts = episode_starts.astype(bool) | (buffer.steps_written == 0)
+    episode_ids = jnp.where(starts, buffer.current_episode_ids + 1, buffer.current_episode_ids)
+    times = jnp.where(starts, 0, buffer.current_time_in_episode + 1).astype(jnp.int32)
+    # The previous row is the newest frame of each env; it gains a successor unless an episode starts here.
+    has_successor = buffer.has_successor.at[previous_row].set(
+        jnp.where(buffer.steps_written > 0, ~starts, buffer.has_successor[previous_row])
+    )
+    has_successor = has_successor.at[row].set(False)
+    return buffer.replace(
+        frames=buffer.frames.at[row].set(frames),
+        actions=buffer.actions.at[row].set(actions.astype(jnp.float32)),
+        latents=buffer.latents.at[row].set(latents.astype(jnp.float32)),
+        rollout_goal_latents=buffer.rollout_goal_latents.at[row].set(rollout_goal_latents.astype(jnp.float32)),
+        episode_ids=buffer.episode_ids.at[row].set(episode_ids),
+        time_in_episode=buffer.time_in_episode.at[row].set(times),
+        has_successor=has_successor,
+        scored=buffer.scored.at[row].set(False),
+        current_episode_ids=episode_ids,
+        current_time_in_episode=times,
+        steps_written=buffer.steps_written + 1,
+    )
+
+
+# ----------------------------------------------------------------------------- flat views
+
+
+def written_mask(buffer: ReplayBuffer) -> jax.Array:
+    """[C, E] bool: slots holding data (rows < min(steps_written, C))."""
+    rows_written = jnp.minimum(buffer.steps_written, buffer.capacity_per_env)
+    row_ids = jnp.arange(buffer.capacity_per_env)
+    return jnp.broadcast_to((row_ids < rows_written)[:, None], buffer.scored.shape)
+
+
+def flat_frames(buffer: ReplayBuffer) -> jax.Array:
+    """[N = C·E, 48, 48, 3] uint8 view, flat index n = row · E + env."""
+    return buffer.frames.reshape((-1,) + buffer.frames.shape[2:])
+
+
+def flat_latents(buffer: ReplayBuffer) -> jax.Array:
+    """[N, Z] float32, same order as `flat_frames`."""
+    return buffer.latents.reshape(-1, buffer.latents.shape[-1])
+
+
+def skew_valid_mask(buffer: ReplayBuffer) -> jax.Array:
+    """[N] bool: slots that may receive skew weight (scored at the last refresh)."""
+    return buffer.scored.reshape(-1)
+
+
+def num_transitions(buffer: ReplayBuffer) -> jax.Array:
+    """[] int32: slots with a successor, i.e. sampleable RL transitions."""
+    return jnp.sum(buffer.has_successor).astype(jnp.int32)
+
+
+def refresh_latents(
+    buffer: ReplayBuffer, encode_fn: Callable[[jax.Array], jax.Array], chunk_size: int = 1024
+) -> ReplayBuffer:
+    """Re-encode every slot's frame and mark the written slots as scored.
+
+    encode_fn: [b, 48, 48, 3] uint8 -> [b, Z] (e.g. the VAE's encode_mean with params bound).
+    It is evaluated with `lax.map(batch_size=chunk_size)` over the N flat slots (a scan over
+    full chunks plus one remainder chunk), so only one chunk is live at a time. Unwritten
+    slots are encoded too (zeros; harmless, keeps shapes static). Compute the skew
+    densities from the same frames at the same time: `scored` means "scored at this refresh".
+    """
+    if not isinstance(chunk_size, int) or chunk_size < 1:
+        raise ValueError(f"chunk_size={chunk_size!r} must be a Python int >= 1")
+    latents = jax.lax.map(lambda frame: encode_fn(frame[None])[0], flat_frames(buffer), batch_size=chunk_size)
+    if latents.shape != (buffer.capacity_per_env * buffer.num_envs, buffer.latents.shape[-1]):
+        raise ValueError(f"encode_fn returned latents of shape {latents.shape[1:]} per frame, "
+                         f"expected ({buffer.latents.shape[-1]},)")
+    return buffer.replace(
+        latents=latents.reshape(buffer.latents.shape).astype(jnp.float32),
+        scored=written_mask(buffer),
+    )
+
+
+# ----------------------------------------------------------------------------- RL batches
+
+
+class RLBatch(NamedTuple):
+    """B relabelled latent transitions. z_*: [B, Z] float32; action [B, A]; reward [B]."""
+
+    z_obs: jax.Array
+    action: jax.Array
+    z_next: jax.Array
+    z_goal: jax.Array
+    reward: jax.Array
+
+
+def sample_transition_slots(buffer: ReplayBuffer, rng: jax.Array, batch_size: int) -> tuple[jax.Array, jax.Array]:
+    """(rows [B] int32, envs [B] int32) uniform over slots with a successor.
+
+    O(N) cumulative count plus O(B log N) search. The buffer must hold at least one
+    transition (check `num_transitions` on the host before the first update).
+    """
+    counts = jnp.cumsum(buffer.has_successor.reshape(-1).astype(jnp.float32))  # exact below 2^24 slots
+    flat = sample_indices(rng, counts, batch_size)
+    return flat // buffer.num_envs, flat % buffer.num_envs
+
+
+def episode_end_offsets(buffer: ReplayBuffer, rows: jax.Array, envs: jax.Array) -> jax.Array:
+    """[B] int32: largest k such that row (rows + k) % C of the same env is in the same
+    episode and written (k = 0 for the newest frame of an episode)."""
+    capacity_per_env = buffer.capacity_per_env
+    newest_row = (buffer.steps_written - 1) % capacity_per_env
+    max_offsets = (newest_row - rows) % capacity_per_env  # the newest written row bounds everything
+    episode_of_slot = buffer.episode_ids[rows, envs]
+
+    def in_same_episode(offsets):
+        return buffer.episode_ids[(rows + offsets) % capacity_per_env, envs] == episode_of_slot
+
+    def bisect(_, bounds):  # invariant: in_same_episode(low) holds; answer in [low, high]
+        low, high = bounds
+        middle = (low + high + 1) // 2
+        keep = in_same_episode(middle)
+        return jnp.where(keep, middle, low), jnp.where(keep, high, middle - 1)
+
+    num_iterations = max(1, int(math.ceil(math.log2(capacity_per_env))) + 1)
+    low, _ = jax.lax.fori_loop(0, num_iterations, bisect, (jnp.zeros_like(rows), max_offsets))
+    return low.astype(jnp.int32)
+
+
+def sample_future_goal_rows(buffer: ReplayBuffer, rng: jax.Array, rows: jax.Array, envs: jax.Array) -> jax.Array:
+    """[B] int32 rows of future frames, uniform over t+1 … end of the episode (inclusive).
+    Requires every (row, env) to have a successor (end offset >= 1)."""
+    end_offsets = jnp.maximum(episode_end_offsets(buffer, rows, envs), 1)
+    uniforms = jax.random.uniform(rng, rows.shape)
+    offsets = jnp.minimum(1 + jnp.floor(uniforms * end_offsets).astype(jnp.int32), end_offsets)
+    return (rows + offsets) % buffer.capacity_per_env
+
+
+def sample_rl_batch(
+    buffer: ReplayBuffer,
+    rng: jax.Array,
+    batch_size: int,
+    sampled_goal_latents: jax.Array | Callable[[jax.Array, int], jax.Array],
+    fractions=RELEASE_RELABEL_FRACTIONS,
+) -> RLBatch:
+    """A relabelled batch of B transitions (module docstring).
+
+    sampled_goal_latents: [B, Z] array, or a function (rng, B) -> [B, Z]; row i is used
+      for batch row i when i is in the sampled section [n_rollout, n_rollout + n_sampled),
+      and ignored elsewhere.
+    fractions: (rollout, sampled, future), static.
+    """
+    n_rollout, n_sampled, _ = relabel_counts(batch_size, fractions)
+    transition_key, goal_key, future_key = jax.random.split(rng, 3)
+    rows, envs = sample_transition_slots(buffer, transition_key, batch_size)
+    next_rows = (rows + 1) % buffer.capacity_per_env
+    if callable(sampled_goal_latents):
+        sampled_goal_latents = sampled_goal_latents(goal_key, batch_size)
+    if sampled_goal_latents.shape != (batch_size, buffer.latents.shape[-1]):
+        raise ValueError(f"sampled_goal_latents.shape={sampled_goal_latents.shape} must be "
+                         f"({batch_size}, {buffer.latents.shape[-1]})")
+
+    z_obs = buffer.latents[rows, envs]
+    z_next = buffer.latents[next_rows, envs]
+    z_future = buffer.latents[sample_future_goal_rows(buffer, future_key, rows, envs), envs]
+    positions = jnp.arange(batch_size)[:, None]
+    z_goal = jnp.where(
+        positions < n_rollout,
+        buffer.rollout_goal_latents[rows, envs],
+        jnp.where(positions < n_rollout + n_sampled, sampled_goal_latents.astype(jnp.float32), z_future),
+    )
+    reward = -jnp.linalg.norm(z_goal - z_next, axis=-1)
+    return RLBatch(z_obs=z_obs, action=buffer.actions[rows, envs], z_next=z_next, z_goal=z_goal, reward=reward)
