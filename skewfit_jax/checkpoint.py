@@ -1,0 +1,262 @@
+"""Save and restore an arbitrary carry pytree with orbax-checkpoint, bit for bit.
+
+On disk, `<directory>/<step>/` holds three orbax items:
+    carry     the leaves as a flat {"leaf_000000": array, ...} dict (StandardSave)
+    manifest  JSON: for every leaf, its key path, dtype, shape and PRNG impl
+    metadata  JSON: the caller's dict (e.g. config, wall time, metrics)
+
+Restoring needs a `target_like` with the carry's tree structure whose leaves have
+`.shape` and `.dtype` (a `jax.eval_shape` result, or a concrete carry). The leaves
+are restored into that structure in flatten order; the manifest is checked against
+the target first and any difference (leaf count, key path, shape, dtype, PRNG impl)
+raises ValueError naming the leaf. Static pytree data (e.g. a flax.struct field
+with pytree_node=False, such as SACConfig) comes from the target, not the disk.
+
+Leaves may be jax.Arrays, numpy arrays, typed PRNG key arrays (`jax.random.key`),
+raw uint32 keys (`jax.random.PRNGKey`, ordinary arrays) or Python scalars
+(saved as `jnp.asarray(x)`, which is what `jax.eval_shape` reports for them).
+Every leaf comes back as a jax.Array with the saved bytes, dtype and shape, placed
+on the target leaf's sharding when it has one and on `jax.devices()[0]` otherwise.
+
+Typed PRNG keys: orbax 0.12.13 can store them natively (it writes key_data and
+re-wraps using the abstract target's dtype), but older releases raise on them. This
+module does not depend on that: typed keys are converted with
+`jax.random.key_data` before saving (plain uint32 on disk), their impl name is
+recorded in the manifest, and on restore the uint32 data is re-wrapped with
+`jax.random.wrap_key_data(data, impl=<target impl>)` after checking that the
+target's impl equals the saved one.
+
+Atomicity and retention come from orbax's CheckpointManager: a step is written to a
+temporary directory and renamed to `<step>` only once complete (on GCS-like file
+systems a commit_success.txt marks completion), so `latest_step` never sees a
+partial checkpoint; after each save only the newest `keep` steps are kept. Saving is
+synchronous: the files are complete when `save_checkpoint` returns.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import orbax.checkpoint as ocp
+
+MANIFEST_FORMAT = 1
+_CARRY, _MANIFEST, _METADATA = "carry", "manifest", "metadata"
+
+
+def _is_typed_key(dtype) -> bool:
+    return jax.dtypes.issubdtype(dtype, jax.dtypes.prng_key)
+
+
+def _key_impl_name(key_like) -> str:
+    """Impl name ("threefry2x32", "rbg", ...) of a typed key array or its abstract twin."""
+    names = []
+
+    def probe(keys):
+        names.append(str(jax.random.key_impl(keys)))
+        return jax.random.key_data(keys)
+
+    jax.eval_shape(probe, key_like)
+    return names[0]
+
+
+def _as_array_like(leaf):
+    """Leaves with .shape and .dtype pass through; Python/numpy scalars become arrays."""
+    if hasattr(leaf, "shape") and hasattr(leaf, "dtype"):
+        return leaf
+    if isinstance(leaf, (bool, int, float, complex, np.generic)):
+        return jnp.asarray(leaf)
+    raise ValueError(
+        f"carry leaf of type {type(leaf).__name__} is not an array or a scalar; "
+        "checkpointed carries may hold only arrays, PRNG keys and scalars"
+    )
+
+
+def _leaf_record(path: str, leaf) -> dict:
+    return {
+        "path": path,
+        "dtype": str(leaf.dtype),
+        "shape": [int(d) for d in leaf.shape],
+        "key_impl": _key_impl_name(leaf) if _is_typed_key(leaf.dtype) else None,
+    }
+
+
+def _flatten(tree) -> tuple[list[str], list[Any], Any]:
+    paths_and_leaves, treedef = jax.tree_util.tree_flatten_with_path(tree)
+    paths = [jax.tree_util.keystr(path) for path, _ in paths_and_leaves]
+    leaves = [_as_array_like(leaf) for _, leaf in paths_and_leaves]
+    return paths, leaves, treedef
+
+
+def _leaf_name(index: int) -> str:
+    return f"leaf_{index:06d}"
+
+
+def _manager(directory: str, keep: int | None) -> ocp.CheckpointManager:
+    options = ocp.CheckpointManagerOptions(
+        max_to_keep=keep, create=True, enable_async_checkpointing=False
+    )
+    return ocp.CheckpointManager(os.path.abspath(os.fspath(directory)), options=options)
+
+
+def _check_step(step) -> int:
+    if isinstance(step, bool) or not isinstance(step, (int, np.integer)) or step < 0:
+        raise ValueError(f"step={step!r} must be a Python int >= 0")
+    return int(step)
+
+
+def save_checkpoint(directory, step: int, carry, metadata: dict, keep: int = 3) -> None:
+    """Write `carry` and `metadata` as checkpoint `step`, then keep the newest `keep`.
+
+    Args:
+      directory: checkpoint root (created if missing); one sub-directory per step.
+      step: int >= 0, larger than every step already in `directory`.
+      carry: any pytree of arrays / PRNG keys / scalars (see module docstring).
+      metadata: a JSON-serialisable dict with string keys.
+      keep: how many of the newest steps to retain, >= 1.
+    """
+    step = _check_step(step)
+    if isinstance(keep, bool) or not isinstance(keep, int) or keep < 1:
+        raise ValueError(f"keep={keep!r} must be a Python int >= 1")
+    if not isinstance(metadata, dict) or not all(isinstance(k, str) for k in metadata):
+        raise ValueError(f"metadata must be a dict with str keys; got {type(metadata).__name__}")
+    try:
+        json.dumps(metadata)
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"metadata is not JSON-serialisable: {error}") from error
+
+    paths, leaves, _ = _flatten(carry)
+    if not leaves:
+        raise ValueError("carry has no leaves; there is nothing to checkpoint")
+    manifest = {
+        "format": MANIFEST_FORMAT,
+        "leaves": [_leaf_record(path, leaf) for path, leaf in zip(paths, leaves)],
+    }
+    stored = {
+        _leaf_name(i): jax.random.key_data(leaf) if _is_typed_key(leaf.dtype) else leaf
+        for i, leaf in enumerate(leaves)
+    }
+    manager = _manager(directory, keep)
+    try:
+        existing = manager.all_steps()
+        if existing and step <= max(existing):
+            raise ValueError(
+                f"step={step} must be larger than the newest step {max(existing)} "
+                f"already in {directory!s}"
+            )
+        saved = manager.save(
+            step,
+            args=ocp.args.Composite(
+                **{
+                    _CARRY: ocp.args.StandardSave(stored),
+                    _MANIFEST: ocp.args.JsonSave(manifest),
+                    _METADATA: ocp.args.JsonSave(metadata),
+                }
+            ),
+        )
+        manager.wait_until_finished()
+        if not saved:
+            raise RuntimeError(f"orbax declined to save step {step} in {directory!s}")
+    finally:
+        manager.close()
+
+
+def latest_step(directory) -> int | None:
+    """The newest complete step in `directory`, or None if it holds none."""
+    if not os.path.isdir(directory):
+        return None
+    manager = _manager(directory, None)
+    try:
+        return manager.latest_step()
+    finally:
+        manager.close()
+
+
+def _restore_placement(target_leaf):
+    sharding = getattr(target_leaf, "sharding", None)
+    if sharding is None:
+        return jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    return sharding
+
+
+def _check_against_manifest(manifest: dict, paths, target_leaves) -> None:
+    if manifest.get("format") != MANIFEST_FORMAT:
+        raise ValueError(
+            f"checkpoint manifest format {manifest.get('format')!r} is not {MANIFEST_FORMAT}"
+        )
+    saved = manifest["leaves"]
+    if len(saved) != len(target_leaves):
+        raise ValueError(
+            f"checkpoint holds {len(saved)} leaves but target_like has {len(target_leaves)}"
+        )
+    for record, path, leaf in zip(saved, paths, target_leaves):
+        expected = _leaf_record(path, leaf)
+        for field in ("path", "shape", "dtype", "key_impl"):
+            if record[field] != expected[field]:
+                raise ValueError(
+                    f"leaf {path}: checkpoint has {field}={record[field]!r} "
+                    f"(at path {record['path']}) but target_like has {expected[field]!r}"
+                )
+
+
+def restore_checkpoint(directory, step: int, target_like) -> tuple[Any, dict]:
+    """Restore checkpoint `step` into the structure of `target_like`.
+
+    Args:
+      directory: checkpoint root given to `save_checkpoint`.
+      step: an existing step (e.g. `latest_step(directory)`).
+      target_like: pytree with the carry's structure; leaves with .shape/.dtype
+        (jax.ShapeDtypeStruct from jax.eval_shape, or arrays).
+    Returns:
+      (carry, metadata): the carry with `target_like`'s tree structure and the
+      saved leaves bit for bit; the metadata dict given at save time.
+    """
+    step = _check_step(step)
+    paths, target_leaves, treedef = _flatten(target_like)
+    manager = _manager(directory, None)
+    try:
+        if step not in manager.all_steps():
+            raise ValueError(
+                f"step={step} is not in {directory!s}; available: {sorted(manager.all_steps())}"
+            )
+        header = manager.restore(
+            step,
+            args=ocp.args.Composite(
+                **{_MANIFEST: ocp.args.JsonRestore(), _METADATA: ocp.args.JsonRestore()}
+            ),
+        )
+        _check_against_manifest(header[_MANIFEST], paths, target_leaves)
+
+        abstract = {}
+        for i, leaf in enumerate(target_leaves):
+            placement = _restore_placement(leaf)
+            if _is_typed_key(leaf.dtype):
+                if len(placement.device_set) != 1:
+                    raise ValueError(
+                        f"leaf {paths[i]}: typed PRNG keys sharded over "
+                        f"{len(placement.device_set)} devices are not supported"
+                    )
+                data = jax.eval_shape(jax.random.key_data, jax.ShapeDtypeStruct(leaf.shape, leaf.dtype))
+                (device,) = placement.device_set
+                abstract[_leaf_name(i)] = jax.ShapeDtypeStruct(
+                    data.shape, data.dtype, sharding=jax.sharding.SingleDeviceSharding(device)
+                )
+            else:
+                abstract[_leaf_name(i)] = jax.ShapeDtypeStruct(leaf.shape, leaf.dtype, sharding=placement)
+        stored = manager.restore(
+            step, args=ocp.args.Composite(**{_CARRY: ocp.args.StandardRestore(abstract)})
+        )[_CARRY]
+    finally:
+        manager.close()
+
+    restored_leaves = []
+    for i, leaf in enumerate(target_leaves):
+        value = stored[_leaf_name(i)]
+        if _is_typed_key(leaf.dtype):
+            value = jax.random.wrap_key_data(value, impl=_key_impl_name(leaf))
+        restored_leaves.append(value)
+    return jax.tree_util.tree_unflatten(treedef, restored_leaves), header[_METADATA]

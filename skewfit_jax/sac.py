@@ -1,0 +1,508 @@
+"""Soft actor-critic for goal-conditioned RL in latent space (SPEC §1.5).
+
+Twin soft Q-learning with a tanh-Gaussian policy and automatic entropy tuning, as
+used by RIG / Skew-Fit (rlkit's SACTrainer, "twin SAC"):
+
+    a', log π(a'|s',g)  ~ π(·|s',g)                           (next_obs, goal)
+    y       = r + γ · m · ( min_i Q̄_i(s',g,a')  − α · log π(a'|s',g) )
+                                  (the −α·log π term only with soft_target_entropy)
+    L_Q     = Σ_i mean_B (Q_i(s,g,a) − sg[y])²
+    ã, log π(ã|s,g) ~ π(·|s,g)
+    L_π     = mean_B ( α · log π(ã|s,g) − min_i Q_i(s,g,ã) )
+    L_α     = − log α · mean_B sg[ log π(ã|s,g) + H_target ],   H_target = −|A|
+    Q̄      ← (1 − τ) · Q̄ + τ · Q       (after the Q step, every update)
+
+γ is `SACConfig.discount`, m the per-transition discount mask of the batch (1 when
+absent: the environments never terminate). All three losses are evaluated at the
+parameters held at the start of the update and the three Adam steps are applied
+together (as in rlkit's SACTrainer, which computes every loss before stepping any
+optimiser); the policy and alpha losses share one sample ã.
+
+Networks take the observation and the goal as SEPARATE arrays and concatenate them
+internally (policy: concat(obs, goal); Q: concat(obs, goal, action)), so callers
+never build the concatenation themselves and the goal can be relabelled without
+touching obs. Initialisation follows rlkit: hidden kernels uniform(±1/sqrt(fan_in)),
+hidden biases 0.1, output layers uniform(±1e-3) for the policy and (±3e-3) for Q.
+
+Shapes (B batch, O obs dim, G goal dim, A action dim, k updates per block):
+    SACBatch.obs, next_obs   [B, O] float
+    SACBatch.goal            [B, G] float
+    SACBatch.action          [B, A] float in [-1, 1]
+    SACBatch.reward          [B] float
+    SACBatch.discount_mask   [B] float (optional; None = never terminates)
+    block of batches         every field with a leading [k] axis
+    policy mean / log_std    [..., A]
+    twin Q values            [..., 2]
+
+Everything is a pure function of pytrees: `jax.jit` and `jax.vmap` over a leading
+seed axis of (state, batch, rng) work unchanged. The `SACConfig` rides in the state
+as static (non-pytree) data, so `sac_update(state, batch, rng)` needs no other
+argument and the same config is shared by every vmapped seed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Callable, NamedTuple
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+LOG_2PI = math.log(2.0 * math.pi)
+LOG_2 = math.log(2.0)
+
+Params = Any
+Metrics = dict[str, jax.Array]
+
+
+# --------------------------------------------------------------------------- config
+
+
+def _check_hidden_sizes(name: str, sizes) -> None:
+    if not isinstance(sizes, tuple):
+        raise ValueError(
+            f"SACConfig.{name}={sizes!r} must be a tuple of positive ints "
+            "(a tuple, so the config stays hashable for jit)"
+        )
+    if len(sizes) == 0 or not all(
+        isinstance(s, int) and not isinstance(s, bool) and s >= 1 for s in sizes
+    ):
+        raise ValueError(
+            f"SACConfig.{name}={sizes!r} must be a non-empty tuple of ints >= 1"
+        )
+
+
+def _check_range(name: str, value, low: float, high: float, low_open: bool, high_open: bool) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ValueError(f"SACConfig.{name}={value!r} must be a Python float")
+    ok = math.isfinite(value) and (value > low if low_open else value >= low)
+    ok = ok and (value < high if high_open else value <= high)
+    if not ok:
+        interval = f"{'(' if low_open else '['}{low}, {high}{')' if high_open else ']'}"
+        raise ValueError(f"SACConfig.{name}={value!r} is outside the allowed range {interval}")
+
+
+@dataclasses.dataclass(frozen=True)
+class SACConfig:
+    """Static SAC hyper-parameters; defaults are the paper's (SPEC §1.5).
+
+    Fields:
+      policy_hidden_sizes, q_hidden_sizes: ReLU MLP widths (400, 300).
+      discount: γ in [0, 1], 0.99.
+      tau: Polyak rate in (0, 1] applied after every update, 1e-3.
+      policy_lr, q_lr, alpha_lr: Adam learning rates > 0, 1e-3 each.
+      target_entropy_per_action_dim: H_target = this × |A|; −1 gives the usual −|A|.
+      initial_log_alpha: log α at initialisation, 0.0 (α = 1, as in rlkit).
+      log_std_min, log_std_max: clamp of the policy's log-std, [−20, 2].
+      soft_target_entropy: include −α·log π(a'|s') in the TD target (True; the
+        release added it a week after the paper's code drop).
+    """
+
+    policy_hidden_sizes: tuple[int, ...] = (400, 300)
+    q_hidden_sizes: tuple[int, ...] = (400, 300)
+    discount: float = 0.99
+    tau: float = 1e-3
+    policy_lr: float = 1e-3
+    q_lr: float = 1e-3
+    alpha_lr: float = 1e-3
+    target_entropy_per_action_dim: float = -1.0
+    initial_log_alpha: float = 0.0
+    log_std_min: float = -20.0
+    log_std_max: float = 2.0
+    soft_target_entropy: bool = True
+
+    def __post_init__(self):
+        _check_hidden_sizes("policy_hidden_sizes", self.policy_hidden_sizes)
+        _check_hidden_sizes("q_hidden_sizes", self.q_hidden_sizes)
+        _check_range("discount", self.discount, 0.0, 1.0, False, False)
+        _check_range("tau", self.tau, 0.0, 1.0, True, False)
+        for name in ("policy_lr", "q_lr", "alpha_lr"):
+            _check_range(name, getattr(self, name), 0.0, math.inf, True, True)
+        _check_range(
+            "target_entropy_per_action_dim", self.target_entropy_per_action_dim,
+            -math.inf, math.inf, True, True,
+        )
+        _check_range("initial_log_alpha", self.initial_log_alpha, -math.inf, math.inf, True, True)
+        _check_range("log_std_min", self.log_std_min, -math.inf, math.inf, True, True)
+        _check_range("log_std_max", self.log_std_max, self.log_std_min, math.inf, True, True)
+        if not isinstance(self.soft_target_entropy, bool):
+            raise ValueError(
+                f"SACConfig.soft_target_entropy={self.soft_target_entropy!r} must be a bool"
+            )
+
+
+# ------------------------------------------------------------------- state, batch
+
+
+@struct.dataclass
+class SACState:
+    """Everything SAC updates. Leaves may carry a leading [seeds] axis under vmap.
+
+    policy_params, q_params, target_q_params: flax variable dicts.
+    log_alpha: [] float32, log of the entropy temperature α.
+    policy_opt_state, q_opt_state, alpha_opt_state: Adam states.
+    num_updates: [] int32, gradient updates applied so far.
+    config: static SACConfig (part of the tree structure, not a leaf).
+    """
+
+    policy_params: Params
+    q_params: Params
+    target_q_params: Params
+    log_alpha: jax.Array
+    policy_opt_state: optax.OptState
+    q_opt_state: optax.OptState
+    alpha_opt_state: optax.OptState
+    num_updates: jax.Array
+    config: SACConfig = struct.field(pytree_node=False)
+
+
+class SACBatch(NamedTuple):
+    """One minibatch of transitions; shapes in the module docstring.
+
+    A plain tuple (obs, action, next_obs, goal, reward[, discount_mask]) is accepted
+    wherever an SACBatch is. discount_mask=None means no termination (mask of ones).
+    """
+
+    obs: jax.Array
+    action: jax.Array
+    next_obs: jax.Array
+    goal: jax.Array
+    reward: jax.Array
+    discount_mask: jax.Array | None = None
+
+
+def _as_batch(batch) -> SACBatch:
+    if isinstance(batch, SACBatch):
+        return batch
+    if not isinstance(batch, tuple) or len(batch) not in (5, 6):
+        raise ValueError(
+            "batch must be an SACBatch or a tuple (obs, action, next_obs, goal, reward"
+            f"[, discount_mask]) of 5 or 6 arrays; got {type(batch).__name__}"
+            f" of length {len(batch) if isinstance(batch, tuple) else 'n/a'}"
+        )
+    return SACBatch(*batch)
+
+
+# ----------------------------------------------------------------------- networks
+
+
+def _hidden_dense(features: int, name: str | None = None) -> nn.Dense:
+    return nn.Dense(
+        features,
+        name=name,
+        kernel_init=nn.initializers.variance_scaling(1.0 / 3.0, "fan_in", "uniform"),
+        bias_init=nn.initializers.constant(0.1),
+    )
+
+
+def _output_dense(features: int, limit: float, name: str) -> nn.Dense:
+    def uniform_init(key, shape, dtype=jnp.float32):
+        return jax.random.uniform(key, shape, dtype, -limit, limit)
+
+    return nn.Dense(features, kernel_init=uniform_init, bias_init=uniform_init, name=name)
+
+
+class TanhGaussianPolicy(nn.Module):
+    """(obs [..., O], goal [..., G]) -> (mean [..., A], log_std [..., A] clamped)."""
+
+    hidden_sizes: tuple[int, ...]
+    action_dim: int
+    log_std_min: float
+    log_std_max: float
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, goal: jax.Array) -> tuple[jax.Array, jax.Array]:
+        hidden = jnp.concatenate([obs, goal], axis=-1)
+        for width in self.hidden_sizes:
+            hidden = nn.relu(_hidden_dense(width)(hidden))
+        mean = _output_dense(self.action_dim, 1e-3, "mean")(hidden)
+        log_std = _output_dense(self.action_dim, 1e-3, "log_std")(hidden)
+        return mean, jnp.clip(log_std, self.log_std_min, self.log_std_max)
+
+
+class TwinQNetwork(nn.Module):
+    """(obs [..., O], goal [..., G], action [..., A]) -> Q values [..., 2]."""
+
+    hidden_sizes: tuple[int, ...]
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, goal: jax.Array, action: jax.Array) -> jax.Array:
+        inputs = jnp.concatenate([obs, goal, action], axis=-1)
+        q_values = []
+        for twin in range(2):
+            hidden = inputs
+            for layer, width in enumerate(self.hidden_sizes):
+                dense = _hidden_dense(width, name=f"q{twin}_hidden{layer}")
+                hidden = nn.relu(dense(hidden))
+            q_values.append(_output_dense(1, 3e-3, f"q{twin}_out")(hidden)[..., 0])
+        return jnp.stack(q_values, axis=-1)
+
+
+def make_policy_network(config: SACConfig, action_dim: int) -> TanhGaussianPolicy:
+    return TanhGaussianPolicy(
+        config.policy_hidden_sizes, action_dim, config.log_std_min, config.log_std_max
+    )
+
+
+def make_q_network(config: SACConfig) -> TwinQNetwork:
+    return TwinQNetwork(config.q_hidden_sizes)
+
+
+def _action_dim_of(policy_params: Params) -> int:
+    """|A|, read from the width of the policy's mean layer."""
+    return policy_params["params"]["mean"]["bias"].shape[-1]
+
+
+# ----------------------------------------------------------- tanh-Gaussian algebra
+
+
+def tanh_log_det_jacobian(pre_tanh: jax.Array) -> jax.Array:
+    """log |d tanh(u)/du| = log(1 − tanh(u)²) = 2·(log 2 − u − softplus(−2u)), per dim.
+
+    Exact and finite for every finite u (the naive log(1 − tanh²) is −inf once
+    tanh(u) rounds to ±1, around |u| > 9 in float32).
+    """
+    return 2.0 * (LOG_2 - pre_tanh - jax.nn.softplus(-2.0 * pre_tanh))
+
+
+def tanh_gaussian_log_prob(pre_tanh: jax.Array, mean: jax.Array, log_std: jax.Array) -> jax.Array:
+    """log π(tanh(u)) for u ~ N(mean, exp(log_std)²): [..., A] -> [...].
+
+    Change of variables: log N(u; mean, σ) − Σ_d log(1 − tanh(u_d)²). Takes the
+    pre-tanh value u so actions at ±1 never need atanh.
+    """
+    normalised = (pre_tanh - mean) * jnp.exp(-log_std)
+    gaussian = -0.5 * (jnp.square(normalised) + LOG_2PI) - log_std
+    return jnp.sum(gaussian - tanh_log_det_jacobian(pre_tanh), axis=-1)
+
+
+def tanh_gaussian_sample(
+    rng: jax.Array, mean: jax.Array, log_std: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+    """Reparameterised sample: (action [..., A] in (−1, 1), log π(action) [...])."""
+    pre_tanh = mean + jnp.exp(log_std) * jax.random.normal(rng, mean.shape, mean.dtype)
+    return jnp.tanh(pre_tanh), tanh_gaussian_log_prob(pre_tanh, mean, log_std)
+
+
+def policy_action(
+    params: Params,
+    obs: jax.Array,
+    goal: jax.Array,
+    rng: jax.Array | None,
+    deterministic: bool,
+    config: SACConfig,
+) -> jax.Array:
+    """Action [..., A] for obs [..., O] and goal [..., G].
+
+    deterministic=True returns tanh(mean) (rng is ignored and may be None);
+    otherwise a sample of the tanh-Gaussian. `deterministic` is a Python bool (mark
+    it static under jit). `config` supplies the architecture and the log-std clamp
+    that the params alone do not determine: pass the SACState's `config`.
+    """
+    mean, log_std = make_policy_network(config, _action_dim_of(params)).apply(params, obs, goal)
+    if deterministic:
+        return jnp.tanh(mean)
+    if rng is None:
+        raise ValueError("policy_action(deterministic=False) needs an rng key; got None")
+    action, _ = tanh_gaussian_sample(rng, mean, log_std)
+    return action
+
+
+# -------------------------------------------------------------------------- losses
+
+
+def soft_td_target(
+    reward: jax.Array,
+    discount_mask: jax.Array | None,
+    next_q_min: jax.Array,
+    next_log_prob: jax.Array,
+    alpha: jax.Array,
+    discount: float,
+    soft_target_entropy: bool,
+) -> jax.Array:
+    """y = r + γ·m·(min Q̄(s', a') − [α·log π(a'|s')]): all arrays [B] -> [B]."""
+    next_value = next_q_min - alpha * next_log_prob if soft_target_entropy else next_q_min
+    mask = 1.0 if discount_mask is None else discount_mask
+    return reward + discount * mask * next_value
+
+
+class SACLosses(NamedTuple):
+    """Pure loss functions made by `make_sac_losses`; each returns (loss, aux)."""
+
+    q_loss: Callable[..., tuple[jax.Array, Metrics]]
+    policy_loss: Callable[..., tuple[jax.Array, Metrics]]
+    alpha_loss: Callable[..., tuple[jax.Array, Metrics]]
+
+
+def make_sac_losses(config: SACConfig, action_dim: int) -> SACLosses:
+    """The three SAC losses for one static config, closed over the networks.
+
+    q_loss(q_params, target_q_params, policy_params, log_alpha, batch, rng)
+    policy_loss(policy_params, q_params, log_alpha, obs, goal, rng)
+        aux["log_prob"] [B] is the sample's log π, reused by alpha_loss.
+    alpha_loss(log_alpha, log_prob [B])
+    """
+    policy_network = make_policy_network(config, action_dim)
+    q_network = make_q_network(config)
+    target_entropy = config.target_entropy_per_action_dim * action_dim
+
+    def q_loss(q_params, target_q_params, policy_params, log_alpha, batch: SACBatch, rng):
+        next_mean, next_log_std = policy_network.apply(policy_params, batch.next_obs, batch.goal)
+        next_action, next_log_prob = tanh_gaussian_sample(rng, next_mean, next_log_std)
+        next_q_min = jnp.min(
+            q_network.apply(target_q_params, batch.next_obs, batch.goal, next_action), axis=-1
+        )
+        td_target = jax.lax.stop_gradient(
+            soft_td_target(
+                batch.reward, batch.discount_mask, next_q_min, next_log_prob,
+                jnp.exp(log_alpha), config.discount, config.soft_target_entropy,
+            )
+        )
+        q_values = q_network.apply(q_params, batch.obs, batch.goal, batch.action)  # [B, 2]
+        squared_errors = jnp.square(q_values - td_target[:, None])
+        loss = jnp.sum(jnp.mean(squared_errors, axis=0))
+        return loss, {"q_mean": jnp.mean(q_values), "td_target_mean": jnp.mean(td_target)}
+
+    def policy_loss(policy_params, q_params, log_alpha, obs, goal, rng):
+        mean, log_std = policy_network.apply(policy_params, obs, goal)
+        action, log_prob = tanh_gaussian_sample(rng, mean, log_std)
+        q_min = jnp.min(q_network.apply(q_params, obs, goal, action), axis=-1)
+        loss = jnp.mean(jnp.exp(log_alpha) * log_prob - q_min)
+        return loss, {"log_prob": log_prob, "log_std_mean": jnp.mean(log_std)}
+
+    def alpha_loss(log_alpha, log_prob):
+        entropy_gap = jax.lax.stop_gradient(log_prob + target_entropy)
+        return -log_alpha * jnp.mean(entropy_gap), {}
+
+    return SACLosses(q_loss, policy_loss, alpha_loss)
+
+
+def _gradient_step(loss_fn: Callable, optimizer: optax.GradientTransformation) -> Callable:
+    """Fold value_and_grad and one optimiser step:
+    (params, opt_state, *args) -> (loss, aux, new_params, new_opt_state)."""
+
+    def step(params, opt_state, *args):
+        (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, *args)
+        updates, new_opt_state = optimizer.update(grads, opt_state, params)
+        return loss, aux, optax.apply_updates(params, updates), new_opt_state
+
+    return step
+
+
+def _optimizers(config: SACConfig):
+    return optax.adam(config.policy_lr), optax.adam(config.q_lr), optax.adam(config.alpha_lr)
+
+
+def polyak_update(target_params: Params, online_params: Params, tau: float) -> Params:
+    """(1 − τ)·target + τ·online, leaf by leaf."""
+    return jax.tree.map(lambda t, o: (1.0 - tau) * t + tau * o, target_params, online_params)
+
+
+# ---------------------------------------------------------------- public functions
+
+
+def init_sac(
+    rng: jax.Array, obs_dim: int, goal_dim: int, action_dim: int, config: SACConfig
+) -> SACState:
+    """Fresh SACState; the target Q starts as a copy of the online Q.
+
+    rng: a PRNG key (typed or raw uint32); vmap over it for several seeds.
+    """
+    for name, dim in (("obs_dim", obs_dim), ("goal_dim", goal_dim), ("action_dim", action_dim)):
+        if isinstance(dim, bool) or not isinstance(dim, int) or dim < 1:
+            raise ValueError(f"{name}={dim!r} must be a Python int >= 1")
+    if not isinstance(config, SACConfig):
+        raise ValueError(f"config must be an SACConfig; got {type(config).__name__}")
+    policy_rng, q_rng = jax.random.split(rng)
+    obs = jnp.zeros((1, obs_dim), jnp.float32)
+    goal = jnp.zeros((1, goal_dim), jnp.float32)
+    action = jnp.zeros((1, action_dim), jnp.float32)
+    policy_params = make_policy_network(config, action_dim).init(policy_rng, obs, goal)
+    q_params = make_q_network(config).init(q_rng, obs, goal, action)
+    log_alpha = jnp.asarray(config.initial_log_alpha, jnp.float32)
+    policy_optimizer, q_optimizer, alpha_optimizer = _optimizers(config)
+    return SACState(
+        policy_params=policy_params,
+        q_params=q_params,
+        target_q_params=jax.tree.map(jnp.copy, q_params),
+        log_alpha=log_alpha,
+        policy_opt_state=policy_optimizer.init(policy_params),
+        q_opt_state=q_optimizer.init(q_params),
+        alpha_opt_state=alpha_optimizer.init(log_alpha),
+        num_updates=jnp.zeros((), jnp.int32),
+        config=config,
+    )
+
+
+def sac_update(state: SACState, batch, rng: jax.Array) -> tuple[SACState, Metrics]:
+    """One gradient update of Q, policy and α, then the Polyak step of the target Q.
+
+    batch: SACBatch (or the equivalent 5/6-tuple) with a [B] leading axis.
+    Returns the new state and scalar metrics: q_loss, policy_loss, alpha_loss,
+    alpha (before the update), entropy (−mean log π of the policy sample),
+    q_mean, td_target_mean, log_std_mean.
+    """
+    batch = _as_batch(batch)
+    config = state.config
+    losses = make_sac_losses(config, batch.action.shape[-1])
+    policy_optimizer, q_optimizer, alpha_optimizer = _optimizers(config)
+    next_action_rng, new_action_rng = jax.random.split(rng)
+
+    q_loss, q_aux, q_params, q_opt_state = _gradient_step(losses.q_loss, q_optimizer)(
+        state.q_params, state.q_opt_state,
+        state.target_q_params, state.policy_params, state.log_alpha, batch, next_action_rng,
+    )
+    policy_loss, policy_aux, policy_params, policy_opt_state = _gradient_step(
+        losses.policy_loss, policy_optimizer
+    )(
+        state.policy_params, state.policy_opt_state,
+        state.q_params, state.log_alpha, batch.obs, batch.goal, new_action_rng,
+    )
+    alpha_loss, _, log_alpha, alpha_opt_state = _gradient_step(losses.alpha_loss, alpha_optimizer)(
+        state.log_alpha, state.alpha_opt_state, policy_aux["log_prob"]
+    )
+    new_state = state.replace(
+        policy_params=policy_params,
+        q_params=q_params,
+        target_q_params=polyak_update(state.target_q_params, q_params, config.tau),
+        log_alpha=log_alpha,
+        policy_opt_state=policy_opt_state,
+        q_opt_state=q_opt_state,
+        alpha_opt_state=alpha_opt_state,
+        num_updates=state.num_updates + 1,
+    )
+    metrics = {
+        "q_loss": q_loss,
+        "policy_loss": policy_loss,
+        "alpha_loss": alpha_loss,
+        "alpha": jnp.exp(state.log_alpha),
+        "entropy": -jnp.mean(policy_aux["log_prob"]),
+        "q_mean": q_aux["q_mean"],
+        "td_target_mean": q_aux["td_target_mean"],
+        "log_std_mean": policy_aux["log_std_mean"],
+    }
+    return new_state, metrics
+
+
+def sac_update_block(state: SACState, batches, rng: jax.Array) -> tuple[SACState, Metrics]:
+    """k updates as a `lax.scan` over a presampled block of batches.
+
+    batches: SACBatch (or tuple) whose fields have a leading [k] axis ([k, B, ...]).
+    Update i uses batch i and key i of `jax.random.split(rng, k)`, so the result
+    equals k sequential `sac_update` calls with those keys. Returns the final state
+    and the metrics averaged over the k updates.
+    """
+    batches = _as_batch(batches)
+    num_updates = batches.reward.shape[0]
+    update_rngs = jax.random.split(rng, num_updates)
+
+    def body(carry_state, batch_and_rng):
+        batch, update_rng = batch_and_rng
+        return sac_update(carry_state, batch, update_rng)
+
+    state, metrics = jax.lax.scan(body, state, (batches, update_rngs))
+    return state, jax.tree.map(lambda m: jnp.mean(m, axis=0), metrics)
