@@ -137,7 +137,7 @@ def run(args) -> dict:
         writer = csv.DictWriter(f, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
-    _plot_entropy(os.path.join(args.out, "entropy.png"), names, entropy)
+    _plot_entropy(os.path.join(args.out, "entropy.png"), names, entropy, summary["uniform_reference_entropy_n_samples"])
     _plot_states(os.path.join(args.out, "visited_states.png"), names, snapshot_states)
     print(f"[pointmass_oracle] wrote {args.out}/summary.json, entropy.csv, entropy.png, visited_states.png "
           f"(wall {wall_seconds:.1f}s + compile {compile_seconds:.1f}s)", flush=True)
@@ -177,13 +177,13 @@ def _summary(args, config, settings, names, entropy, wall_seconds, compile_secon
         "compile_seconds": compile_seconds,
         "config": dataclasses.asdict(config),
         "runtime": settings,
-        "uniform_reference_entropy_10k_samples": float(
+        "uniform_reference_entropy_n_samples": float(
             pointmass.grid_entropy(pointmass.sample_uniform_valid(jax.random.key(12345), config.num_states))
         ),
     }
 
 
-def _plot_entropy(path, names, entropy) -> None:
+def _plot_entropy(path, names, entropy, uniform_sample_entropy=None) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -195,6 +195,8 @@ def _plot_entropy(path, names, entropy) -> None:
         ax.plot(iterations, mean, label={"skewfit": "Skew-Fit (α=-0.5)", "mle": "MLE (α=0)"}.get(name, name))
         ax.fill_between(iterations, mean - std, mean + std, alpha=0.25)
     ax.axhline(pointmass.max_grid_entropy(), color="k", ls="--", lw=1, label="uniform over valid cells")
+    if uniform_sample_entropy is not None:
+        ax.axhline(uniform_sample_entropy, color="0.4", ls=":", lw=1, label="N uniform samples")
     ax.set_xlabel("iteration")
     ax.set_ylabel("entropy of visited states (nats, 60×60 grid)")
     ax.set_title("Point-mass corridor, oracle reacher")

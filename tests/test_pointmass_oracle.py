@@ -11,7 +11,7 @@ import pytest
 from experiments import pointmass_oracle
 from skewfit_jax import oracle, vae_mlp
 
-SMALL = dict(num_states=2000, buffer_capacity=20_000, epochs_per_iteration=10, batch_size=250)
+SMALL = dict(num_states=1000, buffer_capacity=10_000, epochs_per_iteration=100, batch_size=250)
 
 
 def test_skewfit_covers_more_of_the_corridor_than_mle():
