@@ -12,6 +12,10 @@ the target first and any difference (leaf count, key path, shape, dtype, PRNG im
 raises ValueError naming the leaf. Static pytree data (e.g. a flax.struct field
 with pytree_node=False, such as SACConfig) comes from the target, not the disk.
 
+Zero-size leaves (mjx.Data holds several) carry no bytes; orbax refuses to save them,
+so they are recorded in the manifest only and rebuilt as zeros of the target's shape and
+dtype on restore.
+
 Leaves may be jax.Arrays, numpy arrays, typed PRNG key arrays (`jax.random.key`),
 raw uint32 keys (`jax.random.PRNGKey`, ordinary arrays) or Python scalars
 (saved as `jnp.asarray(x)`, which is what `jax.eval_shape` reports for them).
@@ -74,6 +78,22 @@ def _as_array_like(leaf):
         f"carry leaf of type {type(leaf).__name__} is not an array or a scalar; "
         "checkpointed carries may hold only arrays, PRNG keys and scalars"
     )
+
+
+def _is_empty(leaf) -> bool:
+    """Zero-size leaves (e.g. mjx.Data's empty contact arrays) hold no bytes: orbax refuses
+    to save them, so they are recorded in the manifest only and rebuilt on restore."""
+    return int(np.prod(leaf.shape)) == 0
+
+
+def _empty_leaf(target_leaf):
+    """A zero-size jax.Array with the target's shape and dtype, on its placement."""
+    placement = _restore_placement(target_leaf)
+    if _is_typed_key(target_leaf.dtype):
+        data = jax.eval_shape(jax.random.key_data, jax.ShapeDtypeStruct(target_leaf.shape, target_leaf.dtype))
+        keys = jax.random.wrap_key_data(jnp.zeros(data.shape, data.dtype), impl=_key_impl_name(target_leaf))
+        return jax.device_put(keys, placement)
+    return jax.device_put(jnp.zeros(target_leaf.shape, target_leaf.dtype), placement)
 
 
 def _leaf_record(path: str, leaf) -> dict:
@@ -139,7 +159,10 @@ def save_checkpoint(directory, step: int, carry, metadata: dict, keep: int = 3) 
     stored = {
         _leaf_name(i): jax.random.key_data(leaf) if _is_typed_key(leaf.dtype) else leaf
         for i, leaf in enumerate(leaves)
+        if not _is_empty(leaf)  # zero-size leaves: orbax refuses them; rebuilt from the manifest
     }
+    if not stored:
+        stored = {"no_data": np.zeros((1,), np.int8)}  # every leaf is empty: orbax needs one item
     manager = _manager(directory, keep)
     try:
         existing = manager.all_steps()
@@ -233,6 +256,8 @@ def restore_checkpoint(directory, step: int, target_like) -> tuple[Any, dict]:
 
         abstract = {}
         for i, leaf in enumerate(target_leaves):
+            if _is_empty(leaf):
+                continue
             placement = _restore_placement(leaf)
             if _is_typed_key(leaf.dtype):
                 if len(placement.device_set) != 1:
@@ -247,6 +272,8 @@ def restore_checkpoint(directory, step: int, target_like) -> tuple[Any, dict]:
                 )
             else:
                 abstract[_leaf_name(i)] = jax.ShapeDtypeStruct(leaf.shape, leaf.dtype, sharding=placement)
+        if not abstract:
+            abstract = {"no_data": jax.ShapeDtypeStruct((1,), np.int8)}
         stored = manager.restore(
             step, args=ocp.args.Composite(**{_CARRY: ocp.args.StandardRestore(abstract)})
         )[_CARRY]
@@ -255,6 +282,9 @@ def restore_checkpoint(directory, step: int, target_like) -> tuple[Any, dict]:
 
     restored_leaves = []
     for i, leaf in enumerate(target_leaves):
+        if _is_empty(leaf):
+            restored_leaves.append(_empty_leaf(leaf))
+            continue
         value = stored[_leaf_name(i)]
         if _is_typed_key(leaf.dtype):
             value = jax.random.wrap_key_data(value, impl=_key_impl_name(leaf))

@@ -1,0 +1,193 @@
+"""Static configuration of the fused Skew-Fit learner (SPEC §1.2-1.5), validated once.
+
+`LearnerConfig` holds everything the jitted program is specialised on (shapes, counts,
+schedule). Swept quantities (alpha, seeds) are NOT here: they are arrays in the carry.
+
+One ITERATION of the learner: every one of the E environments runs `episodes_per_iteration`
+episodes of H = episode_length actions (H + 1 stored frames each), then
+`sac_updates_per_env_step × env_steps_per_iteration` SAC updates (when the warm-up is over),
+then, if the VAE schedule says so, one VAE phase (train, refresh latents, refresh skew weights).
+    env_steps_per_iteration = E · episodes_per_iteration · H
+An EVALUATION (and one host call) every `iterations_per_evaluation` iterations.
+
+VAE schedule (paper E.7; an epoch is `epoch_env_steps` = 500 exploration steps). Epoch n
+(1-based) ends at env step n · epoch_env_steps; at its end the VAE trains
+    mle_batches (1000)       if n <= mle_epochs (10): uniform batches over the buffer (MLE);
+    skew_batches (200)       if n >  mle_epochs and (slow_after_epoch is None or
+                                                      n <= slow_after_epoch or
+                                                      n % slow_every_epochs == 0),
+    nothing                  otherwise,
+and the skew weights computed at the end of epoch mle_epochs and later are p̂^alpha
+(uniform before: "skewing starts after the first 10 epochs, 5,000 steps").
+    schedule 1: slow_after_epoch None
+    schedule 2: slow_after_epoch 100 (50K steps), slow_every_epochs 2 (every 1,000 steps)
+The release's extra thinning is `slow_after_epoch=300, slow_every_epochs=3` (Door / Pickup)
+on schedule 1 (`release_schedule`). An iteration must span a whole number of epochs or a
+divisor of one; when it spans m > 1 epochs the VAE trains once, at the iteration's end,
+on the summed batch counts of those m epochs (documented approximation of the cadence).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from skewfit_jax import replay, skew
+
+GOAL_SOURCES: tuple[str, ...] = ("skewed_buffer", "prior")
+
+
+def _check_int(owner: str, name: str, value, low: int = 1) -> None:
+    if not isinstance(value, int) or isinstance(value, bool) or value < low:
+        raise ValueError(f"{owner}.{name}={value!r} must be an int >= {low}")
+
+
+def _check_float(owner: str, name: str, value, low: float, low_open: bool) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or (
+            value <= low if low_open else value < low):
+        raise ValueError(f"{owner}.{name}={value!r} must be a finite float {'>' if low_open else '>='} {low}")
+
+
+@dataclasses.dataclass(frozen=True)
+class VAESchedule:
+    """When and how long the VAE trains; see the module docstring."""
+
+    epoch_env_steps: int = 500
+    mle_epochs: int = 10
+    mle_batches: int = 1000
+    skew_batches: int = 200
+    slow_after_epoch: int | None = None
+    slow_every_epochs: int = 2
+
+    def __post_init__(self):
+        for name in ("epoch_env_steps", "mle_batches", "skew_batches", "slow_every_epochs"):
+            _check_int("VAESchedule", name, getattr(self, name))
+        _check_int("VAESchedule", "mle_epochs", self.mle_epochs, low=0)
+        if self.slow_after_epoch is not None:
+            _check_int("VAESchedule", "slow_after_epoch", self.slow_after_epoch, low=0)
+
+    @property
+    def skew_start_env_steps(self) -> int:
+        return self.mle_epochs * self.epoch_env_steps
+
+    def batches_at_epoch_end(self, epoch: int) -> int:
+        """Python reference of the schedule for epoch n (1-based); the learner uses the
+        same rule on arrays (`learner.vae_batches_due`)."""
+        if epoch <= self.mle_epochs:
+            return self.mle_batches
+        if self.slow_after_epoch is None or epoch <= self.slow_after_epoch or epoch % self.slow_every_epochs == 0:
+            return self.skew_batches
+        return 0
+
+
+def paper_schedule(number: int, epoch_env_steps: int = 500) -> VAESchedule:
+    """The paper's schedule 1 or 2 (E.7)."""
+    if number == 1:
+        return VAESchedule(epoch_env_steps=epoch_env_steps)
+    if number == 2:
+        return VAESchedule(epoch_env_steps=epoch_env_steps, slow_after_epoch=50_000 // epoch_env_steps,
+                           slow_every_epochs=2)
+    raise ValueError(f"schedule number={number!r} must be 1 or 2")
+
+
+def release_schedule(task: str) -> VAESchedule:
+    """The authors' release: Door / Pickup every 3rd epoch after epoch 300 (schedule 1),
+    Pusher every 2nd epoch after epoch 100 (= schedule 2)."""
+    if task in ("door", "pickup"):
+        return VAESchedule(slow_after_epoch=300, slow_every_epochs=3)
+    if task == "pusher":
+        return paper_schedule(2)
+    raise ValueError(f"task={task!r} must be one of ('door', 'pickup', 'pusher')")
+
+
+@dataclasses.dataclass(frozen=True)
+class LearnerConfig:
+    """Static settings of the fused learner. Defaults are the paper's (SPEC §1.2-1.5).
+
+    num_envs: E parallel exploration environments per run.
+    episode_length: H, must equal the env's episode length.
+    episodes_per_iteration: episodes each env runs per iteration.
+    iterations_per_evaluation: iterations per host call; evaluation at its end.
+    replay_capacity: transitions (frames) held per run, a multiple of num_envs (100,000).
+    sac_batch_size: RL minibatch B (1024). sac_updates_per_env_step: 2.
+    sac_updates_per_block: updates per presampled [k, B] block (bounds the block's memory);
+      must divide the updates per iteration.
+    min_env_steps_before_training: no SAC update before this many env steps (10,000).
+    reward_scale: multiplies −‖z_goal − z_next‖ before SAC (1; the paper's 2-D table has 100).
+    relabel_fractions: (rollout, sampled, future) goals of every RL batch (0.2, 0.5, 0.3).
+    goal_source: exploration and relabelled "sampled" goals from "skewed_buffer" (Door,
+      Pickup) or "prior" (Pusher: the VAE prior N(0, I)).
+    vae_batch_size: VAE minibatch (128; the paper's table says 64).
+    vae_schedule: `VAESchedule` (paper schedule 1 by default).
+    num_eval_envs: evaluation episodes per evaluation (one per env, run in parallel).
+    encode_chunk_size: images per chunk when the whole buffer is re-encoded.
+    """
+
+    num_envs: int = 1
+    episode_length: int = 50
+    episodes_per_iteration: int = 10
+    iterations_per_evaluation: int = 1
+    replay_capacity: int = 100_000
+    sac_batch_size: int = 1024
+    sac_updates_per_env_step: int = 2
+    sac_updates_per_block: int = 100
+    min_env_steps_before_training: int = 10_000
+    reward_scale: float = 1.0
+    relabel_fractions: tuple[float, float, float] = replay.RELEASE_RELABEL_FRACTIONS
+    goal_source: str = "skewed_buffer"
+    vae_batch_size: int = 128
+    vae_schedule: VAESchedule = VAESchedule()
+    num_eval_envs: int = 10
+    encode_chunk_size: int = 1024
+
+    def __post_init__(self):
+        owner = "LearnerConfig"
+        for name in ("num_envs", "episode_length", "episodes_per_iteration", "iterations_per_evaluation",
+                     "replay_capacity", "sac_batch_size", "sac_updates_per_env_step", "sac_updates_per_block",
+                     "vae_batch_size", "num_eval_envs", "encode_chunk_size"):
+            _check_int(owner, name, getattr(self, name))
+        _check_int(owner, "min_env_steps_before_training", self.min_env_steps_before_training, low=0)
+        _check_float(owner, "reward_scale", self.reward_scale, 0.0, low_open=True)
+        replay.validate_relabel_fractions(self.relabel_fractions)
+        if self.goal_source not in GOAL_SOURCES:
+            raise ValueError(f"{owner}.goal_source={self.goal_source!r} is not one of {GOAL_SOURCES}")
+        if not isinstance(self.vae_schedule, VAESchedule):
+            raise ValueError(f"{owner}.vae_schedule={self.vae_schedule!r} must be a VAESchedule")
+        if self.replay_capacity % self.num_envs or self.replay_capacity // self.num_envs < 2:
+            raise ValueError(f"{owner}.replay_capacity={self.replay_capacity} must be a multiple of "
+                             f"num_envs={self.num_envs} with at least 2 rows per env")
+        frames_per_iteration = self.episodes_per_iteration * (self.episode_length + 1)
+        if frames_per_iteration > self.replay_capacity // self.num_envs:
+            raise ValueError(
+                f"{owner}.replay_capacity={self.replay_capacity}: one iteration writes {frames_per_iteration} "
+                f"frames per env but the buffer holds only {self.replay_capacity // self.num_envs} per env")
+        if self.sac_updates_per_iteration % self.sac_updates_per_block:
+            raise ValueError(
+                f"{owner}.sac_updates_per_block={self.sac_updates_per_block} must divide the "
+                f"{self.sac_updates_per_iteration} updates per iteration "
+                f"(sac_updates_per_env_step · num_envs · episodes_per_iteration · episode_length)")
+        epoch, steps = self.vae_schedule.epoch_env_steps, self.env_steps_per_iteration
+        if epoch % steps and steps % epoch:
+            raise ValueError(
+                f"{owner}: env_steps_per_iteration={steps} (num_envs · episodes_per_iteration · episode_length) "
+                f"must divide or be a multiple of vae_schedule.epoch_env_steps={epoch}")
+        skew.validate_batch_size(self.sac_batch_size)
+
+    @property
+    def env_steps_per_iteration(self) -> int:
+        return self.num_envs * self.episodes_per_iteration * self.episode_length
+
+    @property
+    def sac_updates_per_iteration(self) -> int:
+        return self.sac_updates_per_env_step * self.env_steps_per_iteration
+
+    @property
+    def max_epoch_ends_per_iteration(self) -> int:
+        return max(1, self.env_steps_per_iteration // self.vae_schedule.epoch_env_steps)
+
+    def replay_config(self, action_dim: int, latent_dim: int, observation_shape, observation_dtype) -> replay.ReplayConfig:
+        return replay.ReplayConfig(capacity=self.replay_capacity, num_envs=self.num_envs, action_dim=action_dim,
+                                   latent_dim=latent_dim, image_shape=tuple(int(d) for d in observation_shape),
+                                   observation_dtype=np.dtype(observation_dtype).name)

@@ -1,0 +1,247 @@
+"""The fused Skew-Fit learner (skewfit_jax/learner.py) end to end on CPU-sized settings.
+
+One small point-mass configuration (2 envs × 2 episodes × 25 steps per iteration, SAC
+32-32, batch 64) is compiled once per module and shared: alpha = 0 sampling is exactly
+uniform, the step runs under jit(vmap) over 2 alphas × 2 seeds with the documented shapes
+and schedule, checkpoint resume is bit-identical, and a short run learns (final distance
+well below the untrained policy's). An image smoke test runs the conv-VAE path on a tiny
+Visual Pusher.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from envs_mjx.pointmass_env import PointMassEnv
+from skewfit_jax import checkpoint, learner, observation_models, replay, skew
+from skewfit_jax import learner_config as lc
+from skewfit_jax.sac import SACConfig
+
+ALPHAS = [-1.0, 0.0]
+NUM_SEEDS = 2
+ITERATIONS_PER_CHUNK = 5
+STEPS_PER_ITERATION = 100  # 2 envs × 2 episodes × 25 steps
+
+
+def pointmass_config(**changes) -> lc.LearnerConfig:
+    settings = dict(
+        num_envs=2, episode_length=25, episodes_per_iteration=2, iterations_per_evaluation=ITERATIONS_PER_CHUNK,
+        replay_capacity=2600, sac_batch_size=64, sac_updates_per_env_step=1, sac_updates_per_block=50,
+        min_env_steps_before_training=200, goal_source="skewed_buffer", vae_batch_size=64,
+        vae_schedule=lc.VAESchedule(epoch_env_steps=100, mle_epochs=2, mle_batches=20, skew_batches=10),
+        num_eval_envs=16)
+    settings.update(changes)
+    return lc.LearnerConfig(**settings)
+
+
+@pytest.fixture(scope="module")
+def trainer():
+    env = PointMassEnv()
+    return learner.make_train(pointmass_config(), env, observation_models.make_state_observation_model(),
+                              SACConfig(policy_hidden_sizes=(32, 32), q_hidden_sizes=(32, 32)),
+                              env.eval_goal_set(jax.random.PRNGKey(7), 64))
+
+
+def fresh_carry(trainer):
+    return trainer.init(jax.random.PRNGKey(0), ALPHAS, NUM_SEEDS)
+
+
+@pytest.fixture(scope="module")
+def one_chunk(trainer):
+    carry, outputs = trainer.run_chunk(fresh_carry(trainer))
+    return carry, jax.device_get(outputs)
+
+
+def run_of(carry, a: int, s: int):
+    return jax.tree.map(lambda leaf: leaf[a, s], carry.runs)
+
+
+# ----------------------------------------------------------------------------- schedule
+
+
+@pytest.mark.parametrize("schedule", [lc.paper_schedule(1), lc.paper_schedule(2), lc.release_schedule("door")])
+@pytest.mark.parametrize("steps_per_iteration", [100, 500, 1500])
+def test_vae_batches_due_matches_the_paper_schedule(schedule, steps_per_iteration):
+    max_epoch_ends = max(1, steps_per_iteration // schedule.epoch_env_steps)
+    for start in range(0, 160_000, steps_per_iteration * 37):
+        got = int(learner.vae_batches_due(schedule, max_epoch_ends, start, start + steps_per_iteration))
+        epochs = range(start // schedule.epoch_env_steps + 1, (start + steps_per_iteration) // schedule.epoch_env_steps + 1)
+        assert got == sum(schedule.batches_at_epoch_end(n) for n in epochs), (start, steps_per_iteration)
+    # Paper E.7: 1000 MLE batches in each of the first 10 epochs, then 200.
+    assert [schedule.batches_at_epoch_end(n) for n in (1, 10, 11)] == [1000, 1000, 200]
+    if schedule.slow_after_epoch == 100:  # schedule 2: every 1,000 steps after 50K
+        assert [schedule.batches_at_epoch_end(n) for n in (100, 101, 102, 103)] == [200, 0, 200, 0]
+
+
+def test_config_rejects_iterations_that_straddle_epochs():
+    with pytest.raises(ValueError, match=r"env_steps_per_iteration=150 .* vae_schedule.epoch_env_steps=100"):
+        pointmass_config(episodes_per_iteration=3, num_envs=2, episode_length=25)
+    with pytest.raises(ValueError, match=r"goal_source='buffer'"):
+        pointmass_config(goal_source="buffer")
+    with pytest.raises(ValueError, match=r"sac_updates_per_block=30 must divide the 100 updates"):
+        pointmass_config(sac_updates_per_block=30)
+
+
+# ----------------------------------------------------------------------------- the fused step
+
+
+def test_fused_step_runs_under_jit_vmap_over_alphas_and_seeds(trainer, one_chunk):
+    carry, outputs = one_chunk
+    grid = (len(ALPHAS), NUM_SEEDS)
+    for leaf in jax.tree.leaves(carry.runs):
+        assert leaf.shape[:2] == grid
+    capacity_per_env = 2600 // 2
+    assert carry.runs.replay.frames.shape == grid + (capacity_per_env, 2, 2)
+    assert carry.runs.replay.frames.dtype == jnp.float32
+    assert carry.runs.goal_latents.shape == grid + (2, 2)
+    assert carry.runs.skew_cdf.shape == grid + (2600,)
+    np.testing.assert_array_equal(np.asarray(carry.runs.alpha), np.array([[-1.0, -1.0], [0.0, 0.0]], np.float32))
+    for name, values in outputs.iteration_metrics.items():
+        assert values.shape == (ITERATIONS_PER_CHUNK,) + grid, name
+        assert np.all(np.isfinite(values)), name
+    for name, values in outputs.evaluation.items():
+        assert values.shape == grid and np.all(np.isfinite(values)), name
+    assert {"final_distance", "final_success", "final_latent_distance"} <= set(outputs.evaluation)
+    # 500 env steps per run: written frames = 500 · 26 / 25 = 520 = 260 rows per env.
+    np.testing.assert_array_equal(np.asarray(carry.runs.replay.steps_written), np.full(grid, 260))
+    clock = jax.device_get(carry.clock)
+    assert (int(clock.iteration), int(clock.env_steps), int(clock.vae_phases), int(clock.evaluations)) == (5, 500, 5, 1)
+    assert bool(clock.skew_weights_ready)
+    # First SAC update at >= 200 env steps (end of iteration 1); skewing from 200 steps on.
+    np.testing.assert_array_equal(outputs.phase_flags["sac"], [False, True, True, True, True])
+    np.testing.assert_array_equal(outputs.phase_flags["vae"], [True] * 5)
+    np.testing.assert_array_equal(outputs.phase_flags["skew"], [False, True, True, True, True])
+    metrics = outputs.iteration_metrics
+    np.testing.assert_array_equal(metrics["vae_batches"][:, 0, 0], [20, 20, 10, 10, 10])
+    np.testing.assert_array_equal(metrics["sac_q_loss"][0], np.zeros(grid))  # no update in iteration 0
+    assert np.all(metrics["sac_q_loss"][1:] > 0)
+    # 2 SAC updates ... 1 per env step from iteration 1 on: 4 iterations × 100 updates.
+    np.testing.assert_array_equal(np.asarray(carry.runs.sac.num_updates), np.full(grid, 400))
+
+
+def test_alpha_is_the_only_difference_until_skewing_starts(one_chunk):
+    _, outputs = one_chunk
+    metrics = outputs.iteration_metrics
+    # Iterations 0 and 1 train the VAE on uniform batches for both alphas (same seeds, same keys).
+    for t in (0, 1):
+        np.testing.assert_array_equal(metrics["vae_loss"][t, 0], metrics["vae_loss"][t, 1])
+        np.testing.assert_array_equal(metrics["exploration_final_latent_distance"][t, 0],
+                                      metrics["exploration_final_latent_distance"][t, 1])
+    # The refresh at the end of iteration 1 is the first skewed one: alpha = -1 departs from uniform.
+    assert np.all(metrics["skew_effective_sample_fraction"][1, 0] < 0.9)
+    np.testing.assert_allclose(metrics["skew_effective_sample_fraction"][1:, 1], 1.0, rtol=1e-5)
+    assert not np.array_equal(metrics["vae_loss"][2, 0], metrics["vae_loss"][2, 1])
+
+
+def test_alpha_zero_samples_uniformly_over_written_slots(trainer, one_chunk):
+    carry, _ = one_chunk
+    clock = carry.clock
+    for s in range(NUM_SEEDS):
+        rig, skewfit = run_of(carry, 1, s), run_of(carry, 0, s)
+        written = np.asarray(replay.written_mask(rig.replay)).reshape(-1)
+        cdf = np.asarray(trainer.goal_sampling_cdf(rig, clock))
+        # Exactly RIG: the CDF is the running count of written slots, whatever the density.
+        np.testing.assert_array_equal(cdf, np.cumsum(written.astype(np.float32)))
+        # The cached skew weights of alpha = 0 are uniform over the scored slots too.
+        scored = np.asarray(replay.skew_valid_mask(rig.replay))
+        probabilities = np.diff(np.asarray(rig.skew_cdf), prepend=0.0)
+        np.testing.assert_allclose(probabilities[scored], 1.0 / scored.sum(), rtol=1e-3)
+        np.testing.assert_array_equal(probabilities[~scored], 0.0)
+        draws = np.asarray(skew.sample_indices(jax.random.PRNGKey(s), jnp.asarray(cdf), 20_000))
+        assert written[draws].all()
+        counts = np.bincount(draws, minlength=written.size)[written]
+        assert counts.mean() == pytest.approx(20_000 / written.sum())
+        assert counts.std() < 3 * math.sqrt(counts.mean())  # Poisson-like spread: no slot favoured
+        # alpha = -1 samples from its cached p_skewed, which is far from uniform.
+        skew_cdf = np.asarray(trainer.goal_sampling_cdf(skewfit, clock))
+        np.testing.assert_array_equal(skew_cdf, np.asarray(skewfit.skew_cdf))
+        skew_probabilities = np.diff(skew_cdf, prepend=0.0)[scored]
+        assert skew_probabilities.max() > 10.0 / scored.sum()
+
+
+def test_checkpoint_resume_reproduces_the_uninterrupted_run(trainer, tmp_path):
+    uninterrupted = fresh_carry(trainer)
+    uninterrupted_outputs = []
+    for _ in range(3):
+        uninterrupted, outputs = trainer.run_chunk(uninterrupted)
+        uninterrupted_outputs.append(jax.device_get(outputs))
+
+    resumed = fresh_carry(trainer)
+    resumed, _ = trainer.run_chunk(resumed)
+    checkpoint.save_checkpoint(tmp_path, 1, resumed, {"completed_chunks": 1})
+    del resumed
+    target = jax.eval_shape(lambda key: trainer.init(key, ALPHAS, NUM_SEEDS), jax.random.PRNGKey(0))
+    restored, metadata = checkpoint.restore_checkpoint(tmp_path, checkpoint.latest_step(tmp_path), target)
+    assert metadata == {"completed_chunks": 1}
+    resumed_outputs = []
+    for _ in range(2):
+        restored, outputs = trainer.run_chunk(restored)
+        resumed_outputs.append(jax.device_get(outputs))
+
+    leaves_a, tree_a = jax.tree_util.tree_flatten_with_path(uninterrupted)
+    leaves_b, tree_b = jax.tree_util.tree_flatten_with_path(restored)
+    assert tree_a == tree_b
+    for (path, a), (_, b) in zip(leaves_a, leaves_b):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=jax.tree_util.keystr(path))
+    for expected, got in zip(uninterrupted_outputs[1:], resumed_outputs):
+        for (path, a), (_, b) in zip(jax.tree_util.tree_flatten_with_path(expected)[0],
+                                     jax.tree_util.tree_flatten_with_path(got)[0]):
+            np.testing.assert_array_equal(a, b, err_msg=jax.tree_util.keystr(path))
+
+
+def test_pointmass_run_learns_to_reach_goals(trainer):
+    carry, untrained = trainer.evaluate(fresh_carry(trainer))
+    untrained_distance = float(np.mean(untrained["final_distance"]))
+    assert untrained_distance > 1.0  # the untrained policy barely moves from the start corner
+    for _ in range(6):  # 3,000 env steps per run
+        carry, outputs = trainer.run_chunk(carry)
+    final_distance = np.asarray(outputs.evaluation["final_distance"])
+    assert final_distance.mean() < 0.4 * untrained_distance, final_distance
+    assert np.all(final_distance < 0.7 * untrained_distance), final_distance
+
+
+# ----------------------------------------------------------------------------- images
+
+
+def test_image_pusher_smoke(tmp_path):
+    """A few iterations of the conv-VAE path on a tiny Visual Pusher (3-step episodes), and a
+    checkpoint round trip of its carry (mjx.Data holds zero-size arrays)."""
+    pusher = pytest.importorskip("envs_mjx.pusher")
+    from skewfit_jax import vae_conv
+    from skewfit_jax.eval_goals import make_eval_goal_set
+
+    env = pusher.PusherEnv(pusher.PusherConfig(episode_length=3))
+    config = lc.LearnerConfig(
+        num_envs=2, episode_length=3, episodes_per_iteration=1, iterations_per_evaluation=2, replay_capacity=32,
+        sac_batch_size=8, sac_updates_per_env_step=2, sac_updates_per_block=6, min_env_steps_before_training=6,
+        goal_source="skewed_buffer", vae_batch_size=4,
+        vae_schedule=lc.VAESchedule(epoch_env_steps=6, mle_epochs=1, mle_batches=2, skew_batches=1),
+        num_eval_envs=2, encode_chunk_size=16)
+    model = observation_models.make_conv_observation_model(vae_conv.ConvVAEConfig(latent_dim=4), num_latent_samples=2,
+                                                           density_chunk_size=16)
+    trainer = learner.make_train(config, env, model, SACConfig(policy_hidden_sizes=(16,), q_hidden_sizes=(16,)),
+                                 make_eval_goal_set(env, jax.random.PRNGKey(3), 4))
+    carry = trainer.init(jax.random.PRNGKey(0), [-1.0, 0.0], 1)
+    carry, outputs = trainer.run_chunk(carry)
+    outputs = jax.device_get(outputs)
+    assert carry.runs.replay.frames.dtype == jnp.uint8
+    assert carry.runs.replay.frames.shape == (2, 1, 16, 2, 48, 48, 3)
+    assert int(carry.runs.replay.frames[0, 0, :8].max()) > 0  # rendered frames were stored
+    np.testing.assert_array_equal(outputs.phase_flags["skew"], [True, True])
+    for name, values in {**outputs.iteration_metrics, **outputs.evaluation}.items():
+        assert np.all(np.isfinite(values)), name
+    assert {"final_puck_distance", "final_hand_distance", "final_success"} <= set(outputs.evaluation)
+    samples = trainer.sample_goal_observations(carry, jax.random.PRNGKey(1), 3)
+    assert samples.shape == (2, 1, 3, 48, 48, 3) and samples.dtype == jnp.uint8
+    assert any(leaf.size == 0 for leaf in jax.tree.leaves(carry))
+    checkpoint.save_checkpoint(tmp_path, 1, carry, {})
+    target = jax.eval_shape(lambda key: trainer.init(key, [-1.0, 0.0], 1), jax.random.PRNGKey(0))
+    restored, _ = checkpoint.restore_checkpoint(tmp_path, 1, target)
+    for a, b in zip(jax.tree.leaves(carry), jax.tree.leaves(restored)):
+        assert a.shape == b.shape and a.dtype == b.dtype
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
