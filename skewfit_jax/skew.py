@@ -158,8 +158,3 @@ def skewed_sample(
     """Convenience: weights, CDF and B indices in one call. [N] -> [B] int32."""
     return sample_indices(rng, skew_cdf(skew_log_weights(log_density, alpha, valid_mask)), batch_size)
 
-
-def normalised_entropy_of_log_weights(log_weights: jax.Array) -> jax.Array:
-    """Entropy (nats) of the categorical distribution with normalised log-weights [N]."""
-    probs = jnp.exp(log_weights)
-    return -jnp.sum(jnp.where(probs > 0, probs * log_weights, 0.0))
