@@ -304,8 +304,7 @@ def goal_set_source(goal_set: Goal) -> GoalSource:
     size = goal_set.sim_state.shape[0]
 
     def source(rng: jax.Array) -> Goal:
-        index = jax.random.randint(rng, (), 0, size)
-        return jax.tree.map(lambda leaf: leaf[index], goal_set)
+        return index_goal(goal_set, jax.random.randint(rng, (), 0, size))
 
     return source
 

@@ -27,9 +27,9 @@ import time
 import jax
 
 from envs_mjx import door, pickup, pusher
+from skewfit_jax import runtime
 
 TASKS = {"pusher": pusher.PusherEnv, "door": door.DoorEnv, "pickup": pickup.PickupEnv}
-MATMUL_PRECISIONS = ("highest", "high", "default", "float32", "tensorfloat32", "bfloat16")
 
 
 def make_stepper(env, batch_size: int, num_steps: int):
@@ -72,7 +72,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--batch-sizes", nargs="+", type=int, default=None)
     parser.add_argument("--steps", type=int, default=50, help="env steps per timed run (one Pusher episode)")
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--matmul-precision", default="highest", choices=MATMUL_PRECISIONS)
+    parser.add_argument("--matmul-precision", default="highest", choices=runtime.MATMUL_PRECISIONS)
     parser.add_argument("--cache-dir", default=None, help="persistent compilation cache (off by default)")
     args = parser.parse_args(argv)
     for name in ("steps", "repeats"):
