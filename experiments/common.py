@@ -17,6 +17,7 @@ Writes to DIR:
     learning_curve.png headline metric vs env steps, mean ± std over seeds, a line per alpha
     eval_metrics.png   every evaluation metric, same layout
     goal_samples.png   goals sampled from each alpha's final p_phi (paper Figs. 8 / 12)
+    goal_samples.npy   those samples, [A, S, n, *obs] (summary.json and this come first)
     checkpoints/       the whole carry (orbax), every --checkpoint-every chunks, at the
                        end and on Ctrl-C; `--resume DIR` continues bit-identically
 """
@@ -82,6 +83,20 @@ def build_parser(task_name: str, description: str, default_alphas: list[float]) 
     p.add_argument("--seed", type=int, default=0, help="base PRNG seed")
     p.add_argument("--matmul-precision", default="highest", choices=list(runtime.MATMUL_PRECISIONS))
     return p
+
+
+def add_image_task_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """The conv-VAE options of the image tasks (door, pusher, pickup)."""
+    from skewfit_jax import vae_conv
+
+    parser.add_argument("--vae-loss", default="release_as_run", choices=list(vae_conv.LOSS_CONVENTIONS),
+                        help="VAE likelihood convention (skewfit_jax/vae_conv.py): release_as_run = what the "
+                             "release computed on PyTorch 0.4.1 (squared error summed over batch and pixels); "
+                             "per_pixel_mean = the release's code as it reads today (collapses at beta 20)")
+    parser.add_argument("--beta", type=float, default=None, help="VAE KL weight (default: the task's, SPEC §1.6)")
+    parser.add_argument("--vae-decoder-output", default="sigmoid", choices=list(vae_conv.DECODER_OUTPUTS),
+                        help="sigmoid (default) or clamp (the release: linear output clipped to [0, 1])")
+    return parser
 
 
 def parse_args(parser: argparse.ArgumentParser, argv=None) -> argparse.Namespace:
@@ -306,13 +321,14 @@ def run(task: Task, args, settings: dict) -> dict:
     wall_seconds = wall_before + time.perf_counter() - t_start
 
     rows = _read_rows(metrics_path)
-    plot_curves(out, task, rows, alphas)
-    samples = trainer.sample_goal_observations(carry, jax.random.PRNGKey(args.seed + 1), task.num_goal_samples)
-    task.plot_goal_samples(os.path.join(out, "goal_samples.png"), np.asarray(samples), alphas)
     summary = make_summary(task, args, rows, alphas, num_seeds, wall_seconds, compile_seconds, settings,
                            buffer_bytes, trainer)
-    with open(os.path.join(out, "summary.json"), "w") as f:
+    with open(os.path.join(out, "summary.json"), "w") as f:  # before the plots: results survive a plot error
         json.dump(summary, f, indent=2)
+    samples = trainer.sample_goal_observations(carry, jax.random.PRNGKey(args.seed + 1), task.num_goal_samples)
+    np.save(os.path.join(out, "goal_samples.npy"), np.asarray(samples))
+    plot_curves(out, task, rows, alphas)
+    task.plot_goal_samples(os.path.join(out, "goal_samples.png"), np.asarray(samples), alphas)
     print(f"{tag} final {task.headline_metric}: "
           + ", ".join(f"α={k} {v['mean']:.4f}±{v['std']:.4f}" for k, v in summary["final_headline"].items())
           + f" | wall {wall_seconds:.1f}s + compile {compile_seconds:.1f}s | wrote {out}", flush=True)
@@ -497,7 +513,10 @@ def build_image_task(settings: ImageTaskSettings, env_class, env_config_class, a
     config, sac_config, density, total_env_steps = image_task_configs(settings, args.preset, args.num_envs)
     config = override_learner_config(config, args)
     env = env_class(env_config_class(episode_length=config.episode_length))
-    vae_config = vae_conv.ConvVAEConfig(latent_dim=settings.latent_dim, beta=settings.beta)
+    beta = settings.beta if getattr(args, "beta", None) is None else args.beta
+    loss_convention = getattr(args, "vae_loss", "release_as_run")
+    vae_config = vae_conv.ConvVAEConfig(latent_dim=settings.latent_dim, beta=beta, loss_convention=loss_convention,
+                                        decoder_output=getattr(args, "vae_decoder_output", "sigmoid"))
     model = observation_models.make_conv_observation_model(vae_config, **density)
     eval_goals = make_eval_goal_set(env, jax.random.PRNGKey(10_000 + args.seed), 100)
     return Task(
@@ -505,6 +524,6 @@ def build_image_task(settings: ImageTaskSettings, env_class, env_config_class, a
         eval_goals=eval_goals, total_env_steps=args.env_steps or total_env_steps,
         headline_metric=settings.headline_metric, plot_goal_samples=plot_image_goal_samples,
         notes={"paper_settings": _jsonable(settings), "vae_config": _jsonable(vae_config), "density": density,
-               "vae_loss_convention": "release: per-pixel mean squared error + beta * KL (SPEC §1.4)",
+               "vae_loss_convention": loss_convention,
                "eval_goals": "100 goals from the env's evaluation sampler, cycled num_eval_envs per evaluation"},
     )

@@ -21,7 +21,7 @@ def build_task(args) -> common.Task:
 
 
 def main(argv=None):
-    return common.main(build_task, common.build_parser(SETTINGS.name, __doc__, [SETTINGS.alpha, 0.0]), argv)
+    return common.main(build_task, common.add_image_task_arguments(common.build_parser(SETTINGS.name, __doc__, [SETTINGS.alpha, 0.0])), argv)
 
 
 if __name__ == "__main__":

@@ -19,24 +19,43 @@ ConvTranspose sizes. flax's `nn.ConvTranspose(padding="VALID")` (lax.conv_transp
 `ConvTranspose2d(padding=0)` size `(in − 1)·stride + kernel` used by the release:
 3·2 + 1 = 7, 7·2 + 1 = 15, 15·3 + 3 = 48. `tests/test_vae_conv.py` checks every stage.
 
-Decoder output. `decoder_output="clamp"` (default, the release's
-`gaussian_identity_variance` decoder): the last deconv is linear and its output is clipped
-to [0, 1] (`jnp.clip`: zero gradient outside the interval, as `torch.clamp`).
-`decoder_output="sigmoid"` squashes it instead. Either way decoded images lie in [0, 1].
+Decoder output. `decoder_output="sigmoid"` (default) squashes the last deconv's output
+into (0, 1). `decoder_output="clamp"` is the release's `gaussian_identity_variance`
+decoder: a linear last deconv clipped to [0, 1] (`jnp.clip`: zero gradient outside the
+interval, as `torch.clamp`). Measured on Pusher frames (`experiments.vae_check`, CPU, 300
+and 2,000 batches of 128): with the clamp, output pixels whose raw value leaves [0, 1]
+get no gradient and stay dead, a dot pattern over the table, and the reconstruction error
+stayed above that of the mean image (0.0080 vs 0.0044 after 2,000 batches); with the
+sigmoid the background is right after 300 batches (0.0044). Either way decoded images
+lie in [0, 1].
 
 Training loss (one reparameterised posterior sample per image; KL summed over the Z
-latent dims, averaged over the batch):
-    "release"       loss = mean over batch and D pixel values of (x − x̂)²  + beta · KL
-    "gaussian_sum"  loss = −mean_b Σ_D log N(x; x̂, σ²)                   + beta · KL
-                    with a fixed decoder log-variance log σ² =
-                    `gaussian_sum_decoder_log_var` (default 0, σ² = 1).
-The two are the same objective up to a positive factor and a constant:
-    L_gaussian_sum(beta_g) = D / (2σ²) · L_release(beta_r) + D/2 · log(2πσ²)
-    iff beta_g = beta_r · D / (2σ²)             (`gaussian_sum_beta_from_release_beta`)
-so the paper's beta = 20 under "release" is beta = 20 · 6912 / 2 = 69,120 under
-"gaussian_sum" with σ² = 1, or equivalently beta = 1 with σ² = D / (2·20) = 172.8.
-Adam is invariant to a constant loss scale (up to its epsilon), so both give the same
-training run.
+latent dims, averaged over the batch; B images per batch, SSE_b = Σ_D (x − x̂)² of image b):
+    "release_as_run" (default)  loss = Σ_b SSE_b                      + beta · KL
+    "per_pixel_mean"            loss = mean over batch and D of (x − x̂)² + beta · KL
+    "gaussian_sum"              loss = −mean_b Σ_D log N(x; x̂, σ²)     + beta · KL
+                                with a fixed decoder log-variance log σ² =
+                                `gaussian_sum_decoder_log_var` (default 0, σ² = 1).
+Which one the release trained with. Its code reads `-F.mse_loss(inputs, decoded,
+reduction="elementwise_mean")` (rlkit `ConvVAE.logprob`), which is "per_pixel_mean" in
+today's PyTorch. But the release pins PyTorch 0.4.1 (rlkit `environment/linux-gpu-env.yml`),
+where `mse_loss` SUMS over all elements whenever its second argument requires grad
+(pytorch/pytorch#10148). In the release that argument is the decoder output, so the
+training loss that actually ran was "release_as_run": the squared error summed over the
+batch and the pixels, plus beta times the batch-mean KL (rlkit issue #119 reports the
+swapped arguments). Per image that is SSE + (beta / B) · KL: with beta = 20 and B = 128,
+0.156 · KL, i.e. a Gaussian decoder with σ² = beta / (2B) = 0.078 at unit KL weight.
+"per_pixel_mean" with beta = 20 weighs the KL 6912 · 128 ≈ 885,000 times more: measured
+on env frames it collapses the posterior (KL < 0.05 nats, every prior sample the same
+image; `python -m experiments.vae_check`, BENCHMARKS.md), so it is offered only to
+reproduce the code as it reads.
+The three are the same objective up to a positive factor and a constant
+(`equivalent_gaussian_sum_beta`):
+    L_gaussian_sum(beta_g) = D / (2σ²) · L_per_pixel_mean(beta) + c   iff beta_g = beta · D / (2σ²)
+    L_gaussian_sum(beta_g) = 1 / (2σ²B) · L_release_as_run(beta) + c  iff beta_g = beta / (2σ²B)
+with c = D/2 · log(2πσ²).
+Adam is invariant to a constant loss scale (up to its epsilon), so equivalent settings
+give the same training run.
 
 Density (SPEC §1.1): with z_k ~ q(z|x), k = 1..K,
     log w_k = log N(z_k; 0, I) + log N(x; decoder(z_k), exp(decoder_log_var)) − log q(z_k|x)
@@ -51,7 +70,8 @@ image's K latent samples come from `fold_in(rng, image_index)`, so the result do
 depend on chunk_size (chunked == unchunked, up to float rounding).
 
 Parameters use flax's default initialisers (lecun-normal kernels, zero biases), not the
-release's; matmul/conv precision is JAX's default for the device (TF32 on H100 GPUs).
+release's; matmul/conv precision is whatever `skewfit_jax.runtime.configure_jax` set
+(the experiments default to "highest": full float32, no TF32 on H100).
 
 Public entry point: `make_conv_vae(config) -> ConvVAEFunctions`, a bundle of pure,
 jit-able closures over a static, validated `ConvVAEConfig`.
@@ -83,8 +103,8 @@ ENCODER_FEATURE_SIZE: int = math.prod(ENCODER_FEATURE_SHAPE)
 POSTERIOR_LOG_VAR_FLOOR: float = math.log(1e-3)
 RELEASE_DENSITY_DECODER_LOG_VAR: float = 1.0  # the release's tensor of ones: variance e
 
-LossConvention = Literal["release", "gaussian_sum"]
-LOSS_CONVENTIONS: tuple[str, ...] = ("release", "gaussian_sum")
+LossConvention = Literal["release_as_run", "per_pixel_mean", "gaussian_sum"]
+LOSS_CONVENTIONS: tuple[str, ...] = ("release_as_run", "per_pixel_mean", "gaussian_sum")
 DecoderOutput = Literal["clamp", "sigmoid"]
 DECODER_OUTPUTS: tuple[str, ...] = ("clamp", "sigmoid")
 
@@ -100,19 +120,21 @@ class ConvVAEConfig:
 
     latent_dim: Z (Door 16, Pusher 4, Pickup 16).
     beta: weight of the KL term, in the units of `loss_convention` (release: 20 Door /
-      Pusher, 30 Pickup).
-    loss_convention: "release" (per-pixel mean squared error) or "gaussian_sum"
-      (summed Gaussian negative log-likelihood with variance exp(gaussian_sum_decoder_log_var)).
+      Pusher, 30 Pickup, under "release_as_run").
+    loss_convention: "release_as_run" (squared error summed over batch and pixels, what
+      the release computed on PyTorch 0.4.1), "per_pixel_mean" (the release's code as it
+      reads today) or "gaussian_sum" (summed Gaussian negative log-likelihood with
+      variance exp(gaussian_sum_decoder_log_var)); module docstring.
     gaussian_sum_decoder_log_var: fixed decoder log-variance of the "gaussian_sum" loss.
-    decoder_output: "clamp" (release) or "sigmoid".
+    decoder_output: "sigmoid" (default) or "clamp" (the release); module docstring.
     learning_rate: Adam step size (1e-3).
     """
 
     latent_dim: int = 16
     beta: float = 20.0
-    loss_convention: LossConvention = "release"
+    loss_convention: LossConvention = "release_as_run"
     gaussian_sum_decoder_log_var: float = 0.0
-    decoder_output: DecoderOutput = "clamp"
+    decoder_output: DecoderOutput = "sigmoid"
     learning_rate: float = 1e-3
 
     def __post_init__(self):
@@ -139,11 +161,21 @@ class ConvVAEConfig:
             raise ValueError(f"ConvVAEConfig.learning_rate={self.learning_rate!r} must be a finite float > 0")
 
 
-def gaussian_sum_beta_from_release_beta(
-    release_beta: float, decoder_log_var: float, num_pixel_values: int = NUM_PIXEL_VALUES
-) -> float:
-    """beta_g = beta_r · D / (2σ²): the "gaussian_sum" beta giving the same objective as "release"."""
-    return float(release_beta) * num_pixel_values / (2.0 * math.exp(decoder_log_var))
+def equivalent_gaussian_sum_beta(beta: float, loss_convention: str, decoder_log_var: float = 0.0,
+                                 batch_size: int | None = None, num_pixel_values: int = NUM_PIXEL_VALUES) -> float:
+    """The "gaussian_sum" beta (decoder variance exp(decoder_log_var)) whose objective equals
+    `loss_convention` at `beta` up to a positive factor and a constant (module docstring):
+        per_pixel_mean: beta · D / (2σ²)       release_as_run: beta / (2σ² · batch_size)"""
+    variance = math.exp(decoder_log_var)
+    if loss_convention == "per_pixel_mean":
+        return float(beta) * num_pixel_values / (2.0 * variance)
+    if loss_convention == "release_as_run":
+        if not isinstance(batch_size, int) or batch_size < 1:
+            raise ValueError(f"batch_size={batch_size!r} must be an int >= 1 for loss_convention='release_as_run'")
+        return float(beta) / (2.0 * variance * batch_size)
+    if loss_convention == "gaussian_sum":
+        return float(beta)
+    raise ValueError(f"loss_convention={loss_convention!r} is not one of {LOSS_CONVENTIONS}")
 
 
 # ----------------------------------------------------------------------------- images
@@ -297,7 +329,9 @@ def make_conv_vae(config: ConvVAEConfig) -> ConvVAEFunctions:
         squared_error = jnp.square(targets - reconstructions).reshape(targets.shape[0], -1)  # [B, D]
         kl = jnp.mean(diag_gaussian_kl_to_standard_normal(mean, log_var))
         mse = jnp.mean(squared_error)
-        if config.loss_convention == "release":
+        if config.loss_convention == "release_as_run":
+            reconstruction_loss = jnp.sum(squared_error)
+        elif config.loss_convention == "per_pixel_mean":
             reconstruction_loss = mse
         else:
             log_var_x = jnp.full_like(squared_error, config.gaussian_sum_decoder_log_var)

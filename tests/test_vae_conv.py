@@ -13,7 +13,7 @@ from skewfit_jax.vae_conv import (
     POSTERIOR_LOG_VAR_FLOOR,
     RELEASE_DENSITY_DECODER_LOG_VAR,
     ConvVAEConfig,
-    gaussian_sum_beta_from_release_beta,
+    equivalent_gaussian_sum_beta,
     make_conv_vae,
     uint8_to_unit_float,
     unit_float_to_uint8,
@@ -83,7 +83,7 @@ def test_posterior_variance_floor_and_decoder_range(vae, params):
     _, log_var = jax.jit(vae.encode)(big, squares_batch(3))
     assert bool(jnp.all(log_var >= POSTERIOR_LOG_VAR_FLOOR))
     latents = 30.0 * jax.random.normal(jax.random.key(1), (5, LATENT_DIM))
-    clamp_decode = jax.jit(vae.decode)
+    clamp_decode = jax.jit(make_conv_vae(ConvVAEConfig(latent_dim=LATENT_DIM, decoder_output="clamp")).decode)
     sigmoid_decode = jax.jit(make_conv_vae(ConvVAEConfig(latent_dim=LATENT_DIM, decoder_output="sigmoid")).decode)
     clamped, squashed = clamp_decode(big, latents), sigmoid_decode(big, latents)
     for decoded in (clamped, squashed):
@@ -140,12 +140,12 @@ def train_on_fixed_batch(vae, params, jitted_training, beta, num_steps):
 
 
 def test_release_loss_decreases_on_a_fixed_batch(vae, params, jitted_training):
-    assert vae.config.loss_convention == "release"
+    assert vae.config.loss_convention == "release_as_run"
     (initial_loss, initial), (final_loss, final), metrics = train_on_fixed_batch(
         vae, params, jitted_training, beta=20.0, num_steps=30)
     assert set(metrics) >= {"vae_loss", "vae_kl", "vae_reconstruction_mse", "vae_grad_norm"}
     assert float(final_loss) < 0.5 * float(initial_loss)
-    assert float(final["vae_kl"]) < float(initial["vae_kl"])
+    assert float(final["vae_reconstruction_mse"]) < 0.8 * float(initial["vae_reconstruction_mse"])
 
 
 def test_reconstruction_improves_without_kl_pressure(vae, params, jitted_training):
@@ -153,33 +153,49 @@ def test_reconstruction_improves_without_kl_pressure(vae, params, jitted_trainin
     assert float(final["vae_reconstruction_mse"]) < 0.8 * float(initial["vae_reconstruction_mse"])
 
 
-def test_release_loss_is_pixel_mean_mse_plus_beta_times_batch_mean_kl(vae, params, jitted_training):
-    images, key = squares_batch(8), jax.random.key(8)
-    loss, metrics = jitted_training[1](params, images, key, None)  # None: config.beta = 20
+def _reference_terms(vae, params, images, key):
     mean, log_var = jax.jit(vae.encode)(params, images)
     latents = reparameterised_sample(key, mean, log_var, 1)[0]
     x, x_hat = uint8_to_unit_float(images), jax.jit(vae.decode)(params, latents)
-    mse = float(jnp.mean(jnp.square(x - x_hat)))  # over batch and all 6912 pixel values
+    squared_error = jnp.square(x - x_hat)
     kl_per_image = 0.5 * jnp.sum(jnp.exp(log_var) + jnp.square(mean) - 1.0 - log_var, axis=-1)  # over latents
-    kl = float(jnp.mean(kl_per_image))  # over the batch
+    return float(jnp.sum(squared_error)), float(jnp.mean(squared_error)), float(jnp.mean(kl_per_image))
+
+
+def test_release_as_run_loss_is_summed_squared_error_plus_beta_times_batch_mean_kl(vae, params, jitted_training):
+    images, key = squares_batch(8), jax.random.key(8)
+    loss, metrics = jitted_training[1](params, images, key, None)  # None: config.beta = 20
+    sse, mse, kl = _reference_terms(vae, params, images, key)  # sse over batch and all 6912 values
     assert float(metrics["vae_reconstruction_mse"]) == pytest.approx(mse, rel=1e-5)
+    assert float(metrics["vae_reconstruction_loss"]) == pytest.approx(sse, rel=1e-5)
     assert float(metrics["vae_kl"]) == pytest.approx(kl, rel=1e-5)
+    assert float(loss) == pytest.approx(sse + 20.0 * kl, rel=1e-5)
+
+
+def test_per_pixel_mean_loss_is_mean_squared_error_plus_beta_times_kl(params):
+    vae = make_conv_vae(ConvVAEConfig(latent_dim=LATENT_DIM, loss_convention="per_pixel_mean"))
+    images, key = squares_batch(8), jax.random.key(8)
+    loss, _ = vae.loss(params, images, key)
+    _, mse, kl = _reference_terms(vae, params, images, key)
     assert float(loss) == pytest.approx(mse + 20.0 * kl, rel=1e-5)
 
 
-def test_gaussian_sum_with_rescaled_beta_is_the_release_loss_scaled(params):
-    release_beta, log_var = 20.0, math.log(0.5)
-    gaussian_beta = gaussian_sum_beta_from_release_beta(release_beta, log_var)
-    assert gaussian_beta == pytest.approx(release_beta * NUM_PIXEL_VALUES / (2 * 0.5))
-    release = make_conv_vae(ConvVAEConfig(latent_dim=LATENT_DIM, beta=release_beta))
+@pytest.mark.parametrize("convention", ["per_pixel_mean", "release_as_run"])
+def test_gaussian_sum_with_the_equivalent_beta_is_the_same_objective_scaled(params, convention):
+    beta, log_var, batch = 20.0, math.log(0.5), 4
+    gaussian_beta = equivalent_gaussian_sum_beta(beta, convention, log_var, batch_size=batch)
+    scale = NUM_PIXEL_VALUES / (2 * 0.5) if convention == "per_pixel_mean" else 1.0 / (2 * 0.5 * batch)
+    assert gaussian_beta == pytest.approx(beta * scale)
+    original = make_conv_vae(ConvVAEConfig(latent_dim=LATENT_DIM, beta=beta, loss_convention=convention))
     gaussian = make_conv_vae(ConvVAEConfig(latent_dim=LATENT_DIM, beta=gaussian_beta,
                                            loss_convention="gaussian_sum", gaussian_sum_decoder_log_var=log_var))
-    images, key = squares_batch(4), jax.random.key(7)
-    release_loss, _ = release.loss(params, images, key)
+    images, key = squares_batch(batch), jax.random.key(7)
+    original_loss, _ = original.loss(params, images, key)
     gaussian_loss, _ = gaussian.loss(params, images, key)
-    scale = NUM_PIXEL_VALUES / (2 * 0.5)
     constant = 0.5 * NUM_PIXEL_VALUES * (math.log(2 * math.pi) + log_var)
-    assert float(gaussian_loss) == pytest.approx(scale * float(release_loss) + constant, rel=1e-5)
+    assert float(gaussian_loss) == pytest.approx(scale * float(original_loss) + constant, rel=1e-5)
+    with pytest.raises(ValueError, match="batch_size=None"):
+        equivalent_gaussian_sum_beta(beta, "release_as_run")
 
 
 def test_config_errors_name_field_and_value():

@@ -1,0 +1,110 @@
+"""Throughput of the fused learner at the paper's update ratio (issue acceptance).
+
+    python -m experiments.bench_learner --out DIR [--task door|pusher|pickup]
+        [--seeds 1 8] [--chunks 3] [--num-envs 1] [--matmul-precision highest]
+
+For each seed count S: the task's `--preset paper` configuration (1 env, 500 exploration
+steps per iteration, 2 SAC updates of batch 1024 per env step, replay 100K, VAE batch 128,
+density K = 10 over the whole buffer) with two changes that put every timed chunk in the
+steady state of a long run: SAC updates from the first step (min_env_steps_before_training
+= 0) and the VAE schedule's skewed phase from the first epoch (mle_epochs = 0: 200 VAE
+batches, latent refresh of all 100K slots and a density pass over them every epoch).
+One chunk = one iteration + one evaluation (10 deterministic episodes), as in training.
+Reports compile time (lower + compile of the chunk), the median of `--chunks` timed chunks
+after one warm-up chunk, env steps/s = 500 · S / t and SAC updates/s = 1000 · S / t
+(summed over the S runs). Writes DIR/bench_learner.json and prints one line per S.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import platform
+import statistics
+import time
+
+import jax
+
+from experiments import common
+from skewfit_jax import learner, runtime
+
+TASKS = ("door", "pusher", "pickup")
+
+
+def task_module(name: str):
+    import importlib
+
+    return importlib.import_module(f"experiments.{name}")
+
+
+def bench_one(task_name: str, num_seeds: int, num_chunks: int, num_envs: int | None, alpha: float) -> dict:
+    module = task_module(task_name)
+    args = argparse.Namespace(preset="paper", num_envs=num_envs, iterations_per_eval=None, seed=0, env_steps=None,
+                              vae_loss="release_as_run", beta=None, vae_decoder_output="sigmoid")
+    task = module.build_task(args)
+    config = dataclasses.replace(task.learner_config, min_env_steps_before_training=0,
+                                 vae_schedule=dataclasses.replace(task.learner_config.vae_schedule, mle_epochs=0))
+    trainer = learner.make_train(config, task.env, task.model, task.sac_config, task.eval_goals)
+    carry = trainer.init(jax.random.PRNGKey(0), [alpha], num_seeds)
+    start = time.perf_counter()
+    run_chunk = trainer.run_chunk.lower(carry).compile()
+    compile_s = time.perf_counter() - start
+    carry, outputs = run_chunk(carry)  # warm-up
+    jax.block_until_ready(outputs.evaluation)
+    times = []
+    for _ in range(num_chunks):
+        start = time.perf_counter()
+        carry, outputs = run_chunk(carry)
+        jax.block_until_ready(outputs.evaluation)
+        times.append(time.perf_counter() - start)
+    flags = jax.device_get(outputs.phase_flags)
+    if not (bool(flags["sac"].all()) and bool(flags["vae"].all()) and bool(flags["skew"].all())):
+        raise RuntimeError(f"a timed chunk skipped a phase: {flags}")
+    median = statistics.median(times)
+    steps = config.env_steps_per_iteration * config.iterations_per_evaluation
+    updates = config.sac_updates_per_iteration * config.iterations_per_evaluation
+    return {"task": task_name, "seeds": num_seeds, "alpha": alpha, "num_envs": config.num_envs,
+            "env_steps_per_chunk_per_run": steps, "sac_updates_per_chunk_per_run": updates,
+            "sac_batch_size": config.sac_batch_size, "vae_batches_per_chunk": config.vae_schedule.skew_batches,
+            "replay_capacity": config.replay_capacity, "compile_s": compile_s, "chunk_s": times,
+            "median_chunk_s": median, "env_steps_per_s": steps * num_seeds / median,
+            "sac_updates_per_s": updates * num_seeds / median}
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(prog="python -m experiments.bench_learner", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", required=True)
+    parser.add_argument("--task", choices=TASKS, default="door")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[1, 8])
+    parser.add_argument("--chunks", type=int, default=3, help="timed chunks per configuration (after 1 warm-up)")
+    parser.add_argument("--num-envs", type=int, default=None, help="envs per run (paper: 1)")
+    parser.add_argument("--alpha", type=float, default=-0.5)
+    parser.add_argument("--matmul-precision", default="highest", choices=list(runtime.MATMUL_PRECISIONS))
+    args = parser.parse_args(argv)
+    if args.chunks < 1 or min(args.seeds) < 1:
+        parser.error(f"--chunks={args.chunks} and every --seeds value {args.seeds} must be >= 1")
+    if not -1.0 <= args.alpha <= 0.0:
+        parser.error(f"--alpha={args.alpha} is outside [-1, 0]")
+    settings = runtime.configure_jax(args.matmul_precision)  # every S is a new shape: no cache hit
+    os.makedirs(args.out, exist_ok=True)
+    results = []
+    for num_seeds in args.seeds:
+        result = bench_one(args.task, num_seeds, args.chunks, args.num_envs, args.alpha)
+        results.append(result)
+        print(f"[bench_learner] {args.task} S={num_seeds}: compile {result['compile_s']:.1f}s, chunk "
+              f"{result['median_chunk_s']:.2f}s (median of {args.chunks}) -> {result['env_steps_per_s']:,.0f} env "
+              f"steps/s, {result['sac_updates_per_s']:,.0f} SAC updates/s (batch {result['sac_batch_size']})",
+              flush=True)
+    summary = {"device": str(jax.devices()[0].device_kind), "backend": jax.default_backend(),
+               "jax": jax.__version__, "python": platform.python_version(), "runtime": settings,
+               "args": vars(args), "results": results}
+    with open(os.path.join(args.out, "bench_learner.json"), "w") as f:
+        json.dump(summary, f, indent=2)
+    return summary
+
+
+if __name__ == "__main__":
+    main()
