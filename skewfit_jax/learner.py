@@ -333,7 +333,12 @@ def make_train(
     # ------------------------------------------------------------------ 3. VAE + refresh
 
     def skewed_weights(run: RunState, rng) -> tuple[RunState, Metrics]:
-        log_density = model.log_density(run.model, replay_lib.flat_frames(run.replay), rng)  # [N]
+        def chunk_log_density(frames, start):  # written slots only; one key per chunk
+            return model.log_density(run.model, frames, jax.random.fold_in(rng, start))
+
+        num_slots = replay_lib.flat_frames(run.replay).shape[0]
+        log_density = replay_lib.map_written_slots(run.replay, chunk_log_density, config.encode_chunk_size,
+                                                   jnp.zeros((num_slots,), jnp.float32))  # [N]
         valid = replay_lib.skew_valid_mask(run.replay)
         # alpha = 0: exactly uniform whatever the density (0 · inf would be NaN).
         log_weights = skew.skew_log_weights(jnp.where(run.alpha == 0.0, 0.0, log_density), run.alpha, valid)

@@ -122,7 +122,8 @@ class LearnerConfig:
     vae_batch_size: VAE minibatch (128; the paper's table says 64).
     vae_schedule: `VAESchedule` (paper schedule 1 by default).
     num_eval_envs: evaluation episodes per evaluation (one per env, run in parallel).
-    encode_chunk_size: images per chunk when the whole buffer is re-encoded.
+    encode_chunk_size: images per chunk when the written slots are re-encoded and scored
+      (only written slots are processed: `replay.map_written_slots`).
     """
 
     num_envs: int = 1

@@ -266,27 +266,78 @@ def num_transitions(buffer: ReplayBuffer) -> jax.Array:
     return jnp.sum(buffer.has_successor).astype(jnp.int32)
 
 
-def refresh_latents(
-    buffer: ReplayBuffer, encode_fn: Callable[[jax.Array], jax.Array], chunk_size: int = 1024
-) -> ReplayBuffer:
-    """Re-encode every slot's frame and mark the written slots as scored.
+def num_written_slots(buffer: ReplayBuffer) -> jax.Array:
+    """[] int32: written flat slots; they are the prefix [0, n) of the `flat_frames` order
+    (rows fill in order, every env at once, so written rows · E)."""
+    return (jnp.minimum(buffer.steps_written, buffer.capacity_per_env) * buffer.num_envs).astype(jnp.int32)
 
-    encode_fn: [b, 48, 48, 3] uint8 -> [b, Z] (e.g. the VAE's encode_mean with params bound).
-    It is evaluated with `lax.map(batch_size=chunk_size)` over the N flat slots (a scan over
-    full chunks plus one remainder chunk), so only one chunk is live at a time. Unwritten
-    slots are encoded too (zeros; harmless, keeps shapes static). Compute the skew
-    densities from the same frames at the same time: `scored` means "scored at this refresh".
+
+def map_written_slots(
+    buffer: ReplayBuffer,
+    chunk_fn: Callable[[jax.Array, jax.Array], jax.Array],
+    chunk_size: int,
+    initial: jax.Array,
+) -> jax.Array:
+    """Apply `chunk_fn` to the written flat slots only, one chunk at a time.
+
+    chunk_fn: (frames [c, 48, 48, 3] uint8, start [] int32) -> [c, ...], c = min(chunk_size, N);
+      `start` is the flat index of the chunk's first frame (use it to derive per-chunk keys).
+    initial: [N, ...], the result in slots that are not written.
+    Returns [N, ...]: chunk_fn's output on every slot n < `num_written_slots(buffer)`.
+
+    A `fori_loop` over ceil(n_written / c) chunks (a dynamic trip count), so a half-full
+    buffer costs half a full one: on the paper's Door run (85K steps into a 100K buffer)
+    this skips ~57% of the density and encoder work of all refreshes. The last chunk's
+    start is clamped to N - c, so it may recompute a few slots of the previous chunk
+    (their values are overwritten by the later chunk). Only one chunk is live at a time.
     """
     if not isinstance(chunk_size, int) or chunk_size < 1:
         raise ValueError(f"chunk_size={chunk_size!r} must be a Python int >= 1")
-    latents = jax.lax.map(lambda frame: encode_fn(frame[None])[0], flat_frames(buffer), batch_size=chunk_size)
-    if latents.shape != (buffer.capacity_per_env * buffer.num_envs, buffer.latents.shape[-1]):
-        raise ValueError(f"encode_fn returned latents of shape {latents.shape[1:]} per frame, "
-                         f"expected ({buffer.latents.shape[-1]},)")
-    return buffer.replace(
-        latents=latents.reshape(buffer.latents.shape).astype(jnp.float32),
-        scored=written_mask(buffer),
-    )
+    frames = flat_frames(buffer)
+    num_slots = frames.shape[0]
+    if initial.shape[0] != num_slots:
+        raise ValueError(f"initial.shape={initial.shape} must start with N={num_slots} (the flat slots)")
+    size = min(chunk_size, num_slots)
+    num_written = num_written_slots(buffer)
+    num_chunks = (num_written + size - 1) // size
+
+    def one_chunk(index, result):
+        start = jnp.minimum(index * size, num_slots - size).astype(jnp.int32)
+        chunk = jax.lax.dynamic_slice_in_dim(frames, start, size)
+        values = chunk_fn(chunk, start).astype(result.dtype)
+        if values.shape != (size,) + result.shape[1:]:
+            raise ValueError(f"chunk_fn returned shape {values.shape} for a chunk of {size} frames, "
+                             f"expected {(size,) + result.shape[1:]}")
+        written = (start + jnp.arange(size)) < num_written  # the chunk's tail may be unwritten
+        written = written.reshape((size,) + (1,) * (values.ndim - 1))
+        values = jnp.where(written, values, jax.lax.dynamic_slice_in_dim(result, start, size))
+        return jax.lax.dynamic_update_slice_in_dim(result, values, start, axis=0)
+
+    return jax.lax.fori_loop(0, num_chunks, one_chunk, initial)
+
+
+def refresh_latents(
+    buffer: ReplayBuffer, encode_fn: Callable[[jax.Array], jax.Array], chunk_size: int = 1024
+) -> ReplayBuffer:
+    """Re-encode every written slot's frame and mark the written slots as scored.
+
+    encode_fn: [b, 48, 48, 3] uint8 -> [b, Z] (e.g. the VAE's encode_mean with params bound).
+    It runs on the written slots only, `chunk_size` frames at a time (`map_written_slots`);
+    unwritten slots keep their latents (never read: they are neither scored nor sampled).
+    Compute the skew densities from the same frames at the same time: `scored` means
+    "scored at this refresh".
+    """
+    latent_dim = buffer.latents.shape[-1]
+
+    def encode_chunk(frames, start):
+        latents = encode_fn(frames)
+        if latents.shape[1:] != (latent_dim,):
+            raise ValueError(f"encode_fn returned latents of shape {latents.shape[1:]} per frame, "
+                             f"expected ({latent_dim},)")
+        return latents
+
+    latents = map_written_slots(buffer, encode_chunk, chunk_size, flat_latents(buffer))
+    return buffer.replace(latents=latents.reshape(buffer.latents.shape), scored=written_mask(buffer))
 
 
 # ----------------------------------------------------------------------------- RL batches

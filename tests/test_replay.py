@@ -19,7 +19,9 @@ from skewfit_jax.replay import (
     add_step,
     flat_frames,
     init_replay_buffer,
+    map_written_slots,
     num_transitions,
+    num_written_slots,
     refresh_latents,
     relabel_counts,
     replay_memory_bytes,
@@ -170,16 +172,19 @@ def test_config_errors_name_field_and_value():
         relabel_counts(8, (0.2, 0.5, 0.5))
 
 
-def test_refresh_latents_reencodes_every_slot_and_marks_written_slots_scored():
+def test_refresh_latents_reencodes_the_written_slots_and_marks_them_scored():
     buffer, _ = fill([[3], [100]], 5)
+    buffer = buffer.replace(latents=jnp.full_like(buffer.latents, -7.0))  # stale values
 
     def channel_means(frames):  # [b, 48, 48, 3] uint8 -> [b, 3]
         return frames.astype(jnp.float32).mean(axis=(1, 2))
 
     refreshed = jax.jit(refresh_latents, static_argnames=("encode_fn", "chunk_size"))(
         buffer, channel_means, chunk_size=5)  # N = 16 = 3·5 + 1
-    np.testing.assert_allclose(np.asarray(refreshed.latents),
-                               np.asarray(buffer.frames.astype(jnp.float32).mean(axis=(2, 3))), rtol=1e-6)
+    written = np.asarray(written_mask(buffer))
+    np.testing.assert_allclose(np.asarray(refreshed.latents)[written],
+                               np.asarray(buffer.frames.astype(jnp.float32).mean(axis=(2, 3)))[written], rtol=1e-6)
+    np.testing.assert_array_equal(np.asarray(refreshed.latents)[~written], -7.0)  # unwritten: untouched
     np.testing.assert_array_equal(np.asarray(refreshed.scored), np.asarray(written_mask(buffer)))
     assert int(refreshed.scored.sum()) == 5 * NUM_ENVS
     # A step written after the refresh gets no skew weight until the next refresh.
@@ -189,6 +194,21 @@ def test_refresh_latents_reencodes_every_slot_and_marks_written_slots_scored():
     mask = np.asarray(skew_valid_mask(later))
     assert mask.shape == (ROWS * NUM_ENVS,)
     assert mask[: 5 * NUM_ENVS].all() and not mask[5 * NUM_ENVS:].any()
+
+
+@pytest.mark.parametrize("steps, chunk_size", [(0, 5), (1, 5), (5, 5), (5, 3), (5, 64), (ROWS, 5), (ROWS + 3, 5)])
+def test_map_written_slots_visits_exactly_the_written_prefix(steps, chunk_size):
+    """Every written slot gets chunk_fn's value (computed with its chunk's start), every
+    unwritten one keeps `initial`, for partial and full rings and N not a multiple of c."""
+    buffer, _ = fill([[3], [100]], steps)
+    num_slots = ROWS * NUM_ENVS
+    calls = jax.jit(lambda b: map_written_slots(
+        b, lambda frames, start: start + jnp.arange(frames.shape[0], dtype=jnp.float32) + 0.5 * frames[:, 0, 0, 0],
+        chunk_size, jnp.full((num_slots,), -1.0)))(buffer)
+    frames = np.asarray(flat_frames(buffer))[:, 0, 0, 0].astype(np.float32)
+    expected = np.where(np.asarray(written_mask(buffer)).reshape(-1), np.arange(num_slots) + 0.5 * frames, -1.0)
+    assert int(num_written_slots(buffer)) == min(steps, ROWS) * NUM_ENVS
+    np.testing.assert_array_equal(np.asarray(calls), expected)
 
 
 def test_overwriting_a_scored_slot_unscores_it():
