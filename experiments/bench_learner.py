@@ -8,7 +8,8 @@ steps per iteration, 2 SAC updates of batch 1024 per env step, replay 100K, VAE 
 density K = 10 over the whole buffer) with two changes that put every timed chunk in the
 steady state of a long run: SAC updates from the first step (min_env_steps_before_training
 = 0) and the VAE schedule's skewed phase from the first epoch (mle_epochs = 0: 200 VAE
-batches, latent refresh of all 100K slots and a density pass over them every epoch).
+batches, latent refresh of all 100K slots and a density pass over them every epoch: the
+buffer starts with every slot counted as written, `--empty-buffer` turns that off).
 One chunk = one iteration + one evaluation (10 deterministic episodes), as in training.
 Reports compile time (lower + compile of the chunk), the median of `--chunks` timed chunks
 after one warm-up chunk, env steps/s = 500 · S / t and SAC updates/s = 1000 · S / t
@@ -26,6 +27,7 @@ import statistics
 import time
 
 import jax
+import jax.numpy as jnp
 
 from experiments import common
 from skewfit_jax import learner, runtime
@@ -39,15 +41,22 @@ def task_module(name: str):
     return importlib.import_module(f"experiments.{name}")
 
 
-def bench_one(task_name: str, num_seeds: int, num_chunks: int, num_envs: int | None, alpha: float) -> dict:
+def bench_one(task_name: str, num_seeds: int, num_chunks: int, num_envs: int | None, alpha: float,
+              full_buffer: bool = True, replay_capacity: int | None = None) -> dict:
     module = task_module(task_name)
     args = argparse.Namespace(preset="paper", num_envs=num_envs, iterations_per_eval=None, seed=0, env_steps=None,
                               vae_loss="release_as_run", beta=None, vae_decoder_output="sigmoid")
     task = module.build_task(args)
     config = dataclasses.replace(task.learner_config, min_env_steps_before_training=0,
                                  vae_schedule=dataclasses.replace(task.learner_config.vae_schedule, mle_epochs=0))
+    if replay_capacity is not None:
+        config = dataclasses.replace(config, replay_capacity=replay_capacity)
     trainer = learner.make_train(config, task.env, task.model, task.sac_config, task.eval_goals)
     carry = trainer.init(jax.random.PRNGKey(0), [alpha], num_seeds)
+    if full_buffer:  # the steady state of a long run: every slot counts as written
+        replay = carry.runs.replay
+        carry = carry.replace(runs=carry.runs.replace(replay=replay.replace(
+            steps_written=jnp.full_like(replay.steps_written, config.replay_capacity // config.num_envs))))
     start = time.perf_counter()
     run_chunk = trainer.run_chunk.lower(carry).compile()
     compile_s = time.perf_counter() - start
@@ -68,7 +77,7 @@ def bench_one(task_name: str, num_seeds: int, num_chunks: int, num_envs: int | N
     return {"task": task_name, "seeds": num_seeds, "alpha": alpha, "num_envs": config.num_envs,
             "env_steps_per_chunk_per_run": steps, "sac_updates_per_chunk_per_run": updates,
             "sac_batch_size": config.sac_batch_size, "vae_batches_per_chunk": config.vae_schedule.skew_batches,
-            "replay_capacity": config.replay_capacity, "compile_s": compile_s, "chunk_s": times,
+            "replay_capacity": config.replay_capacity, "full_buffer": full_buffer, "compile_s": compile_s, "chunk_s": times,
             "median_chunk_s": median, "env_steps_per_s": steps * num_seeds / median,
             "sac_updates_per_s": updates * num_seeds / median}
 
@@ -82,6 +91,10 @@ def main(argv=None) -> dict:
     parser.add_argument("--chunks", type=int, default=3, help="timed chunks per configuration (after 1 warm-up)")
     parser.add_argument("--num-envs", type=int, default=None, help="envs per run (paper: 1)")
     parser.add_argument("--alpha", type=float, default=-0.5)
+    parser.add_argument("--empty-buffer", action="store_true",
+                        help="start from an empty replay buffer (default: every slot counts as written, so each "
+                             "refresh encodes and scores all of them, as late in a long run)")
+    parser.add_argument("--replay-capacity", type=int, default=None, help="override the paper's 100K (smoke tests)")
     parser.add_argument("--matmul-precision", default="highest", choices=list(runtime.MATMUL_PRECISIONS))
     args = parser.parse_args(argv)
     if args.chunks < 1 or min(args.seeds) < 1:
@@ -92,7 +105,8 @@ def main(argv=None) -> dict:
     os.makedirs(args.out, exist_ok=True)
     results = []
     for num_seeds in args.seeds:
-        result = bench_one(args.task, num_seeds, args.chunks, args.num_envs, args.alpha)
+        result = bench_one(args.task, num_seeds, args.chunks, args.num_envs, args.alpha,
+                           not args.empty_buffer, args.replay_capacity)
         results.append(result)
         print(f"[bench_learner] {args.task} S={num_seeds}: compile {result['compile_s']:.1f}s, chunk "
               f"{result['median_chunk_s']:.2f}s (median of {args.chunks}) -> {result['env_steps_per_s']:,.0f} env "
