@@ -202,12 +202,24 @@ def _format_eval(evaluation: dict, name: str, alphas) -> str:
     return ", ".join(f"α={alpha:g} {values[a].mean():.4f}±{values[a].std():.4f}" for a, alpha in enumerate(alphas))
 
 
+def refuse_to_overwrite_a_run(out: str) -> None:
+    """A fresh run into a DIR that already holds a run's checkpoints stops at once (not at
+    its first save, minutes later) and says how to continue or where to go instead."""
+    step = checkpoint.latest_step(os.path.join(out, "checkpoints"))
+    if step is not None:
+        raise SystemExit(f"--out {out} already holds a run (checkpoint after {step} chunks in "
+                         f"{os.path.join(out, 'checkpoints')}): continue it with --resume {out}, or pass "
+                         f"another --out, or delete that directory first")
+
+
 def run(task: Task, args, settings: dict) -> dict:
     """The host loop; returns the summary dict (also written to summary.json).
     `settings`: what `runtime.configure_jax` returned (call it before building the task)."""
     out = args.out
-    os.makedirs(out, exist_ok=True)
     resuming = bool(args.resume)
+    if not resuming:
+        refuse_to_overwrite_a_run(out)
+    os.makedirs(out, exist_ok=True)
     if not resuming:
         with open(os.path.join(out, "args.json"), "w") as f:
             json.dump(vars(args), f, indent=2)
