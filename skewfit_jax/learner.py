@@ -23,8 +23,9 @@ One ITERATION of one run (`learner_config` module docstring has the counts):
      run has `min_env_steps_before_training` env steps. RL transitions are uniform.
   3. VAE (when the paper's schedule says so, `learner_config.VAESchedule`): Adam steps on
      batches from the goal-sampling distribution (uniform over the written slots during
-     the MLE epochs, p_skewed after), then ALL latents are re-encoded and the skew weights
-     p̂^alpha over the (now scored) slots and their CDF are recomputed; slots written after
+     the MLE epochs, p_skewed after), then the latents of every written slot are re-encoded
+     and the skew weights p̂^alpha over the (now scored) slots and their CDF are recomputed
+     (only written slots are processed: `replay.map_written_slots`); slots written after
      this refresh have weight 0 until the next one.
 
 Goal-sampling distribution over buffer slots (exploration goals, relabelled goals, VAE
