@@ -1,7 +1,7 @@
 """Throughput of the fused learner at the paper's update ratio (issue acceptance).
 
     python -m experiments.bench_learner --out DIR [--task door|pusher|pickup]
-        [--seeds 1 8] [--chunks 3] [--num-envs 1] [--matmul-precision highest]
+        [--seeds 1 8] [--chunks 3] [--num-envs 1] [--phases] [--matmul-precision highest]
 
 For each seed count S: the task's `--preset paper` configuration (1 env, 500 exploration
 steps per iteration, 2 SAC updates of batch 1024 per env step, replay 100K, VAE batch 128,
@@ -13,7 +13,9 @@ buffer starts with every slot counted as written, `--empty-buffer` turns that of
 One chunk = one iteration + one evaluation (10 deterministic episodes), as in training.
 Reports compile time (lower + compile of the chunk), the median of `--chunks` timed chunks
 after one warm-up chunk, env steps/s = 500 · S / t and SAC updates/s = 1000 · S / t
-(summed over the S runs). Writes DIR/bench_learner.json and prints one line per S.
+(summed over the S runs). `--phases` then times each phase alone (`Trainer.phases`:
+rollout, sac, vae, evaluate), `--chunks` repeats each after a warm-up, to show where the
+chunk's time goes. Writes DIR/bench_learner.json and prints one line per S (and phase).
 """
 
 from __future__ import annotations
@@ -42,7 +44,7 @@ def task_module(name: str):
 
 
 def bench_one(task_name: str, num_seeds: int, num_chunks: int, num_envs: int | None, alpha: float,
-              full_buffer: bool = True, replay_capacity: int | None = None) -> dict:
+              full_buffer: bool = True, replay_capacity: int | None = None, phases: bool = False) -> dict:
     module = task_module(task_name)
     args = argparse.Namespace(preset="paper", num_envs=num_envs, iterations_per_eval=None, seed=0, env_steps=None,
                               vae_loss="release_as_run", beta=None, vae_decoder_output="sigmoid")
@@ -74,12 +76,36 @@ def bench_one(task_name: str, num_seeds: int, num_chunks: int, num_envs: int | N
     median = statistics.median(times)
     steps = config.env_steps_per_iteration * config.iterations_per_evaluation
     updates = config.sac_updates_per_iteration * config.iterations_per_evaluation
-    return {"task": task_name, "seeds": num_seeds, "alpha": alpha, "num_envs": config.num_envs,
+    phase_times = time_phases(trainer, carry, num_chunks) if phases else None
+    return {"phases": phase_times,
+            "task": task_name, "seeds": num_seeds, "alpha": alpha, "num_envs": config.num_envs,
             "env_steps_per_chunk_per_run": steps, "sac_updates_per_chunk_per_run": updates,
             "sac_batch_size": config.sac_batch_size, "vae_batches_per_chunk": config.vae_schedule.skew_batches,
             "replay_capacity": config.replay_capacity, "full_buffer": full_buffer, "compile_s": compile_s, "chunk_s": times,
             "median_chunk_s": median, "env_steps_per_s": steps * num_seeds / median,
             "sac_updates_per_s": updates * num_seeds / median}
+
+
+def time_phases(trainer, carry, num_repeats: int) -> dict:
+    """{phase: {"compile_s", "median_s", "times_s"}} for each of `learner.PHASES` alone
+    (`Trainer.phases`) on the carry reached by the timed chunks: where a chunk's time goes."""
+    result = {}
+    for name in learner.PHASES:
+        phase = trainer.phases[name]
+        start = time.perf_counter()
+        compiled = phase.lower(carry).compile()
+        compile_s = time.perf_counter() - start
+        carry, metrics = compiled(carry)  # warm-up
+        jax.block_until_ready(metrics)
+        times = []
+        for _ in range(num_repeats):
+            start = time.perf_counter()
+            carry, metrics = compiled(carry)
+            jax.block_until_ready(metrics)
+            times.append(time.perf_counter() - start)
+        result[name] = {"compile_s": compile_s, "median_s": statistics.median(times), "times_s": times}
+        print(f"[bench_learner]   phase {name}: {result[name]['median_s']:.3f}s (compile {compile_s:.1f}s)", flush=True)
+    return result
 
 
 def main(argv=None) -> dict:
@@ -94,6 +120,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--empty-buffer", action="store_true",
                         help="start from an empty replay buffer (default: every slot counts as written, so each "
                              "refresh encodes and scores all of them, as late in a long run)")
+    parser.add_argument("--phases", action="store_true",
+                        help="also time each phase alone (rollout, sac, vae, evaluate): where a chunk's time goes")
     parser.add_argument("--replay-capacity", type=int, default=None, help="override the paper's 100K (smoke tests)")
     parser.add_argument("--matmul-precision", default="highest", choices=list(runtime.MATMUL_PRECISIONS))
     args = parser.parse_args(argv)
@@ -106,7 +134,7 @@ def main(argv=None) -> dict:
     results = []
     for num_seeds in args.seeds:
         result = bench_one(args.task, num_seeds, args.chunks, args.num_envs, args.alpha,
-                           not args.empty_buffer, args.replay_capacity)
+                           not args.empty_buffer, args.replay_capacity, args.phases)
         results.append(result)
         print(f"[bench_learner] {args.task} S={num_seeds}: compile {result['compile_s']:.1f}s, chunk "
               f"{result['median_chunk_s']:.2f}s (median of {args.chunks}) -> {result['env_steps_per_s']:,.0f} env "

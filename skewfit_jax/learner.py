@@ -130,6 +130,9 @@ class ChunkOutputs(NamedTuple):
     clock: Clock
 
 
+PHASES = ("rollout", "sac", "vae", "evaluate")
+
+
 class Trainer(NamedTuple):
     config: LearnerConfig
     model: ObservationModel
@@ -141,6 +144,7 @@ class Trainer(NamedTuple):
     sample_goal_observations: Callable  # (carry, rng, n) -> [A, S, n, *O]  (jitted; n static)
     goal_sampling_cdf: Callable  # (run, clock) -> [N] unnormalised CDF (one run; for tests)
     vae_batches_due: Callable  # (env_steps_before, env_steps_after) -> [] int32
+    phases: dict  # name -> carry -> (carry, metrics [A, S]); one phase alone (jitted, for profiling)
 
 
 def vae_batches_due(schedule, max_epoch_ends: int, env_steps_before, env_steps_after):
@@ -457,6 +461,30 @@ def make_train(
         return carry, ChunkOutputs(iteration_metrics=metrics, phase_flags=flags, evaluation=evaluation,
                                    clock=carry.clock)
 
+    def phase_alone(name: str):
+        """One phase of an iteration for every run, outside the schedule, for profiling
+        (`experiments.bench_learner --phases`): "rollout" (E envs × episodes × H steps and
+        the replay writes), "sac" (`sac_updates_per_iteration` updates), "vae" (the skewed
+        phase: `skew_batches` VAE batches, latent refresh, density pass and weights),
+        "evaluate". The clock is not advanced and the runs' rng keys are not split, so
+        repeated calls repeat the same work (timing only, not training)."""
+
+        def one_run(run: RunState, clock: Clock):
+            key = jax.random.fold_in(run.rng, 1)
+            if name == "rollout":
+                return rollout(run, clock, key)
+            if name == "sac":
+                return sac_phase(run, clock, key)
+            if name == "vae":
+                return vae_phase(run, clock, key, jnp.asarray(schedule.skew_batches, jnp.int32), jnp.asarray(True))
+            return evaluate_run(run, clock)
+
+        def apply(carry: LearnerCarry):
+            runs, metrics = over_runs(one_run)(carry.runs, carry.clock)
+            return carry.replace(runs=runs), metrics
+
+        return jax.jit(apply, donate_argnums=0)
+
     def sample_goal_observations(carry: LearnerCarry, rng, n: int):
         return over_runs(lambda run, _: model.sample_goal_observations(run.model, rng, n))(carry.runs, carry.clock)
 
@@ -467,6 +495,7 @@ def make_train(
         sample_goal_observations=jax.jit(sample_goal_observations, static_argnums=2),
         goal_sampling_cdf=goal_sampling_cdf,
         vae_batches_due=due,
+        phases={name: phase_alone(name) for name in PHASES},
     )
 
 

@@ -164,6 +164,39 @@ def test_alpha_zero_samples_uniformly_over_written_slots(trainer, one_chunk):
         assert skew_probabilities.max() > 10.0 / scored.sum()
 
 
+def _changed(before, after) -> bool:
+    return any(not np.array_equal(np.asarray(x), np.asarray(y))
+               for x, y in zip(jax.tree.leaves(before), jax.tree.leaves(after)))
+
+
+def test_each_phase_alone_does_its_own_work_and_nothing_else(trainer, one_chunk):
+    """`trainer.phases` (for profiling): rollout writes the buffer, sac moves only SAC,
+    vae moves only the model and the scores, evaluate reports the metrics."""
+    carry = one_chunk[0]
+    copy = lambda: jax.tree.map(jnp.copy, carry)  # the phases donate their input
+    runs = carry.runs
+
+    after, metrics = trainer.phases["rollout"](copy())
+    assert np.all(np.asarray(after.runs.replay.steps_written - runs.replay.steps_written)
+                  == 2 * 26)  # 2 episodes × (25 steps + the final frame)
+    assert not _changed(runs.sac, after.runs.sac) and not _changed(runs.model, after.runs.model)
+
+    after, metrics = trainer.phases["sac"](copy())
+    assert _changed(runs.sac.policy_params, after.runs.sac.policy_params)
+    assert not _changed(runs.replay, after.runs.replay) and not _changed(runs.model, after.runs.model)
+    assert np.all(np.isfinite(np.asarray(metrics["sac_q_loss"])))
+
+    after, metrics = trainer.phases["vae"](copy())
+    assert _changed(runs.model, after.runs.model) and not _changed(runs.sac, after.runs.sac)
+    np.testing.assert_array_equal(np.asarray(after.runs.replay.scored),
+                                  np.asarray(jax.vmap(jax.vmap(replay.written_mask))(after.runs.replay)))
+    assert np.all(np.asarray(metrics["vae_batches"]) == trainer.config.vae_schedule.skew_batches)
+
+    after, metrics = trainer.phases["evaluate"](copy())
+    assert metrics["final_distance"].shape == (len(ALPHAS), NUM_SEEDS)
+    assert set(trainer.phases) == set(learner.PHASES)
+
+
 def test_checkpoint_resume_reproduces_the_uninterrupted_run(trainer, tmp_path):
     uninterrupted = fresh_carry(trainer)
     uninterrupted_outputs = []
