@@ -58,7 +58,7 @@ def bench_one(task_name: str, num_seeds: int, num_chunks: int, num_envs: int | N
     if full_buffer:  # the steady state of a long run: every slot counts as written
         replay = carry.runs.replay
         carry = carry.replace(runs=carry.runs.replace(replay=replay.replace(
-            steps_written=jnp.full_like(replay.steps_written, config.replay_capacity // config.num_envs))))
+            steps_written=jnp.full_like(replay.steps_written, trainer.replay_config.capacity_per_env))))
     start = time.perf_counter()
     run_chunk = trainer.run_chunk.lower(carry).compile()
     compile_s = time.perf_counter() - start
@@ -77,13 +77,12 @@ def bench_one(task_name: str, num_seeds: int, num_chunks: int, num_envs: int | N
     steps = config.env_steps_per_iteration * config.iterations_per_evaluation
     updates = config.sac_updates_per_iteration * config.iterations_per_evaluation
     phase_times = time_phases(trainer, carry, num_chunks) if phases else None
-    return {"phases": phase_times,
-            "task": task_name, "seeds": num_seeds, "alpha": alpha, "num_envs": config.num_envs,
+    return {"task": task_name, "seeds": num_seeds, "alpha": alpha, "num_envs": config.num_envs,
             "env_steps_per_chunk_per_run": steps, "sac_updates_per_chunk_per_run": updates,
             "sac_batch_size": config.sac_batch_size, "vae_batches_per_chunk": config.vae_schedule.skew_batches,
             "replay_capacity": config.replay_capacity, "full_buffer": full_buffer, "compile_s": compile_s, "chunk_s": times,
             "median_chunk_s": median, "env_steps_per_s": steps * num_seeds / median,
-            "sac_updates_per_s": updates * num_seeds / median}
+            "sac_updates_per_s": updates * num_seeds / median, "phases": phase_times}
 
 
 def time_phases(trainer, carry, num_repeats: int) -> dict:

@@ -219,8 +219,7 @@ def run(task: Task, args, settings: dict) -> dict:
     resuming = bool(args.resume)
     if not resuming:
         refuse_to_overwrite_a_run(out)
-    os.makedirs(out, exist_ok=True)
-    if not resuming:
+        os.makedirs(out, exist_ok=True)
         with open(os.path.join(out, "args.json"), "w") as f:
             json.dump(vars(args), f, indent=2)
     config = task.learner_config

@@ -469,15 +469,16 @@ def make_train(
         "evaluate". The clock is not advanced and the runs' rng keys are not split, so
         repeated calls repeat the same work (timing only, not training)."""
 
+        phase = {
+            "rollout": rollout,
+            "sac": sac_phase,
+            "vae": lambda run, clock, key: vae_phase(run, clock, key, jnp.asarray(schedule.skew_batches, jnp.int32),
+                                                     jnp.asarray(True)),
+            "evaluate": lambda run, clock, key: evaluate_run(run, clock),
+        }[name]
+
         def one_run(run: RunState, clock: Clock):
-            key = jax.random.fold_in(run.rng, 1)
-            if name == "rollout":
-                return rollout(run, clock, key)
-            if name == "sac":
-                return sac_phase(run, clock, key)
-            if name == "vae":
-                return vae_phase(run, clock, key, jnp.asarray(schedule.skew_batches, jnp.int32), jnp.asarray(True))
-            return evaluate_run(run, clock)
+            return phase(run, clock, jax.random.fold_in(run.rng, 1))
 
         def apply(carry: LearnerCarry):
             runs, metrics = over_runs(one_run)(carry.runs, carry.clock)

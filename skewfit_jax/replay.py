@@ -239,11 +239,15 @@ def add_step(
 # ----------------------------------------------------------------------------- flat views
 
 
+def rows_written(buffer: ReplayBuffer) -> jax.Array:
+    """[] int32: rows holding data, min(steps_written, C)."""
+    return jnp.minimum(buffer.steps_written, buffer.capacity_per_env)
+
+
 def written_mask(buffer: ReplayBuffer) -> jax.Array:
-    """[C, E] bool: slots holding data (rows < min(steps_written, C))."""
-    rows_written = jnp.minimum(buffer.steps_written, buffer.capacity_per_env)
+    """[C, E] bool: slots holding data (rows < `rows_written`)."""
     row_ids = jnp.arange(buffer.capacity_per_env)
-    return jnp.broadcast_to((row_ids < rows_written)[:, None], buffer.scored.shape)
+    return jnp.broadcast_to((row_ids < rows_written(buffer))[:, None], buffer.scored.shape)
 
 
 def flat_frames(buffer: ReplayBuffer) -> jax.Array:
@@ -269,7 +273,7 @@ def num_transitions(buffer: ReplayBuffer) -> jax.Array:
 def num_written_slots(buffer: ReplayBuffer) -> jax.Array:
     """[] int32: written flat slots; they are the prefix [0, n) of the `flat_frames` order
     (rows fill in order, every env at once, so written rows · E)."""
-    return (jnp.minimum(buffer.steps_written, buffer.capacity_per_env) * buffer.num_envs).astype(jnp.int32)
+    return (rows_written(buffer) * buffer.num_envs).astype(jnp.int32)
 
 
 def map_written_slots(
