@@ -14,7 +14,7 @@ One chunk = one iteration + one evaluation (10 deterministic episodes), as in tr
 Reports compile time (lower + compile of the chunk), the median of `--chunks` timed chunks
 after one warm-up chunk, env steps/s = 500 · S / t and SAC updates/s = 1000 · S / t
 (summed over the S runs). `--phases` then times each phase alone (`Trainer.phases`:
-rollout, sac, vae, evaluate), `--chunks` repeats each after a warm-up, to show where the
+rollout, sac, vae, refresh, density, evaluate; refresh and density are parts of vae), `--chunks` repeats each after a warm-up, to show where the
 chunk's time goes. Writes DIR/bench_learner.json and prints one line per S (and phase).
 """
 
@@ -141,6 +141,7 @@ def main(argv=None) -> dict:
               flush=True)
     summary = {"device": str(jax.devices()[0].device_kind), "backend": jax.default_backend(),
                "jax": jax.__version__, "python": platform.python_version(), "runtime": settings,
+               "xla_flags": os.environ.get("XLA_FLAGS", ""),
                "args": vars(args), "results": results}
     with open(os.path.join(args.out, "bench_learner.json"), "w") as f:
         json.dump(summary, f, indent=2)

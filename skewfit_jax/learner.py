@@ -130,7 +130,7 @@ class ChunkOutputs(NamedTuple):
     clock: Clock
 
 
-PHASES = ("rollout", "sac", "vae", "evaluate")
+PHASES = ("rollout", "sac", "vae", "refresh", "density", "evaluate")
 
 
 class Trainer(NamedTuple):
@@ -383,11 +383,15 @@ def make_train(
         vae_metrics = {name if name.startswith("vae_") else f"vae_{name}": value / jnp.maximum(num_batches, 1)
                        for name, value in metric_sums.items()}
         vae_metrics["vae_batches"] = num_batches.astype(jnp.float32)
-        buffer = replay_lib.refresh_latents(run.replay, lambda obs: model.encode(model_state, obs),
-                                            config.encode_chunk_size)
-        run = run.replace(model=model_state, replay=buffer)
-        run, skew_metrics = jax.lax.cond(skew_now, skewed_weights, uniform_weights, run, density_key)
+        run, skew_metrics = refresh(run.replace(model=model_state), density_key, skew_now)
         return run, {**vae_metrics, **skew_metrics}
+
+    def refresh(run: RunState, rng, skew_now) -> tuple[RunState, Metrics]:
+        """Re-encode every written slot with the current model, then the goal-sampling
+        weights: p̂^alpha (density pass) if skew_now, else uniform over the valid slots."""
+        buffer = replay_lib.refresh_latents(run.replay, lambda obs: model.encode(run.model, obs),
+                                            config.encode_chunk_size)
+        return jax.lax.cond(skew_now, skewed_weights, uniform_weights, run.replace(replay=buffer), rng)
 
     # ------------------------------------------------------------------ iteration
 
@@ -466,7 +470,8 @@ def make_train(
         (`experiments.bench_learner --phases`): "rollout" (E envs × episodes × H steps and
         the replay writes), "sac" (`sac_updates_per_iteration` updates), "vae" (the skewed
         phase: `skew_batches` VAE batches, latent refresh, density pass and weights),
-        "evaluate". The clock is not advanced and the runs' rng keys are not split, so
+        "refresh" (its last part: latent refresh, density pass and weights), "density"
+        (the density pass and weights alone), "evaluate". The clock is not advanced and the runs' rng keys are not split, so
         repeated calls repeat the same work (timing only, not training)."""
 
         phase = {
@@ -474,6 +479,8 @@ def make_train(
             "sac": sac_phase,
             "vae": lambda run, clock, key: vae_phase(run, clock, key, jnp.asarray(schedule.skew_batches, jnp.int32),
                                                      jnp.asarray(True)),
+            "refresh": lambda run, clock, key: refresh(run, key, jnp.asarray(True)),
+            "density": lambda run, clock, key: skewed_weights(run, key),
             "evaluate": lambda run, clock, key: evaluate_run(run, clock),
         }[name]
 

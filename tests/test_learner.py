@@ -171,7 +171,8 @@ def _changed(before, after) -> bool:
 
 def test_each_phase_alone_does_its_own_work_and_nothing_else(trainer, one_chunk):
     """`trainer.phases` (for profiling): rollout writes the buffer, sac moves only SAC,
-    vae moves only the model and the scores, evaluate reports the metrics."""
+    vae moves only the model and the scores, refresh and density move the weights and not
+    the model, evaluate reports the metrics."""
     carry = one_chunk[0]
     copy = lambda: jax.tree.map(jnp.copy, carry)  # the phases donate their input
     runs = carry.runs
@@ -191,6 +192,17 @@ def test_each_phase_alone_does_its_own_work_and_nothing_else(trainer, one_chunk)
     np.testing.assert_array_equal(np.asarray(after.runs.replay.scored),
                                   np.asarray(jax.vmap(jax.vmap(replay.written_mask))(after.runs.replay)))
     assert np.all(np.asarray(metrics["vae_batches"]) == trainer.config.vae_schedule.skew_batches)
+
+    after, metrics = trainer.phases["refresh"](copy())
+    assert not _changed(runs.model, after.runs.model) and not _changed(runs.sac, after.runs.sac)
+    assert _changed(runs.skew_cdf, after.runs.skew_cdf)
+    np.testing.assert_array_equal(np.asarray(after.runs.replay.scored),
+                                  np.asarray(jax.vmap(jax.vmap(replay.written_mask))(after.runs.replay)))
+
+    after, metrics = trainer.phases["density"](copy())
+    assert not _changed(runs.replay, after.runs.replay) and not _changed(runs.model, after.runs.model)
+    assert _changed(runs.skew_cdf, after.runs.skew_cdf)
+    assert np.all(np.isfinite(np.asarray(metrics["skew_mean_log_density"])))
 
     after, metrics = trainer.phases["evaluate"](copy())
     assert metrics["final_distance"].shape == (len(ALPHAS), NUM_SEEDS)
