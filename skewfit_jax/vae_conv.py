@@ -88,6 +88,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from skewfit_jax import conv_layers
 from skewfit_jax.distributions import (
     diag_gaussian_kl_to_standard_normal,
     diag_gaussian_log_prob,
@@ -107,6 +108,8 @@ LossConvention = Literal["release_as_run", "per_pixel_mean", "gaussian_sum"]
 LOSS_CONVENTIONS: tuple[str, ...] = ("release_as_run", "per_pixel_mean", "gaussian_sum")
 DecoderOutput = Literal["clamp", "sigmoid"]
 DECODER_OUTPUTS: tuple[str, ...] = ("clamp", "sigmoid")
+ConvImplementation = Literal["matmul", "lax"]
+CONV_IMPLEMENTATIONS: tuple[str, ...] = ("matmul", "lax")
 
 Params = Any  # flax parameter pytree: {"params": {...}}
 
@@ -128,6 +131,10 @@ class ConvVAEConfig:
     gaussian_sum_decoder_log_var: fixed decoder log-variance of the "gaussian_sum" loss.
     decoder_output: "sigmoid" (default) or "clamp" (the release); module docstring.
     learning_rate: Adam step size (1e-3).
+    conv_implementation: "matmul" (default: strided slices + matrix products,
+      `skewfit_jax.conv_layers`; a kernel batched over runs becomes a batched matmul) or
+      "lax" (flax's nn.Conv / nn.ConvTranspose: cuDNN on the GPU, grouped convs under
+      vmap). Same function and same parameters either way.
     """
 
     latent_dim: int = 16
@@ -136,6 +143,7 @@ class ConvVAEConfig:
     gaussian_sum_decoder_log_var: float = 0.0
     decoder_output: DecoderOutput = "sigmoid"
     learning_rate: float = 1e-3
+    conv_implementation: ConvImplementation = "matmul"
 
     def __post_init__(self):
         if not isinstance(self.latent_dim, int) or isinstance(self.latent_dim, bool) or self.latent_dim < 1:
@@ -159,6 +167,9 @@ class ConvVAEConfig:
         if not (isinstance(self.learning_rate, (int, float)) and math.isfinite(self.learning_rate)
                 and self.learning_rate > 0):
             raise ValueError(f"ConvVAEConfig.learning_rate={self.learning_rate!r} must be a finite float > 0")
+        if self.conv_implementation not in CONV_IMPLEMENTATIONS:
+            raise ValueError(f"ConvVAEConfig.conv_implementation={self.conv_implementation!r} is not one of "
+                             f"{CONV_IMPLEMENTATIONS}")
 
 
 def equivalent_gaussian_sum_beta(beta: float, loss_convention: str, decoder_log_var: float = 0.0,
@@ -201,16 +212,30 @@ def _check_image_shape(images: jax.Array, name: str = "images") -> None:
 # ----------------------------------------------------------------------------- network
 
 
+def _conv(implementation: str, features: int, size: int, stride: int, name: str) -> nn.Module:
+    if implementation == "lax":
+        return nn.Conv(features, (size, size), strides=(stride, stride), padding="VALID", name=name)
+    return conv_layers.MatmulConv(features, size, stride, name=name)
+
+
+def _conv_transpose(implementation: str, features: int, size: int, stride: int, name: str) -> nn.Module:
+    if implementation == "lax":
+        return nn.ConvTranspose(features, (size, size), strides=(stride, stride), padding="VALID", name=name)
+    return conv_layers.MatmulConvTranspose(features, size, stride, name=name)
+
+
 class ConvEncoder(nn.Module):
     """[B, 48, 48, 3] float -> (mean [B, Z], log_var [B, Z])."""
 
     latent_dim: int
+    conv_implementation: ConvImplementation = "matmul"
 
     @nn.compact
     def __call__(self, images: jax.Array) -> tuple[jax.Array, jax.Array]:
-        h = nn.relu(nn.Conv(16, (5, 5), strides=(3, 3), padding="VALID", name="conv_5x5_s3")(images))  # 15×15×16
-        h = nn.relu(nn.Conv(32, (3, 3), strides=(2, 2), padding="VALID", name="conv_3x3_s2_a")(h))  # 7×7×32
-        h = nn.relu(nn.Conv(64, (3, 3), strides=(2, 2), padding="VALID", name="conv_3x3_s2_b")(h))  # 3×3×64
+        impl = self.conv_implementation
+        h = nn.relu(_conv(impl, 16, 5, 3, "conv_5x5_s3")(images))  # 15×15×16
+        h = nn.relu(_conv(impl, 32, 3, 2, "conv_3x3_s2_a")(h))  # 7×7×32
+        h = nn.relu(_conv(impl, 64, 3, 2, "conv_3x3_s2_b")(h))  # 3×3×64
         h = h.reshape(h.shape[:-3] + (ENCODER_FEATURE_SIZE,))  # 576
         h = nn.Dense(ENCODER_FEATURE_SIZE, name="features")(h)  # no activation (release)
         mean = nn.Dense(self.latent_dim, name="mean")(h)
@@ -222,14 +247,16 @@ class ConvDecoder(nn.Module):
     """[B, Z] -> [B, 48, 48, 3] float in [0, 1]."""
 
     decoder_output: DecoderOutput
+    conv_implementation: ConvImplementation = "matmul"
 
     @nn.compact
     def __call__(self, latents: jax.Array) -> jax.Array:
+        impl = self.conv_implementation
         h = nn.relu(nn.Dense(ENCODER_FEATURE_SIZE, name="features")(latents))
         h = h.reshape(h.shape[:-1] + ENCODER_FEATURE_SHAPE)  # 3×3×64
-        h = nn.relu(nn.ConvTranspose(32, (3, 3), strides=(2, 2), padding="VALID", name="deconv_3x3_s2_a")(h))  # 7
-        h = nn.relu(nn.ConvTranspose(16, (3, 3), strides=(2, 2), padding="VALID", name="deconv_3x3_s2_b")(h))  # 15
-        raw = nn.ConvTranspose(3, (6, 6), strides=(3, 3), padding="VALID", name="deconv_6x6_s3")(h)  # 48
+        h = nn.relu(_conv_transpose(impl, 32, 3, 2, "deconv_3x3_s2_a")(h))  # 7
+        h = nn.relu(_conv_transpose(impl, 16, 3, 2, "deconv_3x3_s2_b")(h))  # 15
+        raw = _conv_transpose(impl, 3, 6, 3, "deconv_6x6_s3")(h)  # 48
         if self.decoder_output == "clamp":
             return jnp.clip(raw, 0.0, 1.0)
         return nn.sigmoid(raw)
@@ -240,10 +267,11 @@ class ConvVAE(nn.Module):
 
     latent_dim: int
     decoder_output: DecoderOutput
+    conv_implementation: ConvImplementation = "matmul"
 
     def setup(self):
-        self.encoder = ConvEncoder(self.latent_dim)
-        self.decoder = ConvDecoder(self.decoder_output)
+        self.encoder = ConvEncoder(self.latent_dim, self.conv_implementation)
+        self.decoder = ConvDecoder(self.decoder_output, self.conv_implementation)
 
     def encode(self, images: jax.Array) -> tuple[jax.Array, jax.Array]:
         return self.encoder(images)
@@ -291,7 +319,8 @@ def make_conv_vae(config: ConvVAEConfig) -> ConvVAEFunctions:
     """Build the pure functions of the conv VAE for a validated static config."""
     if not isinstance(config, ConvVAEConfig):
         raise TypeError(f"config must be a ConvVAEConfig, got {type(config).__name__}")
-    module = ConvVAE(latent_dim=config.latent_dim, decoder_output=config.decoder_output)
+    module = ConvVAE(latent_dim=config.latent_dim, decoder_output=config.decoder_output,
+                     conv_implementation=config.conv_implementation)
     optimizer = optax.adam(config.learning_rate)
 
     def init(rng: jax.Array) -> Params:
