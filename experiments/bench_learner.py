@@ -2,6 +2,7 @@
 
     python -m experiments.bench_learner --out DIR [--task door|pusher|pickup]
         [--seeds 1 8] [--chunks 3] [--num-envs 1] [--phases] [--matmul-precision highest]
+        [--vae-conv-implementation matmul lax]
 
 For each seed count S: the task's `--preset paper` configuration (1 env, 500 exploration
 steps per iteration, 2 SAC updates of batch 1024 per env step, replay 100K, VAE batch 128,
@@ -44,10 +45,12 @@ def task_module(name: str):
 
 
 def bench_one(task_name: str, num_seeds: int, num_chunks: int, num_envs: int | None, alpha: float,
-              full_buffer: bool = True, replay_capacity: int | None = None, phases: bool = False) -> dict:
+              full_buffer: bool = True, replay_capacity: int | None = None, phases: bool = False,
+              conv_implementation: str = "matmul") -> dict:
     module = task_module(task_name)
     args = argparse.Namespace(preset="paper", num_envs=num_envs, iterations_per_eval=None, seed=0, env_steps=None,
-                              vae_loss="release_as_run", beta=None, vae_decoder_output="sigmoid")
+                              vae_loss="release_as_run", beta=None, vae_decoder_output="sigmoid",
+                              vae_conv_implementation=conv_implementation)
     task = module.build_task(args)
     config = dataclasses.replace(task.learner_config, min_env_steps_before_training=0,
                                  vae_schedule=dataclasses.replace(task.learner_config.vae_schedule, mle_epochs=0))
@@ -78,6 +81,7 @@ def bench_one(task_name: str, num_seeds: int, num_chunks: int, num_envs: int | N
     updates = config.sac_updates_per_iteration * config.iterations_per_evaluation
     phase_times = time_phases(trainer, carry, num_chunks) if phases else None
     return {"task": task_name, "seeds": num_seeds, "alpha": alpha, "num_envs": config.num_envs,
+            "vae_conv_implementation": conv_implementation,
             "env_steps_per_chunk_per_run": steps, "sac_updates_per_chunk_per_run": updates,
             "sac_batch_size": config.sac_batch_size, "vae_batches_per_chunk": config.vae_schedule.skew_batches,
             "replay_capacity": config.replay_capacity, "full_buffer": full_buffer, "compile_s": compile_s, "chunk_s": times,
@@ -123,6 +127,8 @@ def main(argv=None) -> dict:
                         help="also time each phase alone (rollout, sac, vae, evaluate): where a chunk's time goes")
     parser.add_argument("--replay-capacity", type=int, default=None, help="override the paper's 100K (smoke tests)")
     parser.add_argument("--matmul-precision", default="highest", choices=list(runtime.MATMUL_PRECISIONS))
+    parser.add_argument("--vae-conv-implementation", nargs="+", default=["matmul"], choices=["matmul", "lax"],
+                        help="time each (in this order, same call): matmul (default) and/or lax (cuDNN convs)")
     args = parser.parse_args(argv)
     if args.chunks < 1 or min(args.seeds) < 1:
         parser.error(f"--chunks={args.chunks} and every --seeds value {args.seeds} must be >= 1")
@@ -131,11 +137,11 @@ def main(argv=None) -> dict:
     settings = runtime.configure_jax(args.matmul_precision)  # every S is a new shape: no cache hit
     os.makedirs(args.out, exist_ok=True)
     results = []
-    for num_seeds in args.seeds:
+    for conv_implementation, num_seeds in [(c, s) for c in args.vae_conv_implementation for s in args.seeds]:
         result = bench_one(args.task, num_seeds, args.chunks, args.num_envs, args.alpha,
-                           not args.empty_buffer, args.replay_capacity, args.phases)
+                           not args.empty_buffer, args.replay_capacity, args.phases, conv_implementation)
         results.append(result)
-        print(f"[bench_learner] {args.task} S={num_seeds}: compile {result['compile_s']:.1f}s, chunk "
+        print(f"[bench_learner] {args.task} convs={conv_implementation} S={num_seeds}: compile {result['compile_s']:.1f}s, chunk "
               f"{result['median_chunk_s']:.2f}s (median of {args.chunks}) -> {result['env_steps_per_s']:,.0f} env "
               f"steps/s, {result['sac_updates_per_s']:,.0f} SAC updates/s (batch {result['sac_batch_size']})",
               flush=True)

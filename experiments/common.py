@@ -96,6 +96,10 @@ def add_image_task_arguments(parser: argparse.ArgumentParser) -> argparse.Argume
     parser.add_argument("--beta", type=float, default=None, help="VAE KL weight (default: the task's, SPEC §1.6)")
     parser.add_argument("--vae-decoder-output", default="sigmoid", choices=list(vae_conv.DECODER_OUTPUTS),
                         help="sigmoid (default) or clamp (the release: linear output clipped to [0, 1])")
+    parser.add_argument("--vae-conv-implementation", default="matmul", choices=list(vae_conv.CONV_IMPLEMENTATIONS),
+                        help="matmul (default: strided slices + matrix products, skewfit_jax/conv_layers.py) or "
+                             "lax (flax nn.Conv / nn.ConvTranspose: cuDNN grouped convs under the runs' vmap); "
+                             "the same function and parameters")
     return parser
 
 
@@ -527,7 +531,8 @@ def build_image_task(settings: ImageTaskSettings, env_class, env_config_class, a
     beta = settings.beta if getattr(args, "beta", None) is None else args.beta
     loss_convention = getattr(args, "vae_loss", "release_as_run")
     vae_config = vae_conv.ConvVAEConfig(latent_dim=settings.latent_dim, beta=beta, loss_convention=loss_convention,
-                                        decoder_output=getattr(args, "vae_decoder_output", "sigmoid"))
+                                        decoder_output=getattr(args, "vae_decoder_output", "sigmoid"),
+                                        conv_implementation=getattr(args, "vae_conv_implementation", "matmul"))
     model = observation_models.make_conv_observation_model(vae_config, **density)
     eval_goals = make_eval_goal_set(env, jax.random.PRNGKey(10_000 + args.seed), 100)
     return Task(

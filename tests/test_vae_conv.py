@@ -207,6 +207,27 @@ def test_config_errors_name_field_and_value():
         ConvVAEConfig(beta=-1.0)
     with pytest.raises(ValueError, match=r"decoder_output='tanh'"):
         ConvVAEConfig(decoder_output="tanh")
+    with pytest.raises(ValueError, match=r"conv_implementation='cudnn'"):
+        ConvVAEConfig(conv_implementation="cudnn")
+
+
+def test_matmul_and_lax_convs_are_the_same_vae(params):
+    """conv_implementation changes how the convs are computed, not the model: the same
+    parameters give the same encoding, loss, gradient and density."""
+    images = squares_batch(6, seed=5)
+    key = jax.random.PRNGKey(11)
+    matmul = make_conv_vae(ConvVAEConfig(latent_dim=LATENT_DIM, conv_implementation="matmul"))
+    lax = make_conv_vae(ConvVAEConfig(latent_dim=LATENT_DIM, conv_implementation="lax"))
+    assert jax.tree.structure(matmul.init(key)) == jax.tree.structure(lax.init(key))
+    with jax.default_matmul_precision("highest"):
+        for name in ("encode_mean",):
+            np.testing.assert_allclose(getattr(matmul, name)(params, images), getattr(lax, name)(params, images),
+                                       rtol=1e-4, atol=1e-5)
+        grads = [jax.grad(lambda p, f=f: f.loss(p, images, key)[0])(params) for f in (matmul, lax)]
+        for a, b in zip(*map(jax.tree.leaves, grads)):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-3, atol=1e-3 * float(jnp.abs(b).max()))
+        np.testing.assert_allclose(matmul.image_log_density(params, images, key, 3, chunk_size=None),
+                                   lax.image_log_density(params, images, key, 3, chunk_size=None), rtol=1e-5)
 
 
 @pytest.fixture(scope="module")
