@@ -81,8 +81,9 @@ def conv_transpose2d_valid(x: jax.Array, kernel: jax.Array, stride: int) -> jax.
     return out[..., :(height - 1) * s + k, :(width - 1) * s + k, :]
 
 
-class MatmulConv(nn.Module):
-    """Drop-in for `nn.Conv(features, (k, k), strides=(s, s), padding="VALID")`: same params."""
+class _MatmulConvLayer(nn.Module):
+    """Parameters as flax's nn.Conv / nn.ConvTranspose create them: "kernel" [k, k, C, O]
+    (lecun-normal) and "bias" [O] (zeros); `_op` is the convolution."""
 
     features: int
     kernel_size: int
@@ -93,20 +94,17 @@ class MatmulConv(nn.Module):
         kernel = self.param("kernel", nn.initializers.lecun_normal(),
                             (self.kernel_size, self.kernel_size, x.shape[-1], self.features), jnp.float32)
         bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
-        return conv2d_valid(x, kernel, self.stride) + bias
+        return self._op(x, kernel, self.stride) + bias
 
 
-class MatmulConvTranspose(nn.Module):
+class MatmulConv(_MatmulConvLayer):
+    """Drop-in for `nn.Conv(features, (k, k), strides=(s, s), padding="VALID")`: same params."""
+
+    _op = staticmethod(conv2d_valid)
+
+
+class MatmulConvTranspose(_MatmulConvLayer):
     """Drop-in for `nn.ConvTranspose(features, (k, k), strides=(s, s), padding="VALID")`
     (k ≥ s): same params."""
 
-    features: int
-    kernel_size: int
-    stride: int
-
-    @nn.compact
-    def __call__(self, x: jax.Array) -> jax.Array:
-        kernel = self.param("kernel", nn.initializers.lecun_normal(),
-                            (self.kernel_size, self.kernel_size, x.shape[-1], self.features), jnp.float32)
-        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
-        return conv_transpose2d_valid(x, kernel, self.stride) + bias
+    _op = staticmethod(conv_transpose2d_valid)
