@@ -415,7 +415,7 @@ def plot_curves(out: str, task: Task, rows: list[dict], alphas) -> None:
 
     fig, ax = plt.subplots(figsize=(5.5, 4))
     draw(ax, task.headline_metric)
-    ax.set_title(f"{task.name}: {task.headline_metric} (mean ± std over seeds)")
+    ax.set_title(f"{task.name}: {task.headline_metric}\n(mean ± std over seeds)", fontsize=10)
     ax.legend()
     fig.tight_layout()
     fig.savefig(os.path.join(out, "learning_curve.png"), dpi=120)
