@@ -21,3 +21,27 @@ def test_a_fresh_run_into_an_empty_dir_passes_the_check(tmp_path):
     common.refuse_to_overwrite_a_run(str(tmp_path / "new"))
     (tmp_path / "checkpoints").mkdir()
     common.refuse_to_overwrite_a_run(str(tmp_path))  # an empty checkpoints folder holds no run
+
+
+def test_an_experiment_writes_every_output_a_user_opens(tmp_path):
+    """`python -m experiments.pointmass` end to end (quick preset cut to 2 chunks): one
+    metrics row per evaluation, seed and alpha; summary.json; the three PNGs."""
+    import json
+    import os
+
+    from experiments import pointmass
+
+    out = str(tmp_path / "run")
+    summary = pointmass.main(["--preset", "quick", "--seeds", "1", "--alpha", "-0.5", "0", "--env-steps", "2000",
+                              "--out", out])
+    with open(os.path.join(out, "metrics.jsonl")) as f:
+        rows = [json.loads(line) for line in f]
+    assert sorted((r["chunk"], r["alpha"]) for r in rows) == [(c, a) for c in (0, 1, 2) for a in (-0.5, 0.0)]
+    assert all(r["seed"] == 0 and "final_distance" in r for r in rows)
+    assert [r["env_steps"] for r in rows if r["alpha"] == 0.0] == [0, 1000, 2000]
+    with open(os.path.join(out, "summary.json")) as f:
+        assert json.load(f)["final_headline"] == json.loads(json.dumps(summary["final_headline"]))
+    assert set(summary["final_headline"]) == {"-0.5", "0"}
+    for name in ("learning_curve.png", "eval_metrics.png", "goal_samples.png"):
+        with open(os.path.join(out, name), "rb") as f:
+            assert f.read(8) == b"\x89PNG\r\n\x1a\n", name
