@@ -15,8 +15,10 @@ One chunk = one iteration + one evaluation (10 deterministic episodes), as in tr
 Reports compile time (lower + compile of the chunk), the median of `--chunks` timed chunks
 after one warm-up chunk, env steps/s = 500 · S / t and SAC updates/s = 1000 · S / t
 (summed over the S runs). `--phases` then times each phase alone (`Trainer.phases`:
-rollout, sac, vae, refresh, density, evaluate; refresh and density are parts of vae), `--chunks` repeats each after a warm-up, to show where the
-chunk's time goes. Writes DIR/bench_learner.json and prints one line per S (and phase).
+rollout, sac, vae, refresh, density, evaluate; refresh and density are parts of vae),
+`--chunks` repeats each after a warm-up, to show where the chunk's time goes.
+`--vae-conv-implementation matmul lax` repeats everything for each conv implementation.
+Writes DIR/bench_learner.json and prints one line per configuration (and phase).
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ import jax
 import jax.numpy as jnp
 
 from experiments import common
-from skewfit_jax import learner, runtime
+from skewfit_jax import learner, runtime, vae_conv
 
 TASKS = ("door", "pusher", "pickup")
 
@@ -124,10 +126,11 @@ def main(argv=None) -> dict:
                         help="start from an empty replay buffer (default: every slot counts as written, so each "
                              "refresh encodes and scores all of them, as late in a long run)")
     parser.add_argument("--phases", action="store_true",
-                        help="also time each phase alone (rollout, sac, vae, evaluate): where a chunk's time goes")
+                        help=f"also time each phase alone ({', '.join(learner.PHASES)}): where a chunk's time goes")
     parser.add_argument("--replay-capacity", type=int, default=None, help="override the paper's 100K (smoke tests)")
     parser.add_argument("--matmul-precision", default="highest", choices=list(runtime.MATMUL_PRECISIONS))
-    parser.add_argument("--vae-conv-implementation", nargs="+", default=["matmul"], choices=["matmul", "lax"],
+    parser.add_argument("--vae-conv-implementation", nargs="+", default=["matmul"],
+                        choices=list(vae_conv.CONV_IMPLEMENTATIONS),
                         help="time each (in this order, same call): matmul (default) and/or lax (cuDNN convs)")
     args = parser.parse_args(argv)
     if args.chunks < 1 or min(args.seeds) < 1:

@@ -69,15 +69,14 @@ def conv_transpose2d_valid(x: jax.Array, kernel: jax.Array, stride: int) -> jax.
     *batch, height, width = x.shape[:-1]
     out_channels = kernel.shape[3]
     contributions = contributions.reshape(*batch, height, width, blocks, s, blocks, s, out_channels)
-    full_h, full_w = (height + blocks - 1) * s, (width + blocks - 1) * s
-    out = jnp.zeros((*batch, full_h, full_w, out_channels), contributions.dtype)
     batch_pad = [(0, 0)] * len(batch)
-    for qa in range(blocks):
-        for qb in range(blocks):
-            block = contributions[..., qa, :, qb, :, :]  # [*B, H, W, s, s, O]
-            block = jnp.moveaxis(block, -3, -4).reshape(*batch, height * s, width * s, out_channels)
-            out = out + jnp.pad(block, batch_pad + [(qa * s, (blocks - 1 - qa) * s),
-                                                    (qb * s, (blocks - 1 - qb) * s), (0, 0)])
+
+    def placed_block(qa: int, qb: int) -> jax.Array:  # [*B, (H + blocks − 1)·s, (W + blocks − 1)·s, O]
+        block = contributions[..., qa, :, qb, :, :]  # [*B, H, W, s, s, O]
+        block = jnp.moveaxis(block, -3, -4).reshape(*batch, height * s, width * s, out_channels)
+        return jnp.pad(block, batch_pad + [(qa * s, (blocks - 1 - qa) * s), (qb * s, (blocks - 1 - qb) * s), (0, 0)])
+
+    out = sum(placed_block(qa, qb) for qa in range(blocks) for qb in range(blocks))
     return out[..., :(height - 1) * s + k, :(width - 1) * s + k, :]
 
 

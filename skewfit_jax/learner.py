@@ -471,8 +471,9 @@ def make_train(
         the replay writes), "sac" (`sac_updates_per_iteration` updates), "vae" (the skewed
         phase: `skew_batches` VAE batches, latent refresh, density pass and weights),
         "refresh" (its last part: latent refresh, density pass and weights), "density"
-        (the density pass and weights alone), "evaluate". The clock is not advanced and the runs' rng keys are not split, so
-        repeated calls repeat the same work (timing only, not training)."""
+        (the density pass and weights alone), "evaluate". The clock is not advanced and
+        the runs' rng keys are not split, so repeated calls repeat the same work (timing
+        only, not training)."""
 
         phase = {
             "rollout": rollout,

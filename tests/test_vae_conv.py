@@ -220,9 +220,8 @@ def test_matmul_and_lax_convs_are_the_same_vae(params):
     lax = make_conv_vae(ConvVAEConfig(latent_dim=LATENT_DIM, conv_implementation="lax"))
     assert jax.tree.structure(matmul.init(key)) == jax.tree.structure(lax.init(key))
     with jax.default_matmul_precision("highest"):
-        for name in ("encode_mean",):
-            np.testing.assert_allclose(getattr(matmul, name)(params, images), getattr(lax, name)(params, images),
-                                       rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(matmul.encode_mean(params, images), lax.encode_mean(params, images),
+                                   rtol=1e-4, atol=1e-5)
         grads = [jax.grad(lambda p, f=f: f.loss(p, images, key)[0])(params) for f in (matmul, lax)]
         for a, b in zip(*map(jax.tree.leaves, grads)):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-3, atol=1e-3 * float(jnp.abs(b).max()))
