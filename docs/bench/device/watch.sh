@@ -1,17 +1,22 @@
-# bash docs/bench/device/watch.sh SECONDS NAME...: print progress of the detached runs until all exit or SECONDS pass;
-# collect each run once its process exits.
+# bash docs/bench/device/watch.sh SECONDS NAME...: print the progress of the detached runs every 30 s
+# until all have exited or SECONDS have passed. A run that has exited is packed into $OUT/NAME.tar.gz;
+# one still going when SECONDS pass is packed as it stands into $OUT/NAME_partial.tar.gz, so that
+# a later call that never comes back (the machine taken back) does not lose what was seen.
 source docs/bench/device/setup.sh
 limit=$1; shift; t0=$(date +%s)
-declare -A seen
+declare -A done_runs
 while :; do
-  alive=0
+  alive=()
   for name in "$@"; do
-    if pgrep -f "out runs/$name" >/dev/null; then alive=1;
+    if pgrep -f "out runs/$name" >/dev/null; then alive+=("$name")
       line=$(grep -a "chunk\|compiled\|Error\|error" runs/$name.log | tail -n 1)
       echo "[$(( $(date +%s) - t0 ))s] $name: ${line:0:230}"
-    elif [ -z "${seen[$name]}" ]; then seen[$name]=1; bash docs/bench/device/collect.sh $name; fi
+    elif [ -z "${done_runs[$name]:-}" ]; then done_runs[$name]=1; bash docs/bench/device/collect.sh "$name"; fi
   done
-  [ $alive = 0 ] && break
-  [ $(( $(date +%s) - t0 )) -ge $limit ] && break
+  [ ${#alive[@]} = 0 ] && break
+  if [ $(( $(date +%s) - t0 )) -ge "$limit" ]; then
+    for name in "${alive[@]}"; do bash docs/bench/device/collect.sh "$name" _partial; done
+    break
+  fi
   sleep 30
 done
