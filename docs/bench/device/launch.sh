@@ -1,4 +1,5 @@
 # bash docs/bench/device/launch.sh NAME ARGS...: start `python -m experiments.ARGS` detached, log to runs/NAME.log
+source docs/bench/device/setup.sh
 name=$1; shift
 mkdir -p runs
 if pgrep -f "out runs/$name" >/dev/null; then echo "[launch] $name already running"; exit 0; fi
