@@ -2,5 +2,5 @@
 source docs/bench/device/setup.sh
 set -o pipefail
 python3 -m experiments.bench_learner --task door --seeds 1 8 --chunks 2 --out runs/bench "$@" 2>&1 \
-  | grep -av warp | tee $OUT/bench.log
+  | grep --line-buffered -av warp | tee $OUT/bench.log
 cp runs/bench/*.json $OUT/ 2>/dev/null; true
