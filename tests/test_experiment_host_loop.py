@@ -1,6 +1,9 @@
-"""The experiments' host loop refuses to start a fresh run over an existing one."""
+"""The experiments' host loop: it refuses to start a fresh run over an existing one, and a
+run end to end writes every output a user opens."""
 
 import argparse
+import json
+import os
 
 import jax.numpy as jnp
 import pytest
@@ -26,9 +29,6 @@ def test_a_fresh_run_into_an_empty_dir_passes_the_check(tmp_path):
 def test_an_experiment_writes_every_output_a_user_opens(tmp_path):
     """`python -m experiments.pointmass` end to end (quick preset cut to 2 chunks): one
     metrics row per evaluation, seed and alpha; summary.json; the three PNGs."""
-    import json
-    import os
-
     from experiments import pointmass
 
     out = str(tmp_path / "run")

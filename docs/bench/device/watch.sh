@@ -8,7 +8,7 @@ declare -A done_runs
 while :; do
   alive=()
   for name in "$@"; do
-    if pgrep -f "out runs/$name" >/dev/null; then alive+=("$name")
+    if run_is_alive "$name"; then alive+=("$name")
       line=$(grep -a "chunk\|compiled\|Error\|error" runs/$name.log | tail -n 1)
       echo "[$(( $(date +%s) - t0 ))s] $name: ${line:0:230}"
     elif [ -z "${done_runs[$name]:-}" ]; then done_runs[$name]=1; bash docs/bench/device/collect.sh "$name"; fi
