@@ -8,6 +8,6 @@ if [ ! -d /tmp/site/mujoco ]; then
 fi
 export PYTHONPATH=/tmp/site:$PWD
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
-# run_is_alive NAME: whether the run that launch.sh started as runs/NAME is still going
-# (its command line ends in "--out runs/NAME", so runs/door does not match runs/door2).
-run_is_alive() { pgrep -f -- "--out runs/$1\$" >/dev/null; }
+# run_is_alive NAME: whether the program that queue.sh / launch.sh queued as runs/NAME is
+# waiting or running (queued, or started with no exit status written yet).
+run_is_alive() { [ -e "runs/$1.queued" ] || { [ -e "runs/$1.start" ] && [ ! -e "runs/$1.exit" ]; }; }

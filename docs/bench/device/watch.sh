@@ -8,14 +8,18 @@ declare -A done_runs
 while :; do
   alive=()
   for name in "$@"; do
-    if run_is_alive "$name"; then alive+=("$name")
+    if [ -e "runs/$name.queued" ]; then alive+=("$name")
+    elif run_is_alive "$name"; then alive+=("$name")
       line=$(grep -a "chunk\|compiled\|Error\|error" runs/$name.log | tail -n 1)
       echo "[$(( $(date +%s) - t0 ))s] $name: ${line:0:230}"
     elif [ -z "${done_runs[$name]:-}" ]; then done_runs[$name]=1; bash docs/bench/device/collect.sh "$name"; fi
   done
   [ ${#alive[@]} = 0 ] && break
   if [ $(( $(date +%s) - t0 )) -ge "$limit" ]; then
-    for name in "${alive[@]}"; do bash docs/bench/device/collect.sh "$name" _partial; done
+    for name in "${alive[@]}"; do
+      if [ -e "runs/$name.queued" ]; then echo "[watch] $name: still queued"
+      else bash docs/bench/device/collect.sh "$name" _partial; fi
+    done
     break
   fi
   sleep 30
