@@ -10,7 +10,7 @@ while :; do
   for name in "$@"; do
     if [ -e "runs/$name.queued" ]; then alive+=("$name")
     elif run_is_alive "$name"; then alive+=("$name")
-      line=$(grep -a "chunk\|compiled\|Error\|error" runs/$name.log | tail -n 1)
+      line=$(grep -a "^\[\|Error" runs/$name.log | tail -n 1)  # the programs' own lines start with [tag]
       echo "[$(( $(date +%s) - t0 ))s] $name: ${line:0:230}"
     elif [ -z "${done_runs[$name]:-}" ]; then done_runs[$name]=1; bash docs/bench/device/collect.sh "$name"; fi
   done
