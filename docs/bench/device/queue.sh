@@ -2,7 +2,7 @@
 # given programs one after another (a GPU runs one paper program at a time at full speed) in
 # one detached process that outlives the call: `python3 -m MODULE ARGS --out runs/NAME`,
 # logging to runs/NAME.log. State is kept in files that watch.sh reads: runs/NAME.queued
-# (waiting), runs/NAME.start (launch time, epoch s), runs/NAME.exit (exit status, once done).
+# (waiting), runs/NAME.start (launch time, epoch s), runs/NAME.exit (exit status; its mtime is the end).
 # One that fails does not stop the queue. Queue a device session's whole plan in its first
 # call, then collect with back-to-back watch.sh calls: no device time idles between programs.
 source docs/bench/device/setup.sh

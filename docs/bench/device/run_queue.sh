@@ -6,6 +6,6 @@ for spec in "$@"; do
   echo "[queue] $(date -u +%T) start $name: python3 -m $module $args --out runs/$name"
   # shellcheck disable=SC2086  # ARGS are split into words on purpose
   python3 -m $module $args --out runs/$name > runs/$name.log 2>&1 < /dev/null
-  rc=$?; date -u +%s > runs/$name.exit.time; echo $rc > runs/$name.exit
+  rc=$?; echo $rc > runs/$name.exit  # its mtime is the end time
   echo "[queue] $(date -u +%T) end $name: exit $rc"
 done

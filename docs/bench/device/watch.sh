@@ -8,18 +8,15 @@ declare -A done_runs
 while :; do
   alive=()
   for name in "$@"; do
-    if [ -e "runs/$name.queued" ]; then alive+=("$name")
-    elif run_is_alive "$name"; then alive+=("$name")
-      line=$(grep -a "^\[\|Error" runs/$name.log | tail -n 1)  # the programs' own lines start with [tag]
+    if run_is_alive "$name"; then alive+=("$name")
+      line=$(grep -as "^\[\|Error" runs/$name.log | tail -n 1)  # the programs' own lines start with [tag]
+      [ -e "runs/$name.queued" ] && line="(queued)"
       echo "[$(( $(date +%s) - t0 ))s] $name: ${line:0:230}"
     elif [ -z "${done_runs[$name]:-}" ]; then done_runs[$name]=1; bash docs/bench/device/collect.sh "$name"; fi
   done
   [ ${#alive[@]} = 0 ] && break
   if [ $(( $(date +%s) - t0 )) -ge "$limit" ]; then
-    for name in "${alive[@]}"; do
-      if [ -e "runs/$name.queued" ]; then echo "[watch] $name: still queued"
-      else bash docs/bench/device/collect.sh "$name" _partial; fi
-    done
+    for name in "${alive[@]}"; do bash docs/bench/device/collect.sh "$name" _partial; done
     break
   fi
   sleep 30
