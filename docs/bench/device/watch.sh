@@ -19,5 +19,5 @@ while :; do
     for name in "${alive[@]}"; do bash docs/bench/device/collect.sh "$name" _partial; done
     break
   fi
-  sleep 30
+  left=$(( limit - ($(date +%s) - t0) )); sleep $(( left < 30 ? left : 30 ))  # end on time
 done
