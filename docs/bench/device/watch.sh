@@ -1,9 +1,9 @@
-# bash docs/bench/device/watch.sh SECONDS NAME...: print the progress of the detached runs every 30 s
-# until all have exited or SECONDS have passed. A run that has exited is packed into $OUT/NAME.tar.gz;
+# bash docs/bench/device/watch.sh SECONDS NAME...: print the progress of the detached runs every
+# WATCH_POLL_S (default 30) s until all have exited or SECONDS have passed. A run that has exited is packed into $OUT/NAME.tar.gz;
 # one still going when SECONDS pass is packed as it stands into $OUT/NAME_partial.tar.gz, so that
 # a later call that never comes back (the machine taken back) does not lose what was seen.
 source docs/bench/device/setup.sh
-limit=$1; shift; t0=$(date +%s)
+limit=$1; shift; t0=$(date +%s); poll=${WATCH_POLL_S:-30}
 declare -A done_runs
 while :; do
   alive=()
@@ -19,5 +19,5 @@ while :; do
     for name in "${alive[@]}"; do bash docs/bench/device/collect.sh "$name" _partial; done
     break
   fi
-  left=$(( limit - ($(date +%s) - t0) )); sleep $(( left < 30 ? left : 30 ))  # end on time
+  left=$(( limit - ($(date +%s) - t0) )); sleep $(( left < poll ? left : poll ))  # end on time
 done

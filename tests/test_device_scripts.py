@@ -1,0 +1,103 @@
+"""The GPU session scripts in docs/bench/device, run here on CPU with a stand-in program.
+
+queue.sh / run_queue.sh / watch.sh / collect.sh drive every device session (one detached queue
+started in the first call, collected by later calls); a mistake in them costs device time that
+cannot be had back, so their contract is tested here: programs run one after another, a failing
+one does not stop the queue, names are not queued twice, each finished program is packed with its
+outputs and exit status, and one still running at the end of a window is packed as `_partial`.
+"""
+
+import os
+import shutil
+import subprocess
+import sys
+import tarfile
+import textwrap
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+STAND_IN_PROGRAM = textwrap.dedent(
+    """
+    import argparse, json, pathlib, sys, time
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--seconds", type=float, default=0.0)
+    parser.add_argument("--fail", action="store_true")
+    parser.add_argument("--out", required=True)
+    args = parser.parse_args()
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True)
+    for step in range(3):
+        print(f"[stand_in] step {step}", flush=True)
+        time.sleep(args.seconds / 3)
+    if args.fail:
+        sys.exit("stand_in: failing on purpose")
+    (out / "summary.json").write_text(json.dumps({"steps": 3}))
+    """
+)
+
+
+@pytest.fixture()
+def device_tree(tmp_path):
+    """A copy of the scripts in an empty 'repository root', with `python3` this interpreter."""
+    shutil.copytree(REPO / "docs/bench/device", tmp_path / "docs/bench/device")
+    (tmp_path / "stand_in.py").write_text(STAND_IN_PROGRAM)
+    (tmp_path / "site/mujoco").mkdir(parents=True)  # marks the wheels as installed
+    (tmp_path / "bin").mkdir()
+    (tmp_path / "bin/python3").symlink_to(sys.executable)
+    (tmp_path / "out").mkdir()
+    env = dict(os.environ, PATH=f"{tmp_path / 'bin'}:{os.environ['PATH']}", OUT=str(tmp_path / "out"),
+               SKEWFIT_DEVICE_SITE=str(tmp_path / "site"), WATCH_POLL_S="1")
+    return tmp_path, env
+
+
+def _bash(root, env, *args, timeout=60):
+    result = subprocess.run(["bash", *args], cwd=root, env=env, capture_output=True, text=True,
+                            timeout=timeout)
+    return result.returncode, result.stdout + result.stderr
+
+
+def _members(tarball):
+    with tarfile.open(tarball) as tar:
+        return set(tar.getnames())
+
+
+def test_queue_runs_in_order_survives_a_failure_and_packs_each(device_tree):
+    root, env = device_tree
+    rc, text = _bash(root, env, "docs/bench/device/queue.sh", "first stand_in --seconds 1",
+                     "broken stand_in --fail", "second stand_in")
+    assert rc == 0, text
+    rc, text = _bash(root, env, "docs/bench/device/queue.sh", "first stand_in")
+    assert "first already queued or run: skipped" in text
+    rc, text = _bash(root, env, "docs/bench/device/watch.sh", "30", "first", "broken", "second", "typo")
+    assert "typo: never queued" in text
+    runs = root / "runs"
+    assert [(runs / f"{n}.exit").read_text().strip() for n in ("first", "broken", "second")] == ["0", "1", "0"]
+    starts = [int((runs / f"{n}.start").read_text()) for n in ("first", "broken", "second")]
+    assert starts == sorted(starts) and starts[1] >= (runs / "first.exit").stat().st_mtime // 1
+    assert "failing on purpose" in (runs / "broken.log").read_text()
+    out = root / "out"
+    first = _members(out / "first.tar.gz")
+    assert {"runs/first/summary.json", "runs/first.log", "runs/first.exit", "runs/queue.log"} <= first
+    assert "runs/broken.exit" in _members(out / "broken.tar.gz")
+    assert "runs/second/summary.json" in _members(out / "second.tar.gz")
+    assert not (out / "typo.tar.gz").exists()
+    queue_log = (runs / "queue.log").read_text()
+    assert queue_log.index("end first: exit 0") < queue_log.index("start broken")
+    assert "end broken: exit 1" in queue_log
+
+
+def test_watch_packs_a_running_program_as_partial_at_the_end_of_its_window(device_tree):
+    root, env = device_tree
+    rc, text = _bash(root, env, "docs/bench/device/queue.sh", "slow stand_in --seconds 6", "after stand_in")
+    assert rc == 0, text
+    rc, text = _bash(root, env, "docs/bench/device/watch.sh", "2", "slow", "after")
+    assert "slow: [stand_in] step" in text and "after: (queued)" in text
+    assert "after: still queued, nothing to pack" in text
+    assert "runs/slow.log" in _members(root / "out/slow_partial.tar.gz")
+    assert not (root / "runs/slow.exit").exists()  # the window ended before the program
+    rc, text = _bash(root, env, "docs/bench/device/watch.sh", "30", "slow", "after")
+    assert (root / "runs/after.exit").read_text().strip() == "0"
+    assert "runs/slow/summary.json" in _members(root / "out/slow.tar.gz")
