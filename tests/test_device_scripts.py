@@ -13,6 +13,7 @@ import subprocess
 import sys
 import tarfile
 import textwrap
+import time
 from pathlib import Path
 
 import pytest
@@ -93,7 +94,12 @@ def test_watch_packs_a_running_program_as_partial_at_the_end_of_its_window(devic
     root, env = device_tree
     rc, text = _bash(root, env, "docs/bench/device/queue.sh", "slow stand_in --seconds 6", "after stand_in")
     assert rc == 0, text
-    rc, text = _bash(root, env, "docs/bench/device/watch.sh", "2", "slow", "after")
+    slow_log = root / "runs/slow.log"
+    deadline = time.monotonic() + 30
+    while not (slow_log.exists() and "[stand_in] step" in slow_log.read_text()):
+        assert time.monotonic() < deadline, "the queued program never started"
+        time.sleep(0.1)
+    rc, text = _bash(root, env, "docs/bench/device/watch.sh", "1", "slow", "after")
     assert "slow: [stand_in] step" in text and "after: (queued)" in text
     assert "after: still queued, nothing to pack" in text
     assert "runs/slow.log" in _members(root / "out/slow_partial.tar.gz")

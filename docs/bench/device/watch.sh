@@ -1,7 +1,8 @@
 # bash docs/bench/device/watch.sh SECONDS NAME...: print the progress of the detached runs every
-# WATCH_POLL_S (default 30) s until all have exited or SECONDS have passed. A run that has exited is packed into $OUT/NAME.tar.gz;
-# one still going when SECONDS pass is packed as it stands into $OUT/NAME_partial.tar.gz, so that
-# a later call that never comes back (the machine taken back) does not lose what was seen.
+# WATCH_POLL_S (default 30) s until all have exited or SECONDS have passed. A run that has exited
+# is packed into $OUT/NAME.tar.gz; one still going when SECONDS pass is packed as it stands into
+# $OUT/NAME_partial.tar.gz, so that a later call that never comes back (the machine taken back)
+# does not lose what was seen.
 source docs/bench/device/setup.sh
 limit=$1; shift; t0=$(date +%s); poll=${WATCH_POLL_S:-30}
 declare -A done_runs
