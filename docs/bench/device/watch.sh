@@ -10,8 +10,8 @@ while :; do
   alive=()
   for name in "$@"; do
     if run_is_alive "$name"; then alive+=("$name")
-      line=$(grep -as "^\[\|Error" runs/$name.log | tail -n 1)  # the programs' own lines start with [tag]
-      [ -e "runs/$name.queued" ] && line="(queued)"
+      if [ -e "runs/$name.queued" ]; then line="(queued)"
+      else line=$(grep -as "^\[\|Error" runs/$name.log | tail -n 1); fi  # the programs' own lines start with [tag]
       echo "[$(( $(date +%s) - t0 ))s] $name: ${line:0:230}"
     elif [ -z "${done_runs[$name]:-}" ]; then done_runs[$name]=1; bash docs/bench/device/collect.sh "$name"; fi
   done
