@@ -2,11 +2,16 @@
 
 from __future__ import annotations
 
+import importlib.metadata
 import os
+import platform
 
 import jax
 
 MATMUL_PRECISIONS = ("highest", "high", "default", "float32", "tensorfloat32", "bfloat16")
+
+# The packages whose versions can move a run's numbers; recorded in every summary.json.
+RECORDED_PACKAGES = ("jax", "jaxlib", "flax", "optax", "numpy", "mujoco", "mujoco-mjx", "brax", "orbax-checkpoint")
 
 
 def configure_jax(matmul_precision: str = "highest", compilation_cache_dir: str | None = None) -> dict:
@@ -30,4 +35,31 @@ def configure_jax(matmul_precision: str = "highest", compilation_cache_dir: str 
         "backend": jax.default_backend(),
         "devices": [str(d) for d in jax.devices()],
         "jax_version": jax.__version__,
+        "device_kinds": sorted({d.device_kind for d in jax.devices()}),
+        "cpu_model": cpu_model(),
+        "python_version": platform.python_version(),
+        "package_versions": package_versions(),
     }
+
+
+def cpu_model() -> str:
+    """The host CPU's model name (Linux /proc/cpuinfo; else `platform.processor()`), or "unknown"."""
+    try:
+        with open("/proc/cpuinfo") as cpuinfo:
+            for line in cpuinfo:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def package_versions(names: tuple[str, ...] = RECORDED_PACKAGES) -> dict[str, str | None]:
+    """{distribution name: installed version, or None where it is not installed}."""
+    versions = {}
+    for name in names:
+        try:
+            versions[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            versions[name] = None
+    return versions

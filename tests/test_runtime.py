@@ -1,0 +1,38 @@
+"""The runtime record every summary.json carries: precision, devices, CPU and package versions."""
+
+import importlib.metadata
+
+import jax
+import pytest
+
+from skewfit_jax import runtime
+
+
+def test_configure_jax_records_devices_cpu_and_package_versions(tmp_path):
+    old_precision = jax.config.jax_default_matmul_precision
+    old_cache = jax.config.jax_compilation_cache_dir
+    try:
+        settings = runtime.configure_jax("highest", compilation_cache_dir=str(tmp_path))
+        assert jax.config.jax_default_matmul_precision == "highest"
+    finally:
+        jax.config.update("jax_default_matmul_precision", old_precision)
+        jax.config.update("jax_compilation_cache_dir", old_cache)
+    assert settings["matmul_precision"] == "highest"
+    assert settings["compilation_cache_dir"] == str(tmp_path)
+    assert settings["backend"] == jax.default_backend()
+    assert settings["device_kinds"] == sorted({d.device_kind for d in jax.devices()})
+    assert isinstance(settings["cpu_model"], str) and settings["cpu_model"]
+    versions = settings["package_versions"]
+    assert set(versions) == set(runtime.RECORDED_PACKAGES)
+    assert versions["jax"] == jax.__version__
+    assert versions["numpy"] == importlib.metadata.version("numpy")
+    assert versions["flax"] == importlib.metadata.version("flax")
+
+
+def test_package_versions_marks_missing_as_none():
+    assert runtime.package_versions(("no-such-distribution-skewfit",)) == {"no-such-distribution-skewfit": None}
+
+
+def test_configure_jax_rejects_unknown_precision():
+    with pytest.raises(ValueError, match="matmul_precision='tf16'"):
+        runtime.configure_jax("tf16")
