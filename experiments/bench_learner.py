@@ -27,7 +27,6 @@ import argparse
 import dataclasses
 import json
 import os
-import platform
 import statistics
 import time
 
@@ -148,8 +147,9 @@ def main(argv=None) -> dict:
               f"{result['median_chunk_s']:.2f}s (median of {args.chunks}) -> {result['env_steps_per_s']:,.0f} env "
               f"steps/s, {result['sac_updates_per_s']:,.0f} SAC updates/s (batch {result['sac_batch_size']})",
               flush=True)
-    summary = {"device": str(jax.devices()[0].device_kind), "backend": jax.default_backend(),
-               "jax": jax.__version__, "python": platform.python_version(), "runtime": settings,
+    # device / backend / jax / python repeat fields of `runtime`, kept at the top for existing readers
+    summary = {"device": settings["device_kinds"][0], "backend": settings["backend"],
+               "jax": settings["jax_version"], "python": settings["python_version"], "runtime": settings,
                "xla_flags": os.environ.get("XLA_FLAGS", ""),
                "args": vars(args), "results": results}
     with open(os.path.join(args.out, "bench_learner.json"), "w") as f:
