@@ -8,6 +8,7 @@ outputs and exit status, and one still running at the end of a window is packed 
 pack_cache.sh / setup.sh carry the compilation cache to a later session's machine, where it hits.
 """
 
+import io
 import os
 import re
 import shutil
@@ -148,8 +149,22 @@ def test_a_packed_compilation_cache_seeds_a_later_machine_and_hits(device_tree):
     rc, text = _bash(root, env, "-c", "source docs/bench/device/setup.sh")
     assert "seeded" not in text  # once per machine
     rc, text = _bash(root, env, "docs/bench/device/pack_cache.sh")
-    assert not any(name.endswith(".seeded") for name in _members(root / "out/xla_cache.tar.gz"))
+    packed_again = _members(root / "out/xla_cache.tar.gz")
+    assert not any(name.endswith(".seeded") for name in packed_again)
 
+    whole = (root / "out/xla_cache.tar.gz").read_bytes()
+    for name in os.listdir(root / "out"):
+        os.remove(root / "out" / name)
+    limit = len(whole) // 2 + 1  # a pack just over one returned file's limit: two parts
+    rc, text = _bash(root, dict(env, PACK_CACHE_LIMIT_BYTES=str(limit)), "docs/bench/device/pack_cache.sh")
+    assert rc == 0 and "in 2 parts" in text, text
+    assert sorted(os.listdir(root / "out")) == ["xla_cache.tar.gz.part0", "xla_cache.tar.gz.part1"]
+    parts = [(root / "out" / f"xla_cache.tar.gz.part{i}").read_bytes() for i in range(2)]
+    assert all(len(part) <= limit for part in parts)
+    with tarfile.open(fileobj=io.BytesIO(b"".join(parts))) as tar:  # the parts rebuild the pack
+        assert sorted(tar.getnames()) == sorted(packed_again)
+    for name in os.listdir(root / "out"):
+        os.remove(root / "out" / name)
     rc, text = _bash(root, dict(env, PACK_CACHE_LIMIT_BYTES="10"), "docs/bench/device/pack_cache.sh")
-    assert rc == 1 and "over 10, not kept" in text
-    assert not (root / "out/xla_cache.tar.gz").exists()
+    assert rc == 1 and "over 2, not kept" in text, text
+    assert os.listdir(root / "out") == []
