@@ -155,7 +155,7 @@ def test_a_packed_compilation_cache_seeds_a_later_machine_and_hits(device_tree):
     whole = (root / "out/xla_cache.tar.gz").read_bytes()
     for name in os.listdir(root / "out"):
         os.remove(root / "out" / name)
-    limit = len(whole) // 2 + 1  # a pack just over one returned file's limit: two parts
+    limit = len(whole) * 2 // 3  # a pack one and a half times a returned file's limit: two parts
     rc, text = _bash(root, dict(env, PACK_CACHE_LIMIT_BYTES=str(limit)), "docs/bench/device/pack_cache.sh")
     assert rc == 0 and "in 2 parts" in text, text
     assert sorted(os.listdir(root / "out")) == ["xla_cache.tar.gz.part0", "xla_cache.tar.gz.part1"]

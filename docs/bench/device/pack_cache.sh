@@ -18,7 +18,7 @@ if [ "$parts" -le 1 ]; then
   mv "$pack" "$OUT/xla_cache.tar.gz"; echo "[pack_cache] $entries entries, $size bytes in \$OUT/xla_cache.tar.gz"
 elif [ "$parts" -le "$max_parts" ]; then
   split -b "$limit" -d -a 1 "$pack" "$OUT/xla_cache.tar.gz.part"; rm "$pack"
-  echo "[pack_cache] $entries entries, $size bytes in $parts parts \$OUT/xla_cache.tar.gz.part0..$(( parts - 1 )) (over $limit bytes each)"
+  echo "[pack_cache] $entries entries, $size bytes in $parts parts \$OUT/xla_cache.tar.gz.part0..$(( parts - 1 )) (at most $limit bytes each)"
 else
   rm "$pack"; echo "[pack_cache] $entries entries, $size bytes packed: $parts parts of $limit, over $max_parts, not kept"; exit 1
 fi
