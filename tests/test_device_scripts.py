@@ -63,6 +63,12 @@ def _bash(root, env, *args, timeout=60):
     return result.returncode, result.stdout + result.stderr
 
 
+def _empty(directory):
+    """Delete the files in `directory` (the next call's fresh $OUT)."""
+    for name in os.listdir(directory):
+        os.remove(directory / name)
+
+
 def _members(tarball):
     with tarfile.open(tarball) as tar:
         return set(tar.getnames())
@@ -153,8 +159,7 @@ def test_a_packed_compilation_cache_seeds_a_later_machine_and_hits(device_tree):
     assert not any(name.endswith(".seeded") for name in packed_again)
 
     whole = (root / "out/xla_cache.tar.gz").read_bytes()
-    for name in os.listdir(root / "out"):
-        os.remove(root / "out" / name)
+    _empty(root / "out")
     limit = len(whole) * 2 // 3  # a pack one and a half times a returned file's limit: two parts
     rc, text = _bash(root, dict(env, PACK_CACHE_LIMIT_BYTES=str(limit)), "docs/bench/device/pack_cache.sh")
     assert rc == 0 and "in 2 parts" in text, text
@@ -163,8 +168,7 @@ def test_a_packed_compilation_cache_seeds_a_later_machine_and_hits(device_tree):
     assert all(len(part) <= limit for part in parts)
     with tarfile.open(fileobj=io.BytesIO(b"".join(parts))) as tar:  # the parts rebuild the pack
         assert sorted(tar.getnames()) == sorted(packed_again)
-    for name in os.listdir(root / "out"):
-        os.remove(root / "out" / name)
+    _empty(root / "out")
     rc, text = _bash(root, dict(env, PACK_CACHE_LIMIT_BYTES="10"), "docs/bench/device/pack_cache.sh")
     assert rc == 1 and "over 2, not kept" in text, text
     assert os.listdir(root / "out") == []
