@@ -95,14 +95,22 @@ def skew_log_weights(
     """Normalised log-weights of p_skewed(x_n) ∝ p̂(x_n)^alpha over the valid slots.
 
     Args:
-      log_density: [N] float, log p̂ of every slot (anything in invalid slots).
+      log_density: [N] float, log p̂ of every slot (anything in invalid slots). Cast to
+        float32 first; concrete inputs are validated after the cast, so a float64 value
+        that overflows float32 (e.g. -1e39) is rejected instead of becoming -inf.
       alpha: [] float in [-1, 0]. alpha = 0 gives exactly equal weights.
       valid_mask: [N] bool, False for empty or not-yet-scored slots (weight 0).
     Returns:
-      [N] float32: log w_n with logsumexp over valid slots equal to 0, and -inf on
-      invalid slots.
+      [N] float32: log w_n, -inf on invalid slots. With at least one valid slot the
+      weights sum to 1 within float32 rounding for ANY finite input: v = alpha · log p̂ is
+      shifted by its maximum over the valid slots before normalising (the largest weight
+      is exactly exp(0 - log Σ exp(v - v_max))), so values of huge magnitude or ties
+      (1e30 everywhere) stay exact. With no valid slot (possible only under jit; concrete
+      inputs are rejected) every entry is -inf: all weights 0, never NaN;
+      `num_valid_slots` tells that state apart.
     """
     validate_alpha(alpha)
+    log_density = jnp.asarray(log_density, jnp.float32)
     if _is_concrete(valid_mask) and not np.any(np.asarray(valid_mask)):
         raise ValueError("valid_mask has no valid slot: cannot build a distribution over zero states")
     if _is_concrete(log_density) and _is_concrete(valid_mask):
@@ -112,44 +120,75 @@ def skew_log_weights(
         if bad.any():
             index = int(np.flatnonzero(bad)[0])
             raise ValueError(
-                f"log_density[{index}]={float(ld[index])!r} is not finite "
-                f"({int(bad.sum())} valid slots are non-finite); log-densities must be finite"
+                f"log_density[{index}]={float(ld[index])!r} (as float32) is not finite "
+                f"({int(bad.sum())} valid slots are non-finite); log-densities must be finite float32 values"
             )
-    log_density = jnp.asarray(log_density, jnp.float32)
     alpha = jnp.asarray(alpha, jnp.float32)
     # jnp.where (not multiplication by the mask) so garbage in invalid slots never leaks.
-    unnormalised = jnp.where(valid_mask, alpha * jnp.where(valid_mask, log_density, 0.0), -jnp.inf)
-    return unnormalised - jax.nn.logsumexp(unnormalised)
+    exponents = jnp.where(valid_mask, alpha * jnp.where(valid_mask, log_density, 0.0), -jnp.inf)
+    largest = jnp.max(exponents)  # -inf when no slot is valid
+    shifted = jnp.where(valid_mask, exponents - jnp.where(jnp.isfinite(largest), largest, 0.0), -jnp.inf)
+    log_normaliser = jnp.log(jnp.sum(jnp.exp(shifted)))  # >= 0 with a valid slot, -inf without
+    return jnp.where(valid_mask & jnp.isfinite(log_normaliser), shifted - log_normaliser, -jnp.inf)
+
+
+def num_valid_slots(valid_mask: jax.Array) -> jax.Array:
+    """[] int32: slots that can carry weight. 0 means the skewed distribution is empty
+    (`skew_log_weights` then returns all -inf and `sample_indices` slot 0): callers
+    report it and refuse to use such weights."""
+    return jnp.sum(valid_mask).astype(jnp.int32)
 
 
 def skew_cdf(log_weights: jax.Array) -> jax.Array:
     """Cumulative weights for `sample_indices`; cache it at refresh time. [N] -> [N] float32.
 
-    Accumulated in float32; the last entry is ~1 (not exactly, rounding), which
-    `sample_indices` accounts for by scaling its uniforms by `cdf[-1]`.
+    A float32 `cumsum` over 100K slots is not monotone (XLA's parallel prefix sums
+    round differently along the array), so a zero-weight slot could get a sliver of
+    probability. Here the running maximum is taken over the positive-weight slots only:
+    the result never decreases, and a slot of weight 0 repeats its predecessor's value
+    EXACTLY, so `sample_indices` can never return it. The last entry is ~1 (rounding),
+    which `sample_indices` accounts for by scaling its uniforms by `cdf[-1]`.
     """
-    return jnp.cumsum(jnp.exp(log_weights.astype(jnp.float32)))
+    weights = jnp.exp(log_weights.astype(jnp.float32))
+    return monotone_cdf(weights)
+
+
+def monotone_cdf(weights: jax.Array) -> jax.Array:
+    """[N] non-negative weights -> [N] float32 cumulative sums that never decrease and do
+    not move at zero-weight slots (see `skew_cdf`). Exact for integer-valued weights with
+    a total below 2^24 (e.g. a validity mask)."""
+    weights = weights.astype(jnp.float32)
+    running = jnp.cumsum(weights)
+    return jax.lax.cummax(jnp.where(weights > 0, running, 0.0))
 
 
 def sample_indices(rng: jax.Array, cdf: jax.Array, batch_size: int) -> jax.Array:
     """Draw `batch_size` slot indices with replacement from the weights behind `cdf`.
 
-    O(B log N): B uniforms searched in the cached CDF. A slot of weight 0 is never
-    returned (with side="right" the first index whose cumulative weight exceeds
-    u·total has positive weight).
+    O(B log N): B uniforms searched in the cached CDF. With a CDF from `skew_cdf` /
+    `monotone_cdf` a slot of weight 0 is never returned: with side="right" the first
+    index whose cumulative weight exceeds u·total has positive weight, and a uniform
+    that rounds up to the total goes to the last slot of positive weight (not slot N-1).
 
     Args:
       rng: PRNG key.
-      cdf: [N] float32 from `skew_cdf`.
+      cdf: [N] float32 from `skew_cdf` (or `monotone_cdf`).
       batch_size: B >= 1 (static).
     Returns:
-      [B] int32 indices into the N slots.
+      [B] int32 indices into the N slots (slot 0 if the CDF is all zero).
     """
     validate_batch_size(batch_size)
-    total = cdf[-1]
-    uniforms = jax.random.uniform(rng, (batch_size,), dtype=cdf.dtype) * total
-    indices = jnp.searchsorted(cdf, uniforms, side="right")
-    return jnp.minimum(indices, cdf.shape[0] - 1).astype(jnp.int32)
+    uniforms = jax.random.uniform(rng, (batch_size,), dtype=cdf.dtype)
+    return slots_at(cdf, uniforms * cdf[-1])
+
+
+def slots_at(cdf: jax.Array, targets: jax.Array) -> jax.Array:
+    """Inverse CDF: [B] targets in [0, cdf[-1]] -> [B] int32 slots, the first slot whose
+    cumulative weight exceeds the target; a target equal to the total (a uniform that
+    rounded up) maps to the last slot of positive weight."""
+    indices = jnp.searchsorted(cdf, targets, side="right")
+    last_positive = jnp.searchsorted(cdf, cdf[-1], side="left")  # the slot that reached the total
+    return jnp.minimum(indices, last_positive).astype(jnp.int32)
 
 
 def skewed_sample(

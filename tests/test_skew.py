@@ -103,3 +103,74 @@ def test_non_finite_log_density_in_a_valid_slot_is_rejected_with_its_index():
     with pytest.raises(ValueError, match=r"log_density\[2\]=nan"):
         skew.skew_log_weights(jnp.array([0.0, 1.0, jnp.nan]), -0.5, jnp.ones(3, bool))
     assert int(skew.count_nonfinite(jnp.array([0.0, jnp.inf, jnp.nan]), jnp.array([True, True, False]))) == 1
+
+
+# ----------------------------------------------------------------------------- extreme inputs
+
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
+
+
+@pytest.mark.parametrize("scale, alpha", [(1.0, -0.5), (0.1, -1.0)])
+def test_cdf_never_decreases_and_zero_weight_slots_are_never_drawn_at_100k_slots(scale, alpha):
+    # Near-uniform weights over 100K slots: a plain float32 cumsum steps down ~200 times
+    # here and gives ~450 invalid slots a sliver of probability.
+    num_slots = 100_000
+    log_density = jax.random.normal(jax.random.key(0), (num_slots,)) * scale
+    valid = np.asarray(jax.random.uniform(jax.random.key(1), (num_slots,)) > 0.3)
+    cdf = np.asarray(jax.jit(skew.skew_cdf)(skew.skew_log_weights(log_density, alpha, valid)))
+    increments = np.diff(cdf, prepend=0.0)
+    assert np.all(increments >= 0.0)
+    assert np.all(increments[~valid] == 0.0)
+    draws = np.asarray(jax.jit(lambda key: skew.sample_indices(key, jnp.asarray(cdf), 2_000_000))(jax.random.key(2)))
+    assert valid[draws].all()
+
+
+def test_a_uniform_that_rounds_up_to_the_total_goes_to_the_last_positive_slot():
+    # The CDF ends on zero-weight slots; u * total == total must not land on slot N-1.
+    cdf = skew.monotone_cdf(jnp.array([0.0, 1.0, 2.0, 0.0, 0.0]))
+    targets = jnp.array([0.0, 0.5, 1.0, 2.9, 3.0])  # 3.0 = the total
+    np.testing.assert_array_equal(skew.slots_at(cdf, targets), [1, 1, 2, 2, 2])
+    draws = np.asarray(skew.sample_indices(jax.random.key(0), cdf, 10_000))
+    assert set(np.unique(draws)) == {1, 2}
+
+
+@settings(max_examples=60, deadline=None)
+@given(magnitude=st.floats(1e5, 1e30), sign=st.sampled_from([-1.0, 1.0]), num_slots=st.integers(1, 5000),
+       alpha=st.floats(-1.0, -1e-3))
+def test_tied_log_densities_of_any_magnitude_give_exactly_uniform_weights(magnitude, sign, num_slots, alpha):
+    log_w = skew.skew_log_weights(jnp.full((num_slots,), sign * magnitude, jnp.float32), alpha,
+                                  jnp.ones(num_slots, bool))
+    weights = np.exp(np.asarray(log_w, np.float64))
+    assert abs(weights.sum() - 1.0) < 1e-5
+    np.testing.assert_allclose(weights, 1.0 / num_slots, rtol=1e-5)
+
+
+finite_float32 = st.floats(allow_nan=False, allow_infinity=False, width=32)
+
+
+@settings(max_examples=80, deadline=None)
+@given(log_density=hnp.arrays(np.float32, st.integers(1, 3000), elements=finite_float32),
+       alpha=st.floats(-1.0, 0.0), data=st.data())
+def test_weights_sum_to_one_for_any_finite_float32_input(log_density, alpha, data):
+    valid = data.draw(hnp.arrays(bool, log_density.shape, elements=st.booleans()))
+    valid[data.draw(st.integers(0, log_density.size - 1))] = True
+    weights = np.exp(np.asarray(skew.skew_log_weights(log_density, alpha, valid), np.float64))
+    assert np.all(np.isfinite(weights))
+    assert abs(weights.sum() - 1.0) < 1e-5
+    assert np.all(weights[~valid] == 0.0)
+
+
+def test_float64_input_that_overflows_float32_is_rejected():
+    with pytest.raises(ValueError, match=r"log_density\[0\]=-inf \(as float32\) is not finite"):
+        skew.skew_log_weights(np.array([-1e39, 0.0]), -0.5, np.ones(2, bool))
+
+
+def test_no_valid_slot_under_jit_gives_zero_weights_not_nan_and_is_detectable():
+    log_weights = jax.jit(lambda ld, v: skew.skew_log_weights(ld, -0.5, v))(jnp.zeros(6), jnp.zeros(6, bool))
+    assert np.all(np.isneginf(np.asarray(log_weights)))
+    assert int(jax.jit(skew.num_valid_slots)(jnp.zeros(6, bool))) == 0
+    cdf = skew.skew_cdf(log_weights)
+    assert np.all(np.asarray(cdf) == 0.0)
+    assert np.all(np.asarray(skew.sample_indices(jax.random.key(0), cdf, 8)) == 0)
