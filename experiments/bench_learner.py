@@ -1,10 +1,13 @@
 """Throughput of the fused learner at the paper's update ratio (issue acceptance).
 
     python -m experiments.bench_learner --out DIR [--task door|pusher|pickup]
-        [--seeds 1 8] [--chunks 3] [--num-envs 1] [--phases] [--matmul-precision highest]
-        [--vae-conv-implementation matmul lax]
+        [--seeds 1 8] [--alpha -0.5 [0]] [--chunks 3] [--num-envs 1] [--phases]
+        [--matmul-precision highest] [--vae-conv-implementation matmul lax]
 
-For each seed count S: the task's `--preset paper` configuration (1 env, 500 exploration
+The Door experiment's program (3 Skew-Fit + 3 RIG seeds, 5 envs each) is
+`--seeds 3 --alpha -0.5 0 --num-envs 5`.
+
+For each seed count S and the A alphas given: the task's `--preset paper` configuration (1 env, 500 exploration
 steps per iteration, 2 SAC updates of batch 1024 per env step, replay 100K, VAE batch 128,
 density K = 10 over the whole buffer) with two changes that put every timed chunk in the
 steady state of a long run: SAC updates from the first step (min_env_steps_before_training
@@ -13,8 +16,8 @@ batches, latent refresh of all 100K slots and a density pass over them every epo
 buffer starts with every slot counted as written, `--empty-buffer` turns that off).
 One chunk = one iteration + one evaluation (10 deterministic episodes), as in training.
 Reports compile time (lower + compile of the chunk), the median of `--chunks` timed chunks
-after one warm-up chunk, env steps/s = 500 · S / t and SAC updates/s = 1000 · S / t
-(summed over the S runs). `--phases` then times each phase alone (`Trainer.phases`:
+after one warm-up chunk, env steps/s = 500 · A · S / t and SAC updates/s = 1000 · A · S / t
+(summed over the A · S runs; the density pass runs for the alpha != 0 runs only). `--phases` then times each phase alone (`Trainer.phases`:
 rollout, sac, vae, refresh, density, evaluate; refresh and density are parts of vae),
 `--chunks` repeats each after a warm-up, to show where the chunk's time goes.
 `--vae-conv-implementation matmul lax` repeats everything for each conv implementation.
@@ -45,20 +48,20 @@ def task_module(name: str):
     return importlib.import_module(f"experiments.{name}")
 
 
-def bench_one(task_name: str, num_seeds: int, num_chunks: int, num_envs: int | None, alpha: float,
+def bench_one(task_name: str, num_seeds: int, num_chunks: int, num_envs: int | None, alphas: list[float],
               full_buffer: bool = True, replay_capacity: int | None = None, phases: bool = False,
               conv_implementation: str = "matmul") -> dict:
     module = task_module(task_name)
     args = argparse.Namespace(preset="paper", num_envs=num_envs, iterations_per_eval=None, seed=0, env_steps=None,
-                              vae_loss="release_as_run", beta=None, vae_decoder_output="sigmoid",
-                              vae_conv_implementation=conv_implementation)
+                              vae_loss="release_as_run", beta=None, vae_conv_implementation=conv_implementation,
+                              protocol="paper")
     task = module.build_task(args)
     config = dataclasses.replace(task.learner_config, min_env_steps_before_training=0,
                                  vae_schedule=dataclasses.replace(task.learner_config.vae_schedule, mle_epochs=0))
     if replay_capacity is not None:
         config = dataclasses.replace(config, replay_capacity=replay_capacity)
-    trainer = learner.make_train(config, task.env, task.model, task.sac_config, task.eval_goals)
-    carry = trainer.init(jax.random.PRNGKey(0), [alpha], num_seeds)
+    trainer = learner.make_train(config, task.env, task.model, task.sac_config, task.eval_goals, alphas)
+    carry = trainer.init(jax.random.PRNGKey(0), num_seeds)
     if full_buffer:  # the steady state of a long run: every slot counts as written
         replay = carry.runs.replay
         carry = carry.replace(runs=carry.runs.replace(replay=replay.replace(
@@ -81,13 +84,14 @@ def bench_one(task_name: str, num_seeds: int, num_chunks: int, num_envs: int | N
     steps = config.env_steps_per_iteration * config.iterations_per_evaluation
     updates = config.sac_updates_per_iteration * config.iterations_per_evaluation
     phase_times = time_phases(trainer, carry, num_chunks) if phases else None
-    return {"task": task_name, "seeds": num_seeds, "alpha": alpha, "num_envs": config.num_envs,
+    num_runs = num_seeds * len(alphas)
+    return {"task": task_name, "seeds": num_seeds, "alphas": alphas, "runs": num_runs, "num_envs": config.num_envs,
             "vae_conv_implementation": conv_implementation,
             "env_steps_per_chunk_per_run": steps, "sac_updates_per_chunk_per_run": updates,
             "sac_batch_size": config.sac_batch_size, "vae_batches_per_chunk": config.vae_schedule.skew_batches,
             "replay_capacity": config.replay_capacity, "full_buffer": full_buffer, "compile_s": compile_s, "chunk_s": times,
-            "median_chunk_s": median, "env_steps_per_s": steps * num_seeds / median,
-            "sac_updates_per_s": updates * num_seeds / median, "phases": phase_times}
+            "median_chunk_s": median, "env_steps_per_s": steps * num_runs / median,
+            "sac_updates_per_s": updates * num_runs / median, "phases": phase_times}
 
 
 def time_phases(trainer, carry, num_repeats: int) -> dict:
@@ -120,7 +124,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--seeds", type=int, nargs="+", default=[1, 8])
     parser.add_argument("--chunks", type=int, default=3, help="timed chunks per configuration (after 1 warm-up)")
     parser.add_argument("--num-envs", type=int, default=None, help="envs per run (paper: 1)")
-    parser.add_argument("--alpha", type=float, default=-0.5)
+    parser.add_argument("--alpha", type=float, nargs="+", default=[-0.5],
+                        help="the alpha axis (e.g. -0.5 0: Skew-Fit and RIG, the experiments' program shape)")
     parser.add_argument("--empty-buffer", action="store_true",
                         help="start from an empty replay buffer (default: every slot counts as written, so each "
                              "refresh encodes and scores all of them, as late in a long run)")
@@ -134,8 +139,8 @@ def main(argv=None) -> dict:
     args = parser.parse_args(argv)
     if args.chunks < 1 or min(args.seeds) < 1:
         parser.error(f"--chunks={args.chunks} and every --seeds value {args.seeds} must be >= 1")
-    if not -1.0 <= args.alpha <= 0.0:
-        parser.error(f"--alpha={args.alpha} is outside [-1, 0]")
+    if any(not -1.0 <= alpha <= 0.0 for alpha in args.alpha) or len(set(args.alpha)) != len(args.alpha):
+        parser.error(f"--alpha={args.alpha} must be distinct values in [-1, 0]")
     settings = runtime.configure_jax(args.matmul_precision)  # every S is a new shape: no cache hit
     os.makedirs(args.out, exist_ok=True)
     results = []
@@ -143,7 +148,8 @@ def main(argv=None) -> dict:
         result = bench_one(args.task, num_seeds, args.chunks, args.num_envs, args.alpha,
                            not args.empty_buffer, args.replay_capacity, args.phases, conv_implementation)
         results.append(result)
-        print(f"[bench_learner] {args.task} convs={conv_implementation} S={num_seeds}: compile {result['compile_s']:.1f}s, chunk "
+        print(f"[bench_learner] {args.task} convs={conv_implementation} alphas={args.alpha} S={num_seeds} "
+              f"E={result['num_envs']}: compile {result['compile_s']:.1f}s, chunk "
               f"{result['median_chunk_s']:.2f}s (median of {args.chunks}) -> {result['env_steps_per_s']:,.0f} env "
               f"steps/s, {result['sac_updates_per_s']:,.0f} SAC updates/s (batch {result['sac_batch_size']})",
               flush=True)

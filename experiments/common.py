@@ -6,17 +6,20 @@ command line, the host loop and the outputs:
 
     python -m experiments.<task> --out DIR [--preset paper|quick] [--seeds N]
                                  [--alpha A [A ...]] [--env-steps N] [--resume DIR]
+                                 [--protocol paper|release ...]   (image tasks: experiments.protocol)
 
 Every (alpha, seed) run trains in ONE jitted program (`skewfit_jax.learner`); the host
 calls it once per evaluation period ("chunk") and only logs, plots and checkpoints.
 Writes to DIR:
     args.json          the arguments (what --resume re-reads)
-    metrics.jsonl      one line per evaluation and run: chunk, env_steps, seed, alpha,
-                       every evaluation metric and the chunk's mean training metrics
+    metrics.jsonl      one line per chunk and run: chunk, env_steps, seed, alpha, evaluated,
+                       every evaluation metric (chunks after the pre-collection) and the
+                       chunk's mean training and exploration metrics (train/...)
     summary.json       final metrics per alpha and seed, wall and compile time, configs
     learning_curve.png headline metric vs env steps, mean ± std over seeds, a line per alpha
     eval_metrics.png   every evaluation metric, same layout
-    goal_samples.png   goals sampled from each alpha's final p_phi (paper Figs. 8 / 12)
+    goal_samples.png   goals sampled from each alpha's final p_phi (paper Figs. 11-13)
+    exploration_pickups.png  cumulative pickups during exploration (Pickup; paper Fig. 5)
     goal_samples.npy   those samples, [A, S, n, *obs] (summary.json and this come first)
     checkpoints/       the whole carry (orbax), every --checkpoint-every chunks, at the
                        end and on Ctrl-C; `--resume DIR` continues bit-identically
@@ -57,7 +60,9 @@ class Task:
     headline_metric: str
     plot_goal_samples: Callable[[str, np.ndarray, list[float]], None]
     buffer_metrics: Callable | None = None
+    eval_goal_sampler: Callable | None = None
     num_goal_samples: int = 16
+    protocol: dict | None = None
     notes: dict = dataclasses.field(default_factory=dict)
 
 
@@ -86,7 +91,8 @@ def build_parser(task_name: str, description: str, default_alphas: list[float]) 
 
 
 def add_image_task_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """The conv-VAE options of the image tasks (door, pusher, pickup)."""
+    """The conv-VAE options and the protocol switch of the image tasks (door, pusher, pickup)."""
+    from experiments import protocol
     from skewfit_jax import vae_conv
 
     parser.add_argument("--vae-loss", default="release_as_run", choices=list(vae_conv.LOSS_CONVENTIONS),
@@ -94,8 +100,7 @@ def add_image_task_arguments(parser: argparse.ArgumentParser) -> argparse.Argume
                              "release computed on PyTorch 0.4.1 (squared error summed over batch and pixels); "
                              "per_pixel_mean = the release's code as it reads today (collapses at beta 20)")
     parser.add_argument("--beta", type=float, default=None, help="VAE KL weight (default: the task's, SPEC §1.6)")
-    parser.add_argument("--vae-decoder-output", default="sigmoid", choices=list(vae_conv.DECODER_OUTPUTS),
-                        help="sigmoid (default) or clamp (the release: linear output clipped to [0, 1])")
+    protocol.add_protocol_arguments(parser)
     parser.add_argument("--vae-conv-implementation", default="matmul", choices=list(vae_conv.CONV_IMPLEMENTATIONS),
                         help="matmul (default: strided slices + matrix products, skewfit_jax/conv_layers.py) or "
                              "lax (flax nn.Conv / nn.ConvTranspose: cuDNN grouped convs under the runs' vmap); "
@@ -163,12 +168,14 @@ def _jsonable(value):
     return repr(value)
 
 
-def _rows(chunk: int, env_steps: int, alphas, num_seeds: int, evaluation: dict, train: dict) -> list[dict]:
+def _rows(chunk: int, env_steps: int, alphas, num_seeds: int, evaluation: dict | None, train: dict) -> list[dict]:
+    """One row per run; `evaluated` False (and no evaluation fields) for a pre-collection chunk."""
     rows = []
     for a, alpha in enumerate(alphas):
         for s in range(num_seeds):
-            row = {"chunk": chunk, "env_steps": env_steps, "seed": s, "alpha": alpha}
-            row.update({name: _jsonable(float(v[a, s])) for name, v in sorted(evaluation.items())})
+            row = {"chunk": chunk, "env_steps": env_steps, "seed": s, "alpha": alpha,
+                   "evaluated": evaluation is not None}
+            row.update({name: _jsonable(float(v[a, s])) for name, v in sorted((evaluation or {}).items())})
             row.update({f"train/{name}": _jsonable(float(v[a, s])) for name, v in sorted(train.items())})
             rows.append(row)
     return rows
@@ -186,7 +193,10 @@ def _read_rows(path: str) -> list[dict]:
         return [json.loads(line) for line in f if line.strip()]
 
 
-def _check_finite(train: dict, chunk: int) -> None:
+def _check_finite(train: dict, chunk: int, fewest_valid_slots: float | None = None) -> None:
+    if fewest_valid_slots is not None and fewest_valid_slots < 1:
+        raise FloatingPointError(f"chunk {chunk}: a skew refresh found no valid slot (the skewed distribution "
+                                 "is empty); its weights must not be used")
     bad = train.get("skew_nonfinite_log_density")
     if bad is not None and np.nan_to_num(bad).max() > 0:
         raise FloatingPointError(f"chunk {chunk}: {np.nan_to_num(bad).max():.0f} non-finite log-densities in the "
@@ -241,7 +251,8 @@ def run(task: Task, args, settings: dict) -> dict:
     metrics_path = os.path.join(out, "metrics.jsonl")
     tag = f"[{task.name}]"
 
-    trainer = learner.make_train(config, task.env, task.model, task.sac_config, task.eval_goals, task.buffer_metrics)
+    trainer = learner.make_train(config, task.env, task.model, task.sac_config, task.eval_goals, alphas,
+                                 buffer_metrics=task.buffer_metrics, eval_goal_sampler=task.eval_goal_sampler)
     buffer_bytes = replay.replay_memory_bytes(trainer.replay_config)
     print(f"{tag} preset={args.preset} alphas={alphas} seeds={num_seeds} env_steps/run={task.total_env_steps} "
           f"({num_chunks} chunks of {steps_per_chunk}) E={config.num_envs} backend={settings['backend']}", flush=True)
@@ -255,7 +266,7 @@ def run(task: Task, args, settings: dict) -> dict:
         step = checkpoint.latest_step(checkpoint_dir)
         if step is None:
             raise SystemExit(f"--resume {out}: no checkpoint in {checkpoint_dir}")
-        target = jax.eval_shape(lambda key: trainer.init(key, alphas, num_seeds), init_key)
+        target = jax.eval_shape(lambda key: trainer.init(key, num_seeds), init_key)
         carry, metadata = checkpoint.restore_checkpoint(checkpoint_dir, step, target)
         start_chunk, wall_before = int(metadata["completed_chunks"]), float(metadata["wall_seconds"])
         kept = [row for row in _read_rows(metrics_path) if row["chunk"] <= start_chunk]
@@ -263,18 +274,21 @@ def run(task: Task, args, settings: dict) -> dict:
             f.write("".join(json.dumps(row) + "\n" for row in kept))
         print(f"{tag} resumed from {checkpoint_dir}/{step}: {start_chunk}/{num_chunks} chunks done", flush=True)
     else:
-        carry = trainer.init(init_key, alphas, num_seeds)
+        carry = trainer.init(init_key, num_seeds)
         if os.path.exists(metrics_path):
             os.remove(metrics_path)
 
     t_compile = time.perf_counter()
     run_chunk = trainer.run_chunk.lower(carry).compile()
-    evaluate = trainer.evaluate.lower(carry).compile() if not resuming else None
+    # The untrained policy is evaluated at env step 0 (chunk 0), unless a pre-collection comes
+    # first: its last chunk's evaluation (nothing trained yet) is the untrained one then.
+    evaluate_untrained = not resuming and config.pre_collection_env_steps == 0
+    evaluate = trainer.evaluate.lower(carry).compile() if evaluate_untrained else None
     compile_seconds = time.perf_counter() - t_compile
     print(f"{tag} compiled in {compile_seconds:.1f}s", flush=True)
 
     t_start = time.perf_counter()
-    if not resuming:  # the untrained policy, at env step 0 (chunk 0)
+    if evaluate_untrained:
         carry, evaluation = evaluate(carry)
         evaluation = {k: np.asarray(v) for k, v in jax.device_get(evaluation).items()}
         _append_rows(metrics_path, _rows(0, 0, alphas, num_seeds, evaluation, {}))
@@ -287,10 +301,13 @@ def run(task: Task, args, settings: dict) -> dict:
                                    {"completed_chunks": completed_chunks, "wall_seconds": wall,
                                     "env_steps": completed_chunks * steps_per_chunk}, keep=2)
 
-    def record(chunk_index: int, outputs) -> tuple[dict, int]:
-        """Write the chunk's rows; returns (evaluation, SAC updates per run in the chunk)."""
+    def record(chunk_index: int, outputs) -> tuple[dict | None, int]:
+        """Write the chunk's rows; returns (evaluation or None, SAC updates per run in the chunk)."""
         train, evaluation = learner.summarise_chunk(outputs)
-        _check_finite(train, chunk_index + 1)
+        valid_slots = np.asarray(jax.device_get(outputs.iteration_metrics["skew_valid_slots"]))
+        skewed = np.asarray(jax.device_get(outputs.phase_flags["skew"]), bool)
+        measured = valid_slots[skewed][np.isfinite(valid_slots[skewed])]
+        _check_finite(train, chunk_index + 1, float(measured.min()) if measured.size else None)
         env_steps = int(outputs.clock.env_steps)
         _append_rows(metrics_path, _rows(chunk_index + 1, env_steps, alphas, num_seeds, evaluation, train))
         return evaluation, int(np.sum(jax.device_get(outputs.phase_flags["sac"]))) * config.sac_updates_per_iteration
@@ -312,8 +329,10 @@ def run(task: Task, args, settings: dict) -> dict:
             done_here = completed - start_chunk
             eta = elapsed / done_here * (num_chunks - completed)
             throughput = steps_per_chunk * num_runs / chunk_seconds
+            headline = ("pre-collection (no training, no evaluation)" if evaluation is None else
+                        f"{task.headline_metric}: {_format_eval(evaluation, task.headline_metric, alphas)}")
             print(f"{tag} chunk {completed}/{num_chunks} env steps {completed * steps_per_chunk}/{task.total_env_steps}"
-                  f" | {task.headline_metric}: {_format_eval(evaluation, task.headline_metric, alphas)}"
+                  f" | {headline}"
                   f" | {throughput:,.0f} env steps/s ({num_runs} runs), "
                   f"{sac_updates * num_runs / chunk_seconds:,.0f} SAC updates/s"
                   f" | elapsed {elapsed:.0f}s eta {eta:.0f}s", flush=True)
@@ -344,6 +363,9 @@ def run(task: Task, args, settings: dict) -> dict:
     np.save(os.path.join(out, "goal_samples.npy"), np.asarray(samples))
     plot_curves(out, task, rows, alphas)
     task.plot_goal_samples(os.path.join(out, "goal_samples.png"), np.asarray(samples), alphas)
+    if any("train/exploration_final_episode_pickup" in row for row in rows):
+        plot_exploration_pickups(os.path.join(out, "exploration_pickups.png"), rows, alphas,
+                                 config.iterations_per_evaluation)
     print(f"{tag} final {task.headline_metric}: "
           + ", ".join(f"α={k} {v['mean']:.4f}±{v['std']:.4f}" for k, v in summary["final_headline"].items())
           + f" | wall {wall_seconds:.1f}s + compile {compile_seconds:.1f}s | wrote {out}", flush=True)
@@ -352,7 +374,7 @@ def run(task: Task, args, settings: dict) -> dict:
 
 def make_summary(task: Task, args, rows, alphas, num_seeds, wall_seconds, compile_seconds, settings, buffer_bytes,
                  trainer) -> dict:
-    last_chunk = max(row["chunk"] for row in rows)
+    last_chunk = max(row["chunk"] for row in rows if row.get("evaluated", True))
     final = [row for row in rows if row["chunk"] == last_chunk]
     eval_names = sorted(k for k in final[0] if k.startswith("final_") or k.startswith("buffer_"))
     per_run = {}
@@ -362,7 +384,8 @@ def make_summary(task: Task, args, rows, alphas, num_seeds, wall_seconds, compil
     for alpha in alphas:
         values = np.array([row[task.headline_metric] for row in final if row["alpha"] == alpha], np.float64)
         headline[f"{alpha:g}"] = {"mean": float(values.mean()), "std": float(values.std()), "per_seed": values.tolist()}
-    untrained = [row for row in rows if row["chunk"] == 0]
+    first_evaluated = min(row["chunk"] for row in rows if row.get("evaluated", True))
+    untrained = [row for row in rows if row["chunk"] == first_evaluated]
     return {
         "task": task.name,
         "preset": args.preset,
@@ -383,6 +406,7 @@ def make_summary(task: Task, args, rows, alphas, num_seeds, wall_seconds, compil
         "learner_config": _jsonable(task.learner_config),
         "sac_config": _jsonable(task.sac_config),
         "observation_model": task.model.name,
+        "protocol": task.protocol,
         "env_config": _jsonable(task.env.config),
         "notes": task.notes,
     }
@@ -434,6 +458,38 @@ def plot_curves(out: str, task: Task, rows: list[dict], alphas) -> None:
     plt.close(fig)
 
 
+def cumulative_exploration_pickups(rows: list[dict], alpha: float, iterations_per_chunk: int):
+    """(env steps [T], pickups [S, T]): exploration episodes with the object lifted, summed
+    over the chunks so far (paper Fig. 5), per seed."""
+    mine = [r for r in rows if r["alpha"] == alpha and r.get("train/exploration_final_episode_pickup") is not None]
+    steps = sorted({r["env_steps"] for r in mine})
+    seeds = sorted({r["seed"] for r in mine})
+    per_chunk = np.array([[next(r["train/exploration_final_episode_pickup"] * r["train/exploration_episodes"]
+                                * iterations_per_chunk for r in mine if r["env_steps"] == s and r["seed"] == seed)
+                           for s in steps] for seed in seeds])
+    return np.array(steps), np.cumsum(per_chunk, axis=1)
+
+
+def plot_exploration_pickups(path: str, rows: list[dict], alphas, iterations_per_chunk: int) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.5, 4))
+    for alpha in alphas:
+        steps, pickups = cumulative_exploration_pickups(rows, alpha, iterations_per_chunk)
+        mean, std = pickups.mean(0), pickups.std(0)
+        ax.plot(steps, mean, label=_alpha_label(alpha))
+        ax.fill_between(steps, mean - std, mean + std, alpha=0.25)
+    ax.set_xlabel("env steps")
+    ax.set_ylabel("cumulative pickups during exploration")
+    ax.set_title("exploration episodes with the object lifted (paper Fig. 5)\n(mean ± std over seeds)", fontsize=10)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def plot_image_goal_samples(path: str, samples: np.ndarray, alphas) -> None:
     """samples [A, S, n, 48, 48, 3] uint8 -> one row of seed-0 samples per alpha."""
     import matplotlib
@@ -480,66 +536,123 @@ class ImageTaskSettings:
     goal_source: str
     epochs: int
     headline_metric: str
+    release_eval_episodes: int = 10
+    release_eval_goals: str = "sample"  # "sample" from a presampled set, or "fresh" from the env
+    release_eval_set_size: int = 1000
 
 
-def image_task_configs(settings: ImageTaskSettings, preset: str, num_envs: int | None):
-    """(LearnerConfig, SACConfig, density options, total_env_steps) for a preset.
+FIXED_EVAL_EPISODES = {"paper": 10, "quick": 4}
+FIXED_EVAL_SET_SIZE = 100
 
-    paper: 1 env, an iteration = one epoch (500 exploration steps), evaluation every epoch
-      on 10 goals, SAC 400-300 / batch 1024 / 2 updates per step / first update after 10K
-      steps, VAE batch 128 on the paper's schedule, replay 100K, density K = 10,
-      `epochs` × 500 env steps.
+
+def image_task_configs(settings: ImageTaskSettings, preset: str, num_envs: int | None, protocol_settings=None):
+    """(LearnerConfig, SACConfig, density options, total_env_steps) for a preset and protocol.
+
+    paper: 1 env, an iteration = one epoch (500 exploration steps), evaluation every epoch,
+      SAC 400-300 / batch 1024 / 2 updates per step / first update after 10K steps, VAE
+      batch 128 on the protocol's schedule, replay 100K, density K = 10, `epochs` × 500 env
+      steps after the protocol's pre-collection.
     quick: CPU-sized smoke run: 2 envs (Door: 5 envs of one 100-step episode), one
       500-step iteration per evaluation, 3,000 env steps, SAC 64-64 / batch 64 / 1 update
       per step / first update after 1,000 steps, VAE batch 32 with 60 MLE batches for 2
-      epochs then 25 skewed batches, replay 4,000, density K = 2.
+      epochs then 25 skewed batches, replay 4,000, density K = 2. The release's timeline
+      shrinks with it: 500 pre-collection steps, skewed weights from epoch 4.
+    Evaluation "fixed": `FIXED_EVAL_EPISODES` episodes on envs of their own over 100 goals in
+    turn; "release": the task's release protocol (`ImageTaskSettings.release_eval_*`), on
+    the exploration envs for a reset-free task.
     """
+    from experiments import protocol as protocol_lib
+
+    protocol_settings = protocol_settings or protocol_lib.PAPER
     horizon = settings.episode_length
     if preset == "paper":
         envs = num_envs or 1
         episodes = max(1, 500 // (envs * horizon))
+        pre_collection = protocol_settings.pre_collection_steps
+        if protocol_settings.vae_schedule == "release":
+            schedule = learner_config.release_schedule(settings.name)
+        else:
+            schedule = learner_config.paper_schedule(settings.vae_schedule_number)
         config = LearnerConfig(
             num_envs=envs, episode_length=horizon, episodes_per_iteration=episodes, iterations_per_evaluation=1,
             replay_capacity=100_000 - 100_000 % envs, sac_batch_size=1024, sac_updates_per_env_step=2,
             sac_updates_per_block=100, min_env_steps_before_training=10_000, goal_source=settings.goal_source,
-            vae_batch_size=128, vae_schedule=learner_config.paper_schedule(settings.vae_schedule_number),
-            num_eval_envs=10, encode_chunk_size=1024)
-        return config, SACConfig(), {"num_latent_samples": 10, "density_chunk_size": 1024}, settings.epochs * 500
-    if preset == "quick":
+            vae_batch_size=128, vae_schedule=schedule, num_eval_envs=FIXED_EVAL_EPISODES["paper"],
+            encode_chunk_size=1024, pre_collection_env_steps=pre_collection)
+        sac_config = SACConfig()
+        density = {"num_latent_samples": 10, "density_chunk_size": 1024}
+        total = pre_collection + settings.epochs * 500
+    elif preset == "quick":
         envs = num_envs or (5 if horizon == 100 else 2)
         episodes = max(1, 500 // (envs * horizon))
+        pre_collection = 500 if protocol_settings.pre_collection_steps else 0
+        schedule = learner_config.VAESchedule(epoch_env_steps=500, mle_epochs=2, mle_batches=60, skew_batches=25)
+        if protocol_settings.vae_schedule == "release":
+            schedule = dataclasses.replace(schedule, skew_start_epoch=4, slow_epoch_phase=1)
         config = LearnerConfig(
             num_envs=envs, episode_length=horizon, episodes_per_iteration=episodes, iterations_per_evaluation=1,
             replay_capacity=4_000 - 4_000 % envs, sac_batch_size=64, sac_updates_per_env_step=1,
             sac_updates_per_block=100, min_env_steps_before_training=1_000, goal_source=settings.goal_source,
-            vae_batch_size=32,
-            vae_schedule=learner_config.VAESchedule(epoch_env_steps=500, mle_epochs=2, mle_batches=60,
-                                                    skew_batches=25),
-            num_eval_envs=4, encode_chunk_size=256)
+            vae_batch_size=32, vae_schedule=schedule, num_eval_envs=FIXED_EVAL_EPISODES["quick"],
+            encode_chunk_size=256, pre_collection_env_steps=pre_collection)
         sac_config = SACConfig(policy_hidden_sizes=(64, 64), q_hidden_sizes=(64, 64))
-        return config, sac_config, {"num_latent_samples": 2, "density_chunk_size": 256}, 3_000
-    raise ValueError(f"preset={preset!r} must be 'paper' or 'quick'")
+        density = {"num_latent_samples": 2, "density_chunk_size": 256}
+        total = pre_collection + 3_000
+    else:
+        raise ValueError(f"preset={preset!r} must be 'paper' or 'quick'")
+    config = dataclasses.replace(config, relabel_goal_source=protocol_settings.relabel_goals,
+                                 rollout_goal_images=protocol_settings.rollout_goal_images)
+    if protocol_settings.evaluation == "release":
+        on_exploration = settings.name == "door"  # reset-free: the release evaluates on the exploration env
+        episodes_per_eval = settings.release_eval_episodes
+        if on_exploration:  # whole rounds of one episode per exploration env
+            episodes_per_eval = int(math.ceil(episodes_per_eval / config.num_envs)) * config.num_envs
+        config = dataclasses.replace(config, num_eval_envs=episodes_per_eval, eval_on_exploration_envs=on_exploration,
+                                     eval_goal_order=settings.release_eval_goals)
+    sac_config = dataclasses.replace(sac_config, soft_target_entropy=protocol_settings.soft_target_entropy == "on")
+    density["density_estimator"] = protocol_settings.density_estimator
+    return config, sac_config, density, total
 
 
 def build_image_task(settings: ImageTaskSettings, env_class, env_config_class, args) -> Task:
+    from experiments import protocol as protocol_lib
     from skewfit_jax import observation_models, vae_conv
     from skewfit_jax.eval_goals import make_eval_goal_set
 
-    config, sac_config, density, total_env_steps = image_task_configs(settings, args.preset, args.num_envs)
+    protocol_settings = protocol_lib.resolve(args)
+    config, sac_config, density, total_env_steps = image_task_configs(settings, args.preset, args.num_envs,
+                                                                      protocol_settings)
+    if getattr(args, "pre_collection_steps", None) is not None:  # an explicit flag wins over the preset's scaling
+        total_env_steps += args.pre_collection_steps - config.pre_collection_env_steps
+        config = dataclasses.replace(config, pre_collection_env_steps=args.pre_collection_steps)
     config = override_learner_config(config, args)
     env = env_class(env_config_class(episode_length=config.episode_length))
     beta = settings.beta if getattr(args, "beta", None) is None else args.beta
     loss_convention = getattr(args, "vae_loss", "release_as_run")
     vae_config = vae_conv.ConvVAEConfig(latent_dim=settings.latent_dim, beta=beta, loss_convention=loss_convention,
-                                        decoder_output=getattr(args, "vae_decoder_output", "sigmoid"),
+                                        decoder_output=protocol_settings.vae_decoder_output,
                                         conv_implementation=getattr(args, "vae_conv_implementation", "matmul"))
     model = observation_models.make_conv_observation_model(vae_config, **density)
-    eval_goals = make_eval_goal_set(env, jax.random.PRNGKey(10_000 + args.seed), 100)
+    eval_goal_sampler = None
+    if config.eval_goal_order == "fresh":
+        eval_goal_sampler = env.sample_goal
+        eval_set_size = 1
+        eval_note = f"{config.num_eval_envs} fresh goals per evaluation from the env's goal sampler"
+    elif config.eval_goal_order == "sample":
+        eval_set_size = settings.release_eval_set_size if args.preset == "paper" else FIXED_EVAL_SET_SIZE
+        eval_note = (f"{config.num_eval_envs} goals per evaluation drawn with replacement from {eval_set_size} "
+                     f"presampled{', on the exploration envs' if config.eval_on_exploration_envs else ''}")
+    else:
+        eval_set_size = FIXED_EVAL_SET_SIZE
+        eval_note = f"{eval_set_size} goals from the env's evaluation sampler, cycled {config.num_eval_envs} per evaluation"
+    eval_goals = make_eval_goal_set(env, jax.random.PRNGKey(10_000 + args.seed), eval_set_size)
     return Task(
         name=settings.name, env=env, model=model, learner_config=config, sac_config=sac_config,
         eval_goals=eval_goals, total_env_steps=args.env_steps or total_env_steps,
         headline_metric=settings.headline_metric, plot_goal_samples=plot_image_goal_samples,
+        eval_goal_sampler=eval_goal_sampler,
+        protocol={**protocol_lib.as_record(protocol_settings, args),
+                  "pre_collection_steps": config.pre_collection_env_steps},
         notes={"paper_settings": _jsonable(settings), "vae_config": _jsonable(vae_config), "density": density,
-               "vae_loss_convention": loss_convention,
-               "eval_goals": "100 goals from the env's evaluation sampler, cycled num_eval_envs per evaluation"},
+               "vae_loss_convention": loss_convention, "eval_goals": eval_note},
     )

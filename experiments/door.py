@@ -1,4 +1,4 @@
-"""Skew-Fit vs RIG on Visual Door (paper Fig. 5 / 10a; SPEC §1.6, §2).
+"""Skew-Fit vs RIG on Visual Door (paper Fig. 2, α sweep Fig. 10a; SPEC §1.6, §2).
 
     python -m experiments.door --out results/door [--preset quick] [--seeds 3] [--alpha -0.5 0]
 
@@ -13,7 +13,8 @@ from experiments import common
 
 SETTINGS = common.ImageTaskSettings(
     name="door", episode_length=100, beta=20.0, latent_dim=16, alpha=-0.5, vae_schedule_number=1,
-    goal_source="skewed_buffer", epochs=170, headline_metric="final_angle_difference")
+    goal_source="skewed_buffer", epochs=170, headline_metric="final_angle_difference",
+    release_eval_episodes=5, release_eval_goals="sample", release_eval_set_size=1000)
 
 
 def build_task(args) -> common.Task:

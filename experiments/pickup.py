@@ -1,4 +1,4 @@
-"""Skew-Fit vs RIG on Visual Pickup (paper Fig. 5; SPEC §1.6, §2).
+"""Skew-Fit vs RIG on Visual Pickup (paper Fig. 2, exploration pickups Fig. 5; SPEC §1.6, §2).
 
     python -m experiments.pickup --out results/pickup [--preset quick] [--seeds 3] [--alpha -1 0]
 
@@ -13,7 +13,8 @@ from experiments import common
 
 SETTINGS = common.ImageTaskSettings(
     name="pickup", episode_length=50, beta=30.0, latent_dim=16, alpha=-1.0, vae_schedule_number=2,
-    goal_source="skewed_buffer", epochs=750, headline_metric="final_object_distance")
+    goal_source="skewed_buffer", epochs=750, headline_metric="final_object_distance",
+    release_eval_episodes=10, release_eval_goals="sample", release_eval_set_size=500)
 
 
 def build_task(args) -> common.Task:

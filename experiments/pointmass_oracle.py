@@ -41,7 +41,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--seeds", type=int, default=3)
     p.add_argument("--alphas", type=float, nargs="+", default=[-0.5, 0.0], help="skew exponents in [-1, 0]; 0 = MLE")
     p.add_argument("--num-states", type=int, default=10_000, help="states collected per iteration (paper: 10,000)")
-    p.add_argument("--buffer-capacity", type=int, default=100_000, help="FIFO of visited states the model is fit on")
+    p.add_argument("--buffer-capacity", type=int, default=10_000,
+                   help="states the model is fit on: 10,000 = this iteration's (the paper, Eq. 2 / E.3; default); "
+                        "a multiple keeps a FIFO of that many iterations' states (100,000: the last 10)")
     p.add_argument("--epochs", type=int, default=100, help="epochs of VAE training per iteration (paper: 100)")
     p.add_argument("--batch-size", type=int, default=500, help="VAE batch size (paper: 500)")
     p.add_argument("--latent-dim", type=int, default=16)

@@ -1,4 +1,4 @@
-"""Skew-Fit vs RIG on Visual Pusher (paper Fig. 5 / 10b; SPEC §1.6, §2).
+"""Skew-Fit vs RIG on Visual Pusher (paper Fig. 2, α sweep Fig. 10b; SPEC §1.6, §2).
 
     python -m experiments.pusher --out results/pusher [--preset quick] [--seeds 3] [--alpha -1 0]
 
@@ -13,7 +13,8 @@ from experiments import common
 
 SETTINGS = common.ImageTaskSettings(
     name="pusher", episode_length=50, beta=20.0, latent_dim=4, alpha=-1.0, vae_schedule_number=2,
-    goal_source="prior", epochs=1000, headline_metric="final_puck_distance")
+    goal_source="prior", epochs=1000, headline_metric="final_puck_distance",
+    release_eval_episodes=10, release_eval_goals="fresh")
 
 
 def build_task(args) -> common.Task:

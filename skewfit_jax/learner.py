@@ -1,64 +1,72 @@
 """The fused Skew-Fit learner: rollout → render → encode → replay → SAC → VAE → skew, in one jit.
 
-`make_train(config, env, model, sac_config, eval_goals)` closes over static settings and
-returns pure functions of ONE carry pytree (`LearnerCarry`):
+`make_train(config, env, model, sac_config, eval_goals, alphas)` closes over static settings
+and returns pure functions of ONE carry pytree (`LearnerCarry`):
 
-    carry = trainer.init(rng, alphas [A], num_seeds S)        leaves [A, S, ...] + a shared Clock
+    carry = trainer.init(rng, num_seeds S)                     leaves [A, S, ...] + a shared Clock
     carry, out = trainer.run_chunk(carry)                      (jitted, carry donated)
         lax.scan over `iterations_per_evaluation` iterations of every run, then one evaluation
     carry, evaluation = trainer.evaluate(carry)                (jitted, carry donated)
 
-One ITERATION of one run (`learner_config` module docstring has the counts):
-  1. rollout: E envs × `episodes_per_iteration` episodes × H steps (`lax.scan`); at every
-     step the observation (image rendered inside env.step, or the 2-D state) is encoded
-     (z_obs = encoder mean), the stochastic policy acts on (z_obs, z_goal), and the frame,
-     action, z_obs and z_goal are written to the replay buffer; after H steps the final
-     frame is written (H + 1 frames per episode) and the next episode begins with new goals
-     per env from the configured source (`goal_source`): the skewed buffer (latents of
-     buffer slots drawn from p_skewed) or the VAE prior.
-  2. SAC: `sac_updates_per_env_step` updates per env step, as `sac_update_block` over
-     presampled [k, B] blocks of relabelled batches (20 % rollout goal, 50 % sampled goal
-     from the same source as exploration, 30 % future state of the same episode; reward
-     −‖z_goal − z_next‖ recomputed per batch from the buffer's current latents), once the
-     run has `min_env_steps_before_training` env steps. RL transitions are uniform.
-  3. VAE (when the paper's schedule says so, `learner_config.VAESchedule`): Adam steps on
-     batches from the goal-sampling distribution (uniform over the written slots during
-     the MLE epochs, p_skewed after), then the latents of every written slot are re-encoded
-     and the skew weights p̂^alpha over the (now scored) slots and their CDF are recomputed
-     (only written slots are processed: `replay.map_written_slots`); slots written after
-     this refresh have weight 0 until the next one.
+The phases below are module-level pure functions of a `LearnerSpec` (the static settings)
+and one run's state; `iterate_all` is one iteration of every run.
 
-Goal-sampling distribution over buffer slots (exploration goals, relabelled goals, VAE
-batches): p_skewed (the CDF cached at the last refresh) when the last refresh computed
-skewed weights AND alpha != 0; otherwise uniform over every written slot. alpha = 0 is
-therefore exactly RIG: uniform everywhere, the density never enters.
-The very first goals (nothing written yet) come from the prior; that is the only use of
-the prior under `goal_source="skewed_buffer"`.
+One ITERATION of one run (`learner_config` module docstring has the counts):
+  1. rollout (`run_episode`): E envs × `episodes_per_iteration` episodes × H steps
+     (`lax.scan`). Each episode starts by drawing one goal per env from the configured
+     source (`exploration_goals`): the skewed buffer (latents of buffer slots drawn from
+     p_skewed) or the VAE prior. At every step the observation (image rendered inside
+     env.step, or the 2-D state) is encoded (z_obs = encoder mean), the stochastic policy
+     acts on (z_obs, z_goal), and the frame, action and z_obs are written to the replay
+     buffer, the goal latent and the goal's observation once per episode; after H steps
+     the final frame is written (H + 1 frames per episode).
+  2. SAC (`sac_phase`): `sac_updates_per_env_step` updates per env step, as
+     `sac_update_block` over presampled [k, B] blocks of relabelled batches (20 % rollout
+     goal, 50 % sampled goal from `relabel_goal_source`, 30 % future state of the same
+     episode; reward −‖z_goal − z_next‖ recomputed per batch from the buffer's current
+     latents), once the run has `min_env_steps_before_training` env steps and the
+     pre-collection is over. RL transitions are uniform.
+  3. VAE (`train_vae`, when the paper's schedule says so, `learner_config.VAESchedule`):
+     Adam steps on batches from the goal-sampling distribution (uniform over the written
+     slots until skewed weights exist, p_skewed after), then the latents of every written
+     slot AND of every stored episode goal are re-encoded (`replay.refresh_latents`), so
+     every goal latent is in the current encoder's coordinates.
+  4. skew weights (`skew_refresh`, grid level, after a VAE phase from
+     `skew_start_env_steps` on): the density pass p̂ over the (now scored) slots, the
+     weights p̂^alpha and their CDF, for the runs with alpha != 0 only: alpha = 0 never
+     uses them (RIG samples uniformly), so its density pass is not computed at all. Slots
+     written after a refresh have weight 0 until the next one.
+
+Goal-sampling distribution over buffer slots (exploration goals, "exploration" relabelled
+goals, VAE batches): p_skewed (the CDF cached at the last refresh) when the last refresh
+computed skewed weights AND alpha != 0; otherwise uniform over every written slot. alpha = 0
+is therefore exactly RIG: uniform everywhere, the density never enters. Exploration goals
+come from the prior while nothing is written and during the pre-collection (the release).
 
 Vectorisation. Runs (alpha × seed) are `jax.vmap`-ed twice over the leading [A, S] axes;
 alpha is an array in each run, so one program trains Skew-Fit and RIG side by side. The
 schedule lives in a `Clock` that is NOT vmapped (all runs share it: same config, same
 env-step count), so the schedule's `lax.cond`s keep a scalar predicate under vmap and
-really skip the SAC warm-up, the VAE phase and the density pass instead of computing both
-branches and selecting.
+really skip the SAC warm-up, the VAE phase, the density pass and the evaluation instead of
+computing both branches and selecting.
 
-Evaluation (end of every chunk): `num_eval_envs` episodes with the DETERMINISTIC policy on
-goals of the env's evaluation set (goal images encoded by the current encoder), cycling
-through the set in order so every run sees the same goals; the evaluation envs keep their
-own simulator state between evaluations (reset-free tasks stay reset-free). Reported:
-`final_<metric>` = mean over the episodes of the env's metrics at the last step, and
-`final_latent_distance`.
+Evaluation (end of every chunk after the pre-collection): `num_eval_envs` episodes with the
+DETERMINISTIC policy on goals of the evaluation set (goal images encoded by the current
+encoder) in the configured order (`eval_goal_order`), on envs of their own or on the
+exploration envs (`eval_on_exploration_envs`). Reported: `final_<metric>` = mean over the
+episodes of the env's metrics at the last step, and `final_latent_distance`.
 
 Shapes (per run): E envs, H steps, Z latent dim, A action dim, N = replay_capacity slots,
 obs [*O] = [48, 48, 3] uint8 images or [2] float32 states.
     RunState.env_state       GoalEnvState with leading [E]
-    RunState.goal_latents    [E, Z] float32 current exploration goals
-    RunState.eval_env_state  GoalEnvState with leading [num_eval_envs]
-    RunState.replay          ReplayBuffer (C = N / E rows × E envs)
+    RunState.eval_env_state  GoalEnvState with leading [num_eval_envs] (None when the
+                             evaluation runs on the exploration envs)
+    RunState.replay          ReplayBuffer (C = N / E rows × E envs, G episode slots per env)
     RunState.skew_cdf        [N] float32 CDF of p_skewed cached at the last refresh
     RunState.alpha           [] float32
 Per-iteration metrics are scalars per run ([T, A, S] per chunk), with per-iteration phase
-flags [T] saying which groups were measured.
+flags [T] saying which groups were measured (`skew_*` metrics are NaN for alpha = 0 runs,
+which have no density pass).
 """
 
 from __future__ import annotations
@@ -98,7 +106,6 @@ class RunState:
     rng: jax.Array
     alpha: jax.Array
     env_state: Any
-    goal_latents: jax.Array
     eval_env_state: Any
     replay: replay_lib.ReplayBuffer
     skew_cdf: jax.Array
@@ -120,56 +127,478 @@ class ChunkOutputs(NamedTuple):
     iteration_metrics: dict name -> [T, A, S] float32, one value per iteration and run.
     phase_flags: dict group -> [T] bool ("sac", "vae", "skew"): whether the metrics named
       `<group>_*` were measured in that iteration (other groups are always measured).
-    evaluation: dict name -> [A, S] float32, the evaluation at the end of the chunk.
+    evaluation: dict name -> [A, S] float32, the evaluation at the end of the chunk
+      (zeros when `evaluated` is False).
+    evaluated: [] bool, False during the pre-collection (no evaluation ran).
     clock: the Clock after the chunk.
     """
 
     iteration_metrics: Metrics
     phase_flags: dict[str, jax.Array]
     evaluation: Metrics
+    evaluated: jax.Array
     clock: Clock
 
 
 PHASES = ("rollout", "sac", "vae", "refresh", "density", "evaluate")
 
 
+class LearnerSpec(NamedTuple):
+    """Everything static the phases close over (hashable config objects, arrays of the
+    evaluation goal set, and `skewed_rows`: the alpha indices with alpha != 0)."""
+
+    config: LearnerConfig
+    env: Any
+    model: ObservationModel
+    sac_config: SACConfig
+    replay_config: replay_lib.ReplayConfig
+    eval_goals: Goal
+    eval_goal_sampler: Callable[[jax.Array], Goal] | None
+    skewed_rows: tuple[int, ...]
+    buffer_metrics: Callable[[jax.Array, jax.Array], Metrics] | None
+
+
 class Trainer(NamedTuple):
+    spec: LearnerSpec  # the static settings the phases close over (module-level functions take it)
     config: LearnerConfig
     model: ObservationModel
     sac_config: SACConfig
     replay_config: replay_lib.ReplayConfig
-    init: Callable  # (rng, alphas, num_seeds) -> LearnerCarry   (jitted; num_seeds static)
+    alphas: tuple[float, ...]
+    init: Callable  # (rng, num_seeds) -> LearnerCarry   (jitted; num_seeds static)
     run_chunk: Callable  # carry -> (carry, ChunkOutputs)        (jitted, donates carry)
     evaluate: Callable  # carry -> (carry, evaluation [A, S])    (jitted, donates carry)
     sample_goal_observations: Callable  # (carry, rng, n) -> [A, S, n, *O]  (jitted; n static)
-    goal_sampling_cdf: Callable  # (run, clock) -> [N] unnormalised CDF (one run; for tests)
+    goal_sampling_cdf: Callable  # (run, clock) -> [N] unnormalised CDF (one run)
     vae_batches_due: Callable  # (env_steps_before, env_steps_after) -> [] int32
     phases: dict  # name -> carry -> (carry, metrics [A, S]); one phase alone (jitted, for profiling)
 
 
-def vae_batches_due(schedule, max_epoch_ends: int, env_steps_before, env_steps_after):
+# ----------------------------------------------------------------------------- schedule
+
+
+def vae_batches_due(schedule, max_epoch_ends: int, env_steps_before, env_steps_after, epochs_start: int = 0):
     """VAE batches due for the epochs ending in (env_steps_before, env_steps_after]. [] int32.
 
-    Array version of `VAESchedule.batches_at_epoch_end`, summed over at most
-    `max_epoch_ends` (static) epoch ends."""
+    Epoch n (1-based) ends at `epochs_start + n · epoch_env_steps` (epochs_start: the
+    pre-collection). Array version of `VAESchedule.batches_at_epoch_end`, summed over at
+    most `max_epoch_ends` (static) epoch ends."""
     period = schedule.epoch_env_steps
-    first_epoch = env_steps_before // period + 1
+    first_epoch = (env_steps_before - epochs_start) // period + 1
     total = jnp.zeros((), jnp.int32)
     for offset in range(max_epoch_ends):
         epoch = first_epoch + offset
         if schedule.slow_after_epoch is None:
             trains = jnp.ones((), bool)
         else:
-            trains = (epoch <= schedule.slow_after_epoch) | (epoch % schedule.slow_every_epochs == 0)
+            trains = ((epoch <= schedule.slow_after_epoch)
+                      | ((epoch - schedule.slow_epoch_phase) % schedule.slow_every_epochs == 0))
         batches = jnp.where(epoch <= schedule.mle_epochs, schedule.mle_batches,
                             jnp.where(trains, schedule.skew_batches, 0))
-        total = total + jnp.where(epoch * period <= env_steps_after, batches, 0).astype(jnp.int32)
+        ends_in_range = (epoch >= 1) & (epochs_start + epoch * period <= env_steps_after)
+        total = total + jnp.where(ends_in_range, batches, 0).astype(jnp.int32)
     return total
+
+
+def batches_due(spec: LearnerSpec, clock: Clock) -> jax.Array:
+    """[] int32 VAE batches at the end of the iteration that starts at `clock`."""
+    config = spec.config
+    return vae_batches_due(config.vae_schedule, config.max_epoch_ends_per_iteration, clock.env_steps,
+                           clock.env_steps + config.env_steps_per_iteration, config.pre_collection_env_steps)
+
+
+def phase_flags(spec: LearnerSpec, clock: Clock) -> dict[str, jax.Array]:
+    """Which phases the iteration starting at `clock` runs: [] bools "sac", "vae", "skew"."""
+    config = spec.config
+    steps_after = clock.env_steps + config.env_steps_per_iteration
+    vae = batches_due(spec, clock) > 0
+    sac = (steps_after >= config.min_env_steps_before_training) & (steps_after > config.pre_collection_env_steps)
+    return {"sac": sac, "vae": vae, "skew": vae & (steps_after >= config.skew_start_env_steps)}
+
+
+def advance_clock(spec: LearnerSpec, clock: Clock) -> Clock:
+    flags = phase_flags(spec, clock)
+    return clock.replace(
+        iteration=clock.iteration + 1,
+        env_steps=clock.env_steps + spec.config.env_steps_per_iteration,
+        vae_phases=clock.vae_phases + flags["vae"].astype(jnp.int32),
+        skew_weights_ready=jnp.where(flags["vae"], flags["skew"], clock.skew_weights_ready),
+    )
 
 
 def _zeros_like_output(fn, *args):
     """Zeros with the structure, shapes and dtypes of fn(*args) (traced abstractly only)."""
     return jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(fn, *args))
+
+
+def _where_rows(mask, new, old):
+    """Select new where mask [n] holds, row-wise over arrays with a leading [n]."""
+    return jnp.where(mask.reshape(mask.shape + (1,) * (new.ndim - 1)), new, old)
+
+
+# ----------------------------------------------------------------------------- goals
+
+
+def goal_sampling_cdf(run: RunState, clock: Clock, buffer: replay_lib.ReplayBuffer | None = None) -> jax.Array:
+    """[N] unnormalised CDF over buffer slots used for goals and VAE batches (module doc)."""
+    buffer = run.replay if buffer is None else buffer
+    uniform_cdf = skew.monotone_cdf(replay_lib.written_mask(buffer).reshape(-1))
+    use_skew = clock.skew_weights_ready & (run.alpha != 0.0)
+    return jnp.where(use_skew, run.skew_cdf, uniform_cdf)
+
+
+def buffer_goal_latents(buffer, cdf, rng, n: int) -> tuple[jax.Array, jax.Array]:
+    """(latents [n, Z], slot indices [n]) of buffer slots drawn from a goal-sampling CDF [N]."""
+    indices = skew.sample_indices(rng, cdf, n)
+    return replay_lib.flat_latents(buffer)[indices], indices
+
+
+def exploration_goals(spec: LearnerSpec, run: RunState, clock: Clock, buffer, rng, n: int):
+    """(goal latents [n, Z], goal observations [n, *O]) for the episodes about to start."""
+    model, config = spec.model, spec.config
+    prior_key, buffer_key = jax.random.split(rng)
+    prior_latents = model.sample_prior_goals(run.model, prior_key, n)
+    prior_observations = model.decode_goals(run.model, prior_latents)
+    if config.goal_source == "prior":
+        return prior_latents, prior_observations
+    latents, indices = buffer_goal_latents(buffer, goal_sampling_cdf(run, clock, buffer), buffer_key, n)
+    if config.rollout_goal_images == "source":
+        observations = replay_lib.flat_frames(buffer)[indices]
+    else:
+        observations = model.decode_goals(run.model, latents)
+    use_prior = (replay_lib.num_written_slots(buffer) == 0) | (clock.env_steps < config.pre_collection_env_steps)
+    return (jnp.where(use_prior, prior_latents, latents),
+            jnp.where(use_prior, prior_observations, observations))
+
+
+def relabel_goal_sampler(spec: LearnerSpec, run: RunState, clock: Clock) -> Callable[[jax.Array, int], jax.Array]:
+    """(rng, n) -> [n, Z]: the 50 % "sampled" relabelled goals."""
+    if spec.config.relabel_goal_source == "prior" or spec.config.goal_source == "prior":
+        return lambda rng, n: spec.model.sample_prior_goals(run.model, rng, n)
+    cdf = goal_sampling_cdf(run, clock)  # once per SAC phase, not per batch
+    return lambda rng, n: buffer_goal_latents(run.replay, cdf, rng, n)[0]
+
+
+# ----------------------------------------------------------------------------- 1. rollout
+
+
+def run_episode(spec: LearnerSpec, run: RunState, clock: Clock, rng) -> tuple[RunState, Metrics]:
+    """One episode of every exploration env; metrics: the env's metrics at its last step
+    (mean over envs) and the final latent distance to the goal."""
+    config, model, env = spec.config, spec.model, spec.env
+    num_envs, action_dim = config.num_envs, spec.replay_config.action_dim
+    goal_key, step_key = jax.random.split(rng)
+    goal_latents, goal_observations = exploration_goals(spec, run, clock, run.replay, goal_key, num_envs)
+    # The env's own goal is irrelevant to the learner (it acts on latent goals): keep it.
+    env_state = jax.vmap(env.begin_episode)(run.env_state, run.env_state.goal)
+
+    def env_step(carry, inputs):
+        env_state, buffer = carry
+        t, key = inputs
+        observations = env_state.obs  # [E, *O]
+        z_obs = model.encode(run.model, observations)  # [E, Z]
+        actions = policy_action(run.sac.policy_params, z_obs, goal_latents, key, False, spec.sac_config)
+        buffer = replay_lib.add_step(buffer, observations, actions, z_obs, goal_latents, goal_observations,
+                                     jnp.full((num_envs,), t == 0))
+        return (jax.vmap(env.step)(env_state, actions), buffer), None
+
+    (env_state, buffer), _ = jax.lax.scan(
+        env_step, (env_state, run.replay), (jnp.arange(config.episode_length),
+                                            jax.random.split(step_key, config.episode_length)))
+    final_observations = env_state.obs
+    z_final = model.encode(run.model, final_observations)
+    buffer = replay_lib.add_step(buffer, final_observations, jnp.zeros((num_envs, action_dim), jnp.float32),
+                                 z_final, goal_latents, goal_observations, jnp.zeros((num_envs,), bool))
+    metrics = {f"exploration_final_{name}": jnp.mean(value.astype(jnp.float32))
+               for name, value in env_state.metrics.items()}
+    metrics["exploration_final_latent_distance"] = jnp.mean(jnp.linalg.norm(z_final - goal_latents, axis=-1))
+    return run.replace(env_state=env_state, replay=buffer), metrics
+
+
+def rollout(spec: LearnerSpec, run: RunState, clock: Clock, rng) -> tuple[RunState, Metrics]:
+    """`episodes_per_iteration` episodes; metrics averaged over them, plus the episode count."""
+    run, metrics = jax.lax.scan(lambda r, key: run_episode(spec, r, clock, key), run,
+                                jax.random.split(rng, spec.config.episodes_per_iteration))
+    metrics = {name: jnp.mean(value) for name, value in metrics.items()}
+    metrics["exploration_episodes"] = jnp.asarray(spec.config.num_envs * spec.config.episodes_per_iteration,
+                                                  jnp.float32)
+    return run, metrics
+
+
+# ----------------------------------------------------------------------------- 2. SAC
+
+
+def sac_phase(spec: LearnerSpec, run: RunState, clock: Clock, rng) -> tuple[RunState, Metrics]:
+    config = spec.config
+    sampler = relabel_goal_sampler(spec, run, clock)
+    block_size = config.sac_updates_per_block
+
+    def update_block(sac_state, key):
+        batch_key, update_key = jax.random.split(key)
+        batches = jax.vmap(lambda k: replay_lib.sample_rl_batch(
+            run.replay, k, config.sac_batch_size, sampler, config.relabel_fractions))(
+            jax.random.split(batch_key, block_size))  # fields [k, B, ...]
+        block = SACBatch(obs=batches.z_obs, action=batches.action, next_obs=batches.z_next,
+                         goal=batches.z_goal, reward=config.reward_scale * batches.reward)
+        sac_state, metrics = sac_update_block(sac_state, block, update_key)
+        return sac_state, dict(metrics, relabelled_reward=jnp.mean(batches.reward))
+
+    num_blocks = config.sac_updates_per_iteration // block_size
+    sac_state, metrics = jax.lax.scan(update_block, run.sac, jax.random.split(rng, num_blocks))
+    return run.replace(sac=sac_state), {f"sac_{name}": jnp.mean(value) for name, value in metrics.items()}
+
+
+# ----------------------------------------------------------------------------- 3. VAE
+
+
+def train_vae(spec: LearnerSpec, run: RunState, clock: Clock, rng, num_batches) -> tuple[RunState, Metrics]:
+    """`num_batches` Adam steps on batches from the goal-sampling distribution, then the
+    latent refresh of every written slot and every stored episode goal."""
+    config, model = spec.config, spec.model
+    observations = replay_lib.flat_frames(run.replay)  # [N, *O]
+    written = replay_lib.written_mask(run.replay).reshape(-1)
+    model_state = model.prepare_fit(run.model, observations, written)
+    cdf = goal_sampling_cdf(run, clock)
+
+    def train_batch(i, carry):
+        model_state, sums = carry
+        index_key, step_key = jax.random.split(jax.random.fold_in(rng, i))
+        batch = observations[skew.sample_indices(index_key, cdf, config.vae_batch_size)]
+        model_state, metrics = model.train_step(model_state, batch, step_key)
+        return model_state, jax.tree.map(jnp.add, sums, metrics)
+
+    metric_sums = _zeros_like_output(lambda m, b, k: model.train_step(m, b, k)[1], model_state,
+                                     observations[:config.vae_batch_size], rng)
+    model_state, metric_sums = jax.lax.fori_loop(0, num_batches, train_batch, (model_state, metric_sums))
+    metrics = {name if name.startswith("vae_") else f"vae_{name}": value / jnp.maximum(num_batches, 1)
+               for name, value in metric_sums.items()}
+    metrics["vae_batches"] = num_batches.astype(jnp.float32)
+    return refresh_run_latents(spec, run.replace(model=model_state)), metrics
+
+
+def refresh_run_latents(spec: LearnerSpec, run: RunState) -> RunState:
+    buffer = replay_lib.refresh_latents(run.replay, lambda obs: spec.model.encode(run.model, obs),
+                                        spec.config.encode_chunk_size)
+    return run.replace(replay=buffer)
+
+
+# ----------------------------------------------------------------------------- 4. skew weights
+
+
+SKEW_METRICS = ("skew_nonfinite_log_density", "skew_mean_log_density", "skew_effective_sample_fraction",
+                "skew_valid_slots")
+
+
+def _select_rows(tree, rows: tuple[int, ...]):
+    """Leaves [A, ...] -> [len(rows), ...]: a static slice when rows are contiguous."""
+    if rows == tuple(range(rows[0], rows[-1] + 1)):
+        return jax.tree.map(lambda leaf: leaf[rows[0]:rows[-1] + 1], tree)
+    index = np.asarray(rows)
+    return jax.tree.map(lambda leaf: leaf[index], tree)
+
+
+def skew_weights_of(log_density, valid, alpha) -> tuple[jax.Array, Metrics]:
+    """One run: log p̂ [N], valid [N] -> (CDF of p̂^alpha [N], metrics of [])."""
+    log_weights = skew.skew_log_weights(log_density, alpha, valid)
+    weights = jnp.exp(log_weights)
+    num_valid = skew.num_valid_slots(valid)
+    finite_valid = valid & jnp.isfinite(log_density)
+    mean_log_density = jnp.sum(jnp.where(finite_valid, log_density, 0.0)) / jnp.maximum(jnp.sum(finite_valid), 1)
+    metrics = {
+        "skew_nonfinite_log_density": skew.count_nonfinite(log_density, valid).astype(jnp.float32),
+        "skew_mean_log_density": mean_log_density,
+        "skew_effective_sample_fraction": 1.0 / (jnp.maximum(num_valid, 1) * jnp.sum(jnp.square(weights))),
+        "skew_valid_slots": num_valid.astype(jnp.float32),
+    }
+    return skew.skew_cdf(log_weights), metrics
+
+
+def skew_refresh(spec: LearnerSpec, runs: RunState) -> tuple[RunState, Metrics]:
+    """The density pass and p̂^alpha weights of every run with alpha != 0 (grid level:
+    runs [A, S]). The buffers are read one chunk of slots at a time for all those runs
+    together, so nothing of the size of a buffer is copied. Metrics [A, S], NaN on the
+    alpha = 0 rows."""
+    rows = spec.skewed_rows
+    num_alphas, num_seeds = runs.alpha.shape
+    nan_metrics = {name: jnp.full((num_alphas, num_seeds), jnp.nan, jnp.float32) for name in SKEW_METRICS}
+    if not rows:
+        return runs, nan_metrics
+    model = spec.model
+    frames = runs.replay.frames  # [A, S, C, E, *O]
+    flat = frames.reshape((num_alphas, num_seeds, -1) + frames.shape[4:])  # [A, S, N, *O]
+    num_slots = flat.shape[2]
+    size = min(spec.config.encode_chunk_size, num_slots)
+    # Every run has written the same number of slots (one shared schedule).
+    capacity_per_env, num_envs = frames.shape[2], frames.shape[3]
+    num_written = (jnp.minimum(runs.replay.steps_written[0, 0], capacity_per_env) * num_envs).astype(jnp.int32)
+    num_chunks = (num_written + size - 1) // size
+    skewed_models = _select_rows(runs.model, rows)
+    density_keys = jax.vmap(jax.vmap(lambda key: jax.random.fold_in(key, 2)))(_select_rows(runs.rng, rows))
+
+    def one_chunk(index, log_density):  # log_density [A', S, N]
+        start = jnp.minimum(index * size, num_slots - size).astype(jnp.int32)
+        chunk = _select_rows(jax.lax.dynamic_slice_in_dim(flat, start, size, axis=2), rows)  # [A', S, c, *O]
+        values = jax.vmap(jax.vmap(lambda m, f, k: model.log_density(m, f, jax.random.fold_in(k, start))))(
+            skewed_models, chunk, density_keys)
+        written = (start + jnp.arange(size)) < num_written
+        values = jnp.where(written, values, jax.lax.dynamic_slice_in_dim(log_density, start, size, axis=2))
+        return jax.lax.dynamic_update_slice_in_dim(log_density, values.astype(jnp.float32), start, axis=2)
+
+    log_density = jax.lax.fori_loop(0, num_chunks, one_chunk,
+                                    jnp.zeros((len(rows), num_seeds, num_slots), jnp.float32))
+    valid = jax.vmap(jax.vmap(replay_lib.skew_valid_mask))(_select_rows(runs.replay, rows))
+    cdfs, metrics = jax.vmap(jax.vmap(skew_weights_of))(log_density, valid, _select_rows(runs.alpha, rows))
+    index = np.asarray(rows)
+    runs = runs.replace(skew_cdf=runs.skew_cdf.at[index].set(cdfs))
+    return runs, {name: nan_metrics[name].at[index].set(metrics[name]) for name in SKEW_METRICS}
+
+
+# ----------------------------------------------------------------------------- iteration
+
+
+def over_runs(fn):
+    """fn(run, clock) vmapped over the [A, S] run axes with the clock shared."""
+    return jax.vmap(jax.vmap(fn, in_axes=(0, None)), in_axes=(0, None))
+
+
+def iterate_run(spec: LearnerSpec, run: RunState, clock: Clock) -> tuple[RunState, Metrics]:
+    """Rollout, SAC (if due) and VAE + latent refresh (if due) of one run."""
+    rng, rollout_key, sac_key, vae_key = jax.random.split(run.rng, 4)
+    run, rollout_metrics = rollout(spec, run.replace(rng=rng), clock, rollout_key)
+    flags = phase_flags(spec, clock)
+
+    def skip_sac(r, c, k):
+        return r, _zeros_like_output(lambda r_, c_, k_: sac_phase(spec, r_, c_, k_)[1], r, c, k)
+
+    run, sac_metrics = jax.lax.cond(flags["sac"], lambda r, c, k: sac_phase(spec, r, c, k), skip_sac,
+                                    run, clock, sac_key)
+    num_batches = batches_due(spec, clock)
+
+    def vae(r, c, k, n):
+        return train_vae(spec, r, c, k, n)
+
+    def skip_vae(r, c, k, n):
+        return r, _zeros_like_output(lambda *a: train_vae(spec, *a)[1], r, c, k, n)
+
+    run, vae_metrics = jax.lax.cond(flags["vae"], vae, skip_vae, run, clock, vae_key, num_batches)
+    return run, {**rollout_metrics, **sac_metrics, **vae_metrics}
+
+
+def iterate_all(spec: LearnerSpec, carry: LearnerCarry) -> tuple[LearnerCarry, tuple[Metrics, dict]]:
+    """One iteration of every run, then the skew refresh of the skewed runs (if due)."""
+    runs, metrics = over_runs(lambda run, clock: iterate_run(spec, run, clock))(carry.runs, carry.clock)
+    flags = phase_flags(spec, carry.clock)
+
+    def skip_skew(runs):
+        return runs, _zeros_like_output(lambda r: skew_refresh(spec, r)[1], runs)
+
+    runs, skew_metrics = jax.lax.cond(flags["skew"], lambda r: skew_refresh(spec, r), skip_skew, runs)
+    return LearnerCarry(runs=runs, clock=advance_clock(spec, carry.clock)), ({**metrics, **skew_metrics}, flags)
+
+
+# ----------------------------------------------------------------------------- evaluation
+
+
+def evaluation_goals(spec: LearnerSpec, run: RunState, clock: Clock) -> Goal:
+    """Goal leaves [num_eval_envs, ...] for this evaluation (`eval_goal_order`)."""
+    config = spec.config
+    count = config.num_eval_envs
+    key = jax.random.fold_in(jax.random.fold_in(run.rng, 7), clock.evaluations)
+    if config.eval_goal_order == "fresh":
+        return jax.vmap(spec.eval_goal_sampler)(jax.random.split(key, count))
+    num_goals = spec.eval_goals.image.shape[0]
+    if config.eval_goal_order == "sample":
+        goal_ids = jax.random.randint(key, (count,), 0, num_goals)
+    else:
+        goal_ids = (clock.evaluations * count + jnp.arange(count)) % num_goals
+    return index_goal(spec.eval_goals, goal_ids)
+
+
+def evaluation_episode(spec: LearnerSpec, run: RunState, env_state, goals: Goal):
+    """One deterministic episode of each env of env_state towards goals (leaves [n, ...]).
+    Returns (final env_state, metrics dict of [n])."""
+    model, env = spec.model, spec.env
+    z_goal = model.encode(run.model, goals.image)
+    env_state = jax.vmap(env.begin_episode)(env_state, goals)
+
+    def env_step(env_state, _):
+        z_obs = model.encode(run.model, env_state.obs)
+        actions = policy_action(run.sac.policy_params, z_obs, z_goal, None, True, spec.sac_config)
+        return jax.vmap(env.step)(env_state, actions), None
+
+    env_state, _ = jax.lax.scan(env_step, env_state, None, length=spec.config.episode_length)
+    metrics = {f"final_{name}": value.astype(jnp.float32) for name, value in env_state.metrics.items()}
+    metrics["final_latent_distance"] = jnp.linalg.norm(model.encode(run.model, env_state.obs) - z_goal, axis=-1)
+    return env_state, metrics
+
+
+def evaluate_run(spec: LearnerSpec, run: RunState, clock: Clock) -> tuple[RunState, Metrics]:
+    config = spec.config
+    goals = evaluation_goals(spec, run, clock)
+    if config.eval_on_exploration_envs:
+        rounds = jax.tree.map(lambda leaf: leaf.reshape((config.num_eval_rounds, config.num_envs) + leaf.shape[1:]),
+                              goals)
+        env_state, metrics = jax.lax.scan(lambda s, g: evaluation_episode(spec, run, s, g), run.env_state, rounds)
+        run = run.replace(env_state=env_state)
+    else:
+        env_state, metrics = evaluation_episode(spec, run, run.eval_env_state, goals)
+        run = run.replace(eval_env_state=env_state)
+    metrics = {name: jnp.mean(value) for name, value in metrics.items()}
+    if spec.buffer_metrics is not None:
+        written = replay_lib.written_mask(run.replay).reshape(-1)
+        extra = spec.buffer_metrics(replay_lib.flat_frames(run.replay), written)
+        metrics.update({f"buffer_{name}": value for name, value in extra.items()})
+    return run, metrics
+
+
+def evaluate_all(spec: LearnerSpec, carry: LearnerCarry) -> tuple[LearnerCarry, Metrics]:
+    runs, metrics = over_runs(lambda run, clock: evaluate_run(spec, run, clock))(carry.runs, carry.clock)
+    return LearnerCarry(runs=runs, clock=carry.clock.replace(evaluations=carry.clock.evaluations + 1)), metrics
+
+
+def run_chunk(spec: LearnerSpec, carry: LearnerCarry) -> tuple[LearnerCarry, ChunkOutputs]:
+    """`iterations_per_evaluation` iterations, then an evaluation unless still pre-collecting."""
+    carry, (metrics, flags) = jax.lax.scan(lambda c, _: iterate_all(spec, c), carry, None,
+                                           length=spec.config.iterations_per_evaluation)
+    evaluated = carry.clock.env_steps >= spec.config.pre_collection_env_steps
+
+    def skip(c):
+        return c, _zeros_like_output(lambda c_: evaluate_all(spec, c_)[1], c)
+
+    carry, evaluation = jax.lax.cond(evaluated, lambda c: evaluate_all(spec, c), skip, carry)
+    return carry, ChunkOutputs(iteration_metrics=metrics, phase_flags=flags, evaluation=evaluation,
+                               evaluated=evaluated, clock=carry.clock)
+
+
+# ----------------------------------------------------------------------------- init
+
+
+def init_run(spec: LearnerSpec, rng, alpha) -> RunState:
+    config, env, model = spec.config, spec.env, spec.model
+    env_key, eval_key, model_key, sac_key, run_key = jax.random.split(rng, 5)
+    model_state = model.init(model_key)
+    eval_env_state = (None if config.eval_on_exploration_envs
+                      else jax.vmap(env.reset)(jax.random.split(eval_key, config.num_eval_envs)))
+    latent_dim = model.latent_dim
+    return RunState(
+        rng=run_key,
+        alpha=jnp.asarray(alpha, jnp.float32),
+        env_state=jax.vmap(env.reset)(jax.random.split(env_key, config.num_envs)),
+        eval_env_state=eval_env_state,
+        replay=replay_lib.init_replay_buffer(spec.replay_config),
+        skew_cdf=jnp.zeros((config.replay_capacity,), jnp.float32),
+        model=model_state,
+        sac=init_sac(sac_key, latent_dim, latent_dim, spec.replay_config.action_dim, spec.sac_config),
+    )
+
+
+def init_grid(spec: LearnerSpec, rng, alphas, num_seeds: int) -> LearnerCarry:
+    seed_keys = jax.random.split(rng, num_seeds)  # seed s: the same key for every alpha
+    runs = jax.vmap(lambda alpha: jax.vmap(lambda key: init_run(spec, key, alpha))(seed_keys))(alphas)
+    zero = jnp.zeros((), jnp.int32)
+    clock = Clock(iteration=zero, env_steps=zero, vae_phases=zero, skew_weights_ready=jnp.zeros((), bool),
+                  evaluations=zero)
+    return LearnerCarry(runs=runs, clock=clock)
 
 
 def _validate_alphas(alphas) -> np.ndarray:
@@ -182,13 +611,18 @@ def _validate_alphas(alphas) -> np.ndarray:
     return values
 
 
+# ----------------------------------------------------------------------------- the trainer
+
+
 def make_train(
     config: LearnerConfig,
     env,
     model: ObservationModel,
     sac_config: SACConfig,
     eval_goals: Goal,
+    alphas,
     buffer_metrics: Callable[[jax.Array, jax.Array], Metrics] | None = None,
+    eval_goal_sampler: Callable[[jax.Array], Goal] | None = None,
 ) -> Trainer:
     """Build the learner's pure functions for one static configuration.
 
@@ -196,8 +630,11 @@ def make_train(
       `envs_mjx.pointmass_env.PointMassEnv`) whose `state.obs` is the observation the
       model encodes.
     eval_goals: `Goal` with leaves [G, ...]: the evaluation goal set (sim states + obs).
+    alphas: the skew exponents of the runs' alpha axis, in order (static: the density pass
+      runs for the alpha != 0 rows only).
     buffer_metrics: optional (observations [N, *O], written [N] bool) -> dict of [],
       evaluated on each run's buffer at every evaluation (e.g. the point-mass state entropy).
+    eval_goal_sampler: rng -> Goal, needed by `eval_goal_order="fresh"`.
     """
     if not isinstance(config, LearnerConfig):
         raise ValueError(f"config must be a LearnerConfig, got {type(config).__name__}")
@@ -213,304 +650,80 @@ def make_train(
     goal_obs = eval_goals.image
     if goal_obs.ndim != len(model.observation_shape) + 1 or tuple(goal_obs.shape[1:]) != tuple(model.observation_shape):
         raise ValueError(f"eval_goals.image.shape={goal_obs.shape} must be [G, *{tuple(model.observation_shape)}]")
-    num_eval_goals = int(goal_obs.shape[0])
+    if config.eval_goal_order == "fresh" and eval_goal_sampler is None:
+        raise ValueError("LearnerConfig.eval_goal_order='fresh' needs make_train(..., eval_goal_sampler=rng -> Goal)")
+    alpha_values = _validate_alphas(alphas)
 
-    num_envs, horizon, latent_dim = config.num_envs, config.episode_length, model.latent_dim
-    action_dim = int(env.action_size)
-    replay_config = config.replay_config(action_dim, latent_dim, model.observation_shape, model.observation_dtype)
-    schedule = config.vae_schedule
-    steps_per_iteration = config.env_steps_per_iteration
-    num_slots = config.replay_capacity
+    spec = LearnerSpec(
+        config=config, env=env, model=model, sac_config=sac_config,
+        replay_config=config.replay_config(int(env.action_size), model.latent_dim, model.observation_shape,
+                                           model.observation_dtype),
+        eval_goals=eval_goals, eval_goal_sampler=eval_goal_sampler,
+        skewed_rows=tuple(int(i) for i in np.flatnonzero(alpha_values != 0.0)),
+        buffer_metrics=buffer_metrics)
 
-    def due(env_steps_before, env_steps_after):
-        return vae_batches_due(schedule, config.max_epoch_ends_per_iteration, env_steps_before, env_steps_after)
+    init_grid_jit = jax.jit(lambda rng, alphas, num_seeds: init_grid(spec, rng, alphas, num_seeds), static_argnums=2)
 
-    def phase_flags(clock: Clock) -> dict[str, jax.Array]:
-        steps_after = clock.env_steps + steps_per_iteration
-        vae = due(clock.env_steps, steps_after) > 0
-        return {"sac": steps_after >= config.min_env_steps_before_training, "vae": vae,
-                "skew": vae & (steps_after >= schedule.skew_start_env_steps)}
-
-    # ------------------------------------------------------------------ init
-
-    def init_run(rng, alpha) -> RunState:
-        env_key, eval_key, model_key, sac_key, goal_key, run_key = jax.random.split(rng, 6)
-        model_state = model.init(model_key)
-        return RunState(
-            rng=run_key,
-            alpha=jnp.asarray(alpha, jnp.float32),
-            env_state=jax.vmap(env.reset)(jax.random.split(env_key, num_envs)),
-            goal_latents=model.sample_prior_goals(model_state, goal_key, num_envs),
-            eval_env_state=jax.vmap(env.reset)(jax.random.split(eval_key, config.num_eval_envs)),
-            replay=replay_lib.init_replay_buffer(replay_config),
-            skew_cdf=jnp.zeros((num_slots,), jnp.float32),
-            model=model_state,
-            sac=init_sac(sac_key, latent_dim, latent_dim, action_dim, sac_config),
-        )
-
-    def init_grid(rng, alphas, num_seeds: int) -> LearnerCarry:
-        seed_keys = jax.random.split(rng, num_seeds)  # seed s: the same key for every alpha
-        runs = jax.vmap(lambda alpha: jax.vmap(lambda key: init_run(key, alpha))(seed_keys))(alphas)
-        zero = jnp.zeros((), jnp.int32)
-        clock = Clock(iteration=zero, env_steps=zero, vae_phases=zero, skew_weights_ready=jnp.zeros((), bool),
-                      evaluations=zero)
-        return LearnerCarry(runs=runs, clock=clock)
-
-    init_grid_jit = jax.jit(init_grid, static_argnums=2)
-
-    def init(rng, alphas, num_seeds: int) -> LearnerCarry:
+    def init(rng, num_seeds: int) -> LearnerCarry:
         if not isinstance(num_seeds, int) or isinstance(num_seeds, bool) or num_seeds < 1:
             raise ValueError(f"num_seeds={num_seeds!r} must be an int >= 1")
-        carry = init_grid_jit(rng, jnp.asarray(_validate_alphas(alphas)), num_seeds)
+        carry = init_grid_jit(rng, jnp.asarray(alpha_values), num_seeds)
         # Committed to one device, as a restored checkpoint is: jit's cache keys on
         # committedness, so a fresh and a restored carry then share one compiled program.
         return jax.device_put(carry, jax.devices()[0])
-
-    # ------------------------------------------------------------------ goals
-
-    def goal_sampling_cdf(run: RunState, clock: Clock, buffer=None) -> jax.Array:
-        """[N] unnormalised CDF over buffer slots used for goals and VAE batches (module doc)."""
-        buffer = run.replay if buffer is None else buffer
-        uniform_cdf = jnp.cumsum(replay_lib.written_mask(buffer).reshape(-1).astype(jnp.float32))
-        use_skew = clock.skew_weights_ready & (run.alpha != 0.0)
-        return jnp.where(use_skew, run.skew_cdf, uniform_cdf)
-
-    def goal_sampler(run: RunState, clock: Clock, buffer) -> Callable[[jax.Array, int], jax.Array]:
-        """(rng, n) -> [n, Z] goal latents from the configured source."""
-        if config.goal_source == "prior":
-            return lambda rng, n: model.sample_prior_goals(run.model, rng, n)
-        cdf = goal_sampling_cdf(run, clock, buffer)
-        latents = replay_lib.flat_latents(buffer)
-        return lambda rng, n: latents[skew.sample_indices(rng, cdf, n)]
-
-    # ------------------------------------------------------------------ 1. rollout
-
-    def run_episode(run: RunState, clock: Clock, rng) -> tuple[RunState, jax.Array]:
-        step_key, goal_key = jax.random.split(rng)
-
-        def env_step(carry, inputs):
-            env_state, buffer = carry
-            t, key = inputs
-            observations = env_state.obs  # [E, *O]
-            z_obs = model.encode(run.model, observations)  # [E, Z]
-            actions = policy_action(run.sac.policy_params, z_obs, run.goal_latents, key, False, sac_config)
-            buffer = replay_lib.add_step(buffer, observations, actions, z_obs, run.goal_latents,
-                                         jnp.full((num_envs,), t == 0))
-            return (jax.vmap(env.step)(env_state, actions), buffer), None
-
-        (env_state, buffer), _ = jax.lax.scan(
-            env_step, (run.env_state, run.replay), (jnp.arange(horizon), jax.random.split(step_key, horizon)))
-        final_observations = env_state.obs
-        z_final = model.encode(run.model, final_observations)
-        buffer = replay_lib.add_step(buffer, final_observations, jnp.zeros((num_envs, action_dim), jnp.float32),
-                                     z_final, run.goal_latents, jnp.zeros((num_envs,), bool))
-        final_latent_distance = jnp.mean(jnp.linalg.norm(z_final - run.goal_latents, axis=-1))
-        next_goals = goal_sampler(run, clock, buffer)(goal_key, num_envs)
-        # The env's own goal is irrelevant to the learner (it acts on latent goals): keep it.
-        env_state = jax.vmap(env.begin_episode)(env_state, env_state.goal)
-        return run.replace(env_state=env_state, replay=buffer, goal_latents=next_goals), final_latent_distance
-
-    def rollout(run: RunState, clock: Clock, rng) -> tuple[RunState, Metrics]:
-        run, distances = jax.lax.scan(lambda r, key: run_episode(r, clock, key), run,
-                                      jax.random.split(rng, config.episodes_per_iteration))
-        return run, {"exploration_final_latent_distance": jnp.mean(distances)}
-
-    # ------------------------------------------------------------------ 2. SAC
-
-    def sac_phase(run: RunState, clock: Clock, rng) -> tuple[RunState, Metrics]:
-        sampler = goal_sampler(run, clock, run.replay)
-        block_size = config.sac_updates_per_block
-
-        def update_block(sac_state, key):
-            batch_key, update_key = jax.random.split(key)
-            batches = jax.vmap(lambda k: replay_lib.sample_rl_batch(
-                run.replay, k, config.sac_batch_size, sampler, config.relabel_fractions))(
-                jax.random.split(batch_key, block_size))  # fields [k, B, ...]
-            block = SACBatch(obs=batches.z_obs, action=batches.action, next_obs=batches.z_next,
-                             goal=batches.z_goal, reward=config.reward_scale * batches.reward)
-            sac_state, metrics = sac_update_block(sac_state, block, update_key)
-            return sac_state, dict(metrics, relabelled_reward=jnp.mean(batches.reward))
-
-        num_blocks = config.sac_updates_per_iteration // block_size
-        sac_state, metrics = jax.lax.scan(update_block, run.sac, jax.random.split(rng, num_blocks))
-        return run.replace(sac=sac_state), {f"sac_{name}": jnp.mean(value) for name, value in metrics.items()}
-
-    # ------------------------------------------------------------------ 3. VAE + refresh
-
-    def skewed_weights(run: RunState, rng) -> tuple[RunState, Metrics]:
-        def chunk_log_density(frames, start):  # written slots only; one key per chunk
-            return model.log_density(run.model, frames, jax.random.fold_in(rng, start))
-
-        num_slots = replay_lib.flat_frames(run.replay).shape[0]
-        log_density = replay_lib.map_written_slots(run.replay, chunk_log_density, config.encode_chunk_size,
-                                                   jnp.zeros((num_slots,), jnp.float32))  # [N]
-        valid = replay_lib.skew_valid_mask(run.replay)
-        # alpha = 0: exactly uniform whatever the density (0 · inf would be NaN).
-        log_weights = skew.skew_log_weights(jnp.where(run.alpha == 0.0, 0.0, log_density), run.alpha, valid)
-        weights = jnp.exp(log_weights)
-        num_valid = jnp.maximum(jnp.sum(valid), 1)
-        finite_valid = valid & jnp.isfinite(log_density)
-        mean_log_density = jnp.sum(jnp.where(finite_valid, log_density, 0.0)) / jnp.maximum(jnp.sum(finite_valid), 1)
-        metrics = {
-            "skew_nonfinite_log_density": skew.count_nonfinite(log_density, valid).astype(jnp.float32),
-            "skew_mean_log_density": mean_log_density,
-            "skew_effective_sample_fraction": 1.0 / (num_valid * jnp.sum(jnp.square(weights))),
-        }
-        return run.replace(skew_cdf=skew.skew_cdf(log_weights)), metrics
-
-    def uniform_weights(run: RunState, rng) -> tuple[RunState, Metrics]:
-        cdf = jnp.cumsum(replay_lib.skew_valid_mask(run.replay).astype(jnp.float32))
-        zeros = _zeros_like_output(lambda r, k: skewed_weights(r, k)[1], run, rng)
-        return run.replace(skew_cdf=cdf / jnp.maximum(cdf[-1], 1.0)), zeros
-
-    def vae_phase(run: RunState, clock: Clock, rng, num_batches, skew_now) -> tuple[RunState, Metrics]:
-        train_key, density_key = jax.random.split(rng)
-        observations = replay_lib.flat_frames(run.replay)  # [N, *O]
-        written = replay_lib.written_mask(run.replay).reshape(-1)
-        model_state = model.prepare_fit(run.model, observations, written)
-        cdf = goal_sampling_cdf(run, clock)
-
-        def train_batch(i, carry):
-            model_state, sums = carry
-            index_key, step_key = jax.random.split(jax.random.fold_in(train_key, i))
-            batch = observations[skew.sample_indices(index_key, cdf, config.vae_batch_size)]
-            model_state, metrics = model.train_step(model_state, batch, step_key)
-            return model_state, jax.tree.map(jnp.add, sums, metrics)
-
-        metric_sums = _zeros_like_output(lambda m, b, k: model.train_step(m, b, k)[1], model_state,
-                                         observations[:config.vae_batch_size], train_key)
-        model_state, metric_sums = jax.lax.fori_loop(0, num_batches, train_batch, (model_state, metric_sums))
-        vae_metrics = {name if name.startswith("vae_") else f"vae_{name}": value / jnp.maximum(num_batches, 1)
-                       for name, value in metric_sums.items()}
-        vae_metrics["vae_batches"] = num_batches.astype(jnp.float32)
-        run, skew_metrics = refresh(run.replace(model=model_state), density_key, skew_now)
-        return run, {**vae_metrics, **skew_metrics}
-
-    def refresh(run: RunState, rng, skew_now) -> tuple[RunState, Metrics]:
-        """Re-encode every written slot with the current model, then the goal-sampling
-        weights: p̂^alpha (density pass) if skew_now, else uniform over the valid slots."""
-        buffer = replay_lib.refresh_latents(run.replay, lambda obs: model.encode(run.model, obs),
-                                            config.encode_chunk_size)
-        return jax.lax.cond(skew_now, skewed_weights, uniform_weights, run.replace(replay=buffer), rng)
-
-    # ------------------------------------------------------------------ iteration
-
-    def iterate(run: RunState, clock: Clock) -> tuple[RunState, Metrics]:
-        rng, rollout_key, sac_key, vae_key = jax.random.split(run.rng, 4)
-        run, rollout_metrics = rollout(run.replace(rng=rng), clock, rollout_key)
-        flags = phase_flags(clock)
-
-        def skip_sac(r, c, k):
-            return r, _zeros_like_output(lambda r_, c_, k_: sac_phase(r_, c_, k_)[1], r, c, k)
-
-        run, sac_metrics = jax.lax.cond(flags["sac"], sac_phase, skip_sac, run, clock, sac_key)
-        steps_after = clock.env_steps + steps_per_iteration
-        num_batches = due(clock.env_steps, steps_after)
-        skew_now = steps_after >= schedule.skew_start_env_steps
-
-        def skip_vae(r, c, k, n, s):
-            return r, _zeros_like_output(lambda *a: vae_phase(*a)[1], r, c, k, n, s)
-
-        run, vae_metrics = jax.lax.cond(flags["vae"], vae_phase, skip_vae, run, clock, vae_key, num_batches, skew_now)
-        return run, {**rollout_metrics, **sac_metrics, **vae_metrics}
-
-    def advance_clock(clock: Clock) -> Clock:
-        flags = phase_flags(clock)
-        return clock.replace(
-            iteration=clock.iteration + 1,
-            env_steps=clock.env_steps + steps_per_iteration,
-            vae_phases=clock.vae_phases + flags["vae"].astype(jnp.int32),
-            skew_weights_ready=jnp.where(flags["vae"], flags["skew"], clock.skew_weights_ready),
-        )
-
-    def over_runs(fn):
-        """fn(run, clock) vmapped over the [A, S] run axes with the clock shared."""
-        return jax.vmap(jax.vmap(fn, in_axes=(0, None)), in_axes=(0, None))
-
-    def iterate_all(carry: LearnerCarry, _):
-        runs, metrics = over_runs(iterate)(carry.runs, carry.clock)
-        flags = phase_flags(carry.clock)
-        return LearnerCarry(runs=runs, clock=advance_clock(carry.clock)), (metrics, flags)
-
-    # ------------------------------------------------------------------ evaluation
-
-    def evaluate_run(run: RunState, clock: Clock) -> tuple[RunState, Metrics]:
-        goal_ids = (clock.evaluations * config.num_eval_envs + jnp.arange(config.num_eval_envs)) % num_eval_goals
-        goals = index_goal(eval_goals, goal_ids)  # leaves [num_eval_envs, ...]
-        z_goal = model.encode(run.model, goals.image)
-        env_state = jax.vmap(env.begin_episode)(run.eval_env_state, goals)
-
-        def env_step(env_state, _):
-            z_obs = model.encode(run.model, env_state.obs)
-            actions = policy_action(run.sac.policy_params, z_obs, z_goal, None, True, sac_config)
-            return jax.vmap(env.step)(env_state, actions), None
-
-        env_state, _ = jax.lax.scan(env_step, env_state, None, length=horizon)
-        metrics = {f"final_{name}": jnp.mean(value.astype(jnp.float32)) for name, value in env_state.metrics.items()}
-        metrics["final_latent_distance"] = jnp.mean(
-            jnp.linalg.norm(model.encode(run.model, env_state.obs) - z_goal, axis=-1))
-        if buffer_metrics is not None:
-            written = replay_lib.written_mask(run.replay).reshape(-1)
-            extra = buffer_metrics(replay_lib.flat_frames(run.replay), written)
-            metrics.update({f"buffer_{name}": value for name, value in extra.items()})
-        return run.replace(eval_env_state=env_state), metrics
-
-    def evaluate_all(carry: LearnerCarry) -> tuple[LearnerCarry, Metrics]:
-        runs, metrics = over_runs(evaluate_run)(carry.runs, carry.clock)
-        return LearnerCarry(runs=runs, clock=carry.clock.replace(evaluations=carry.clock.evaluations + 1)), metrics
-
-    def run_chunk(carry: LearnerCarry) -> tuple[LearnerCarry, ChunkOutputs]:
-        carry, (metrics, flags) = jax.lax.scan(iterate_all, carry, None, length=config.iterations_per_evaluation)
-        carry, evaluation = evaluate_all(carry)
-        return carry, ChunkOutputs(iteration_metrics=metrics, phase_flags=flags, evaluation=evaluation,
-                                   clock=carry.clock)
-
-    def phase_alone(name: str):
-        """One phase of an iteration for every run, outside the schedule, for profiling
-        (`experiments.bench_learner --phases`): "rollout" (E envs × episodes × H steps and
-        the replay writes), "sac" (`sac_updates_per_iteration` updates), "vae" (the skewed
-        phase: `skew_batches` VAE batches, latent refresh, density pass and weights),
-        "refresh" (its last part: latent refresh, density pass and weights), "density"
-        (the density pass and weights alone), "evaluate". The clock is not advanced and
-        the runs' rng keys are not split, so repeated calls repeat the same work (timing
-        only, not training)."""
-
-        phase = {
-            "rollout": rollout,
-            "sac": sac_phase,
-            "vae": lambda run, clock, key: vae_phase(run, clock, key, jnp.asarray(schedule.skew_batches, jnp.int32),
-                                                     jnp.asarray(True)),
-            "refresh": lambda run, clock, key: refresh(run, key, jnp.asarray(True)),
-            "density": lambda run, clock, key: skewed_weights(run, key),
-            "evaluate": lambda run, clock, key: evaluate_run(run, clock),
-        }[name]
-
-        def one_run(run: RunState, clock: Clock):
-            return phase(run, clock, jax.random.fold_in(run.rng, 1))
-
-        def apply(carry: LearnerCarry):
-            runs, metrics = over_runs(one_run)(carry.runs, carry.clock)
-            return carry.replace(runs=runs), metrics
-
-        return jax.jit(apply, donate_argnums=0)
 
     def sample_goal_observations(carry: LearnerCarry, rng, n: int):
         return over_runs(lambda run, _: model.sample_goal_observations(run.model, rng, n))(carry.runs, carry.clock)
 
     return Trainer(
-        config=config, model=model, sac_config=sac_config, replay_config=replay_config, init=init,
-        run_chunk=jax.jit(run_chunk, donate_argnums=0),
-        evaluate=jax.jit(evaluate_all, donate_argnums=0),
+        spec=spec, config=config, model=model, sac_config=sac_config, replay_config=spec.replay_config,
+        alphas=tuple(float(a) for a in alpha_values), init=init,
+        run_chunk=jax.jit(lambda carry: run_chunk(spec, carry), donate_argnums=0),
+        evaluate=jax.jit(lambda carry: evaluate_all(spec, carry), donate_argnums=0),
         sample_goal_observations=jax.jit(sample_goal_observations, static_argnums=2),
         goal_sampling_cdf=goal_sampling_cdf,
-        vae_batches_due=due,
-        phases={name: phase_alone(name) for name in PHASES},
+        vae_batches_due=lambda before, after: vae_batches_due(config.vae_schedule, config.max_epoch_ends_per_iteration,
+                                                              before, after, config.pre_collection_env_steps),
+        phases={name: phase_alone(spec, name) for name in PHASES},
     )
 
 
-def summarise_chunk(outputs: ChunkOutputs) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+def phase_alone(spec: LearnerSpec, name: str):
+    """One phase of an iteration for every run, outside the schedule, for profiling
+    (`experiments.bench_learner --phases`): "rollout" (E envs × episodes × H steps and
+    the replay writes), "sac" (`sac_updates_per_iteration` updates), "vae" (`skew_batches`
+    VAE batches and the latent refresh of every run, then the density pass and weights of
+    the alpha != 0 runs), "refresh" (its last part: latent refresh, density pass and
+    weights), "density" (the density pass and weights alone), "evaluate". The clock is not
+    advanced and the runs' rng keys are not split, so repeated calls repeat the same work
+    (timing only, not training)."""
+    skew_batches = jnp.asarray(spec.config.vae_schedule.skew_batches, jnp.int32)
+    per_run = {
+        "rollout": lambda run, clock, key: rollout(spec, run, clock, key),
+        "sac": lambda run, clock, key: sac_phase(spec, run, clock, key),
+        "vae": lambda run, clock, key: train_vae(spec, run, clock, key, skew_batches),
+        "refresh": lambda run, clock, key: (refresh_run_latents(spec, run), {}),
+        "density": None,
+        "evaluate": lambda run, clock, key: evaluate_run(spec, run, clock),
+    }[name]
+    with_skew = name in ("vae", "refresh", "density")
+
+    def apply(carry: LearnerCarry):
+        runs, metrics = carry.runs, {}
+        if per_run is not None:
+            runs, metrics = over_runs(lambda run, clock: per_run(run, clock, jax.random.fold_in(run.rng, 1)))(
+                runs, carry.clock)
+        if with_skew:
+            runs, skew_metrics = skew_refresh(spec, runs)
+            metrics = {**metrics, **skew_metrics}
+        return carry.replace(runs=runs), metrics
+
+    return jax.jit(apply, donate_argnums=0)
+
+
+def summarise_chunk(outputs: ChunkOutputs) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray] | None]:
     """Host-side reduction of a chunk: (train means [A, S] over the iterations in which each
-    metric was measured — NaN if never —, evaluation [A, S]); numpy arrays."""
+    metric was measured — NaN if never —, evaluation [A, S] or None if none ran); numpy."""
     metrics = jax.device_get(outputs.iteration_metrics)
     flags = jax.device_get(outputs.phase_flags)
     train = {}
@@ -518,4 +731,6 @@ def summarise_chunk(outputs: ChunkOutputs) -> tuple[dict[str, np.ndarray], dict[
         group = name.split("_", 1)[0]
         mask = np.asarray(flags[group], bool) if group in flags else np.ones(values.shape[0], bool)
         train[name] = values[mask].mean(axis=0) if mask.any() else np.full(values.shape[1:], np.nan, np.float32)
+    if not bool(jax.device_get(outputs.evaluated)):
+        return train, None
     return train, {name: np.asarray(value) for name, value in jax.device_get(outputs.evaluation).items()}

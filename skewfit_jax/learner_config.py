@@ -10,21 +10,29 @@ then, if the VAE schedule says so, one VAE phase (train, refresh latents, refres
     env_steps_per_iteration = E · episodes_per_iteration · H
 An EVALUATION (and one host call) every `iterations_per_evaluation` iterations.
 
+Timeline. The first `pre_collection_env_steps` env steps (the release: 10,000; the paper's
+text: 0) only collect data: no SAC update, no VAE phase, no evaluation, exploration goals
+from the VAE prior. Epochs are counted after it.
+
 VAE schedule (paper E.7; an epoch is `epoch_env_steps` = 500 exploration steps). Epoch n
-(1-based) ends at env step n · epoch_env_steps; at its end the VAE trains
+(1-based) ends at env step pre_collection_env_steps + n · epoch_env_steps; at its end the
+VAE trains
     mle_batches (1000)       if n <= mle_epochs (10): uniform batches over the buffer (MLE);
     skew_batches (200)       if n >  mle_epochs and (slow_after_epoch is None or
                                                       n <= slow_after_epoch or
-                                                      n % slow_every_epochs == 0),
+                                                      (n - slow_epoch_phase) % slow_every_epochs == 0),
     nothing                  otherwise,
-and the skew weights computed at the end of epoch mle_epochs and later are p̂^alpha
-(uniform before: "skewing starts after the first 10 epochs, 5,000 steps").
+and the skew weights computed at the end of epoch skew_start_epoch (default mle_epochs) and
+later are p̂^alpha (uniform before: "skewing starts after the first 10 epochs, 5,000 steps").
     schedule 1: slow_after_epoch None
     schedule 2: slow_after_epoch 100 (50K steps), slow_every_epochs 2 (every 1,000 steps)
-The release's extra thinning is `slow_after_epoch=300, slow_every_epochs=3` (Door / Pickup)
-on schedule 1 (`release_schedule`). An iteration must span a whole number of epochs or a
-divisor of one; when it spans m > 1 epochs the VAE trains once, at the iteration's end,
-on the summed batch counts of those m epochs (documented approximation of the cadence).
+The release (`release_schedule`): Door / Pickup schedule 1 thinned to every 3rd epoch after
+epoch 300, Pusher every 2nd after epoch 100, both counted from the release's epoch 0 (phase
+1 here), and skewed weights from the refresh at the end of its epoch 11 (n = 12: its
+`skew = epoch > start_skew_epoch = 10` is set at a refresh). An iteration must span a whole
+number of epochs or a divisor of one; when it spans m > 1 epochs the VAE trains once, at
+the iteration's end, on the summed batch counts of those m epochs (documented approximation
+of the cadence).
 """
 
 from __future__ import annotations
@@ -37,6 +45,9 @@ import numpy as np
 from skewfit_jax import replay, skew
 
 GOAL_SOURCES: tuple[str, ...] = ("skewed_buffer", "prior")
+RELABEL_GOAL_SOURCES: tuple[str, ...] = ("prior", "exploration")
+EVAL_GOAL_ORDERS: tuple[str, ...] = ("cycle", "sample", "fresh")
+ROLLOUT_GOAL_IMAGES: tuple[str, ...] = ("source", "decoded")
 
 
 def _check_int(owner: str, name: str, value, low: int = 1) -> None:
@@ -60,24 +71,33 @@ class VAESchedule:
     skew_batches: int = 200
     slow_after_epoch: int | None = None
     slow_every_epochs: int = 2
+    slow_epoch_phase: int = 0
+    skew_start_epoch: int | None = None
 
     def __post_init__(self):
         for name in ("epoch_env_steps", "mle_batches", "skew_batches", "slow_every_epochs"):
             _check_int("VAESchedule", name, getattr(self, name))
-        _check_int("VAESchedule", "mle_epochs", self.mle_epochs, low=0)
+        for name in ("mle_epochs", "slow_epoch_phase"):
+            _check_int("VAESchedule", name, getattr(self, name), low=0)
         if self.slow_after_epoch is not None:
             _check_int("VAESchedule", "slow_after_epoch", self.slow_after_epoch, low=0)
+        if self.skew_start_epoch is not None:
+            _check_int("VAESchedule", "skew_start_epoch", self.skew_start_epoch, low=0)
 
     @property
-    def skew_start_env_steps(self) -> int:
-        return self.mle_epochs * self.epoch_env_steps
+    def first_skewed_epoch(self) -> int:
+        """The epoch whose closing refresh computes the first p̂^alpha weights."""
+        return self.mle_epochs if self.skew_start_epoch is None else self.skew_start_epoch
 
     def batches_at_epoch_end(self, epoch: int) -> int:
         """Python reference of the schedule for epoch n (1-based); the learner uses the
         same rule on arrays (`learner.vae_batches_due`)."""
+        if epoch < 1:
+            return 0
         if epoch <= self.mle_epochs:
             return self.mle_batches
-        if self.slow_after_epoch is None or epoch <= self.slow_after_epoch or epoch % self.slow_every_epochs == 0:
+        if (self.slow_after_epoch is None or epoch <= self.slow_after_epoch
+                or (epoch - self.slow_epoch_phase) % self.slow_every_epochs == 0):
             return self.skew_batches
         return 0
 
@@ -92,13 +112,20 @@ def paper_schedule(number: int, epoch_env_steps: int = 500) -> VAESchedule:
     raise ValueError(f"schedule number={number!r} must be 1 or 2")
 
 
+RELEASE_SKEW_START_EPOCH = 12  # rlkit: skew = epoch > 10, set at the refresh ending its epoch 11
+
+
 def release_schedule(task: str) -> VAESchedule:
-    """The authors' release: Door / Pickup every 3rd epoch after epoch 300 (schedule 1),
-    Pusher every 2nd epoch after epoch 100 (= schedule 2)."""
+    """The authors' release (rlkit `custom_schedule` / `custom_schedule_2` of the 0-based
+    epoch e = n - 1): Door / Pickup 1,000 batches for e < 10, 200 for e < 300, then 200 when
+    e % 3 == 0; Pusher 200 for e < 100 after the first 10, then when e % 2 == 0. Skewed
+    weights from the refresh of epoch n = 12."""
     if task in ("door", "pickup"):
-        return VAESchedule(slow_after_epoch=300, slow_every_epochs=3)
+        return VAESchedule(slow_after_epoch=300, slow_every_epochs=3, slow_epoch_phase=1,
+                           skew_start_epoch=RELEASE_SKEW_START_EPOCH)
     if task == "pusher":
-        return paper_schedule(2)
+        return VAESchedule(slow_after_epoch=100, slow_every_epochs=2, slow_epoch_phase=1,
+                           skew_start_epoch=RELEASE_SKEW_START_EPOCH)
     raise ValueError(f"task={task!r} must be one of ('door', 'pickup', 'pusher')")
 
 
@@ -117,11 +144,27 @@ class LearnerConfig:
     min_env_steps_before_training: no SAC update before this many env steps (10,000).
     reward_scale: multiplies −‖z_goal − z_next‖ before SAC (1; the paper's 2-D table has 100).
     relabel_fractions: (rollout, sampled, future) goals of every RL batch (0.2, 0.5, 0.3).
-    goal_source: exploration and relabelled "sampled" goals from "skewed_buffer" (Door,
-      Pickup) or "prior" (Pusher: the VAE prior N(0, I)).
+    goal_source: exploration goals from "skewed_buffer" (Door, Pickup) or "prior" (Pusher:
+      the VAE prior N(0, I)).
+    relabel_goal_source: the 50 % "sampled" relabelled goals from the VAE "prior" (the
+      paper, E.7) or from the "exploration" goal source (the release).
+    rollout_goal_images: the observation stored with each episode's goal, which every
+      refresh re-encodes: "source" (the buffer frame of a buffer goal, the decoded image of
+      a prior goal) or "decoded" (the decoded image of every goal: the release, whose
+      refreshed goal latents are Enc_new(Dec_old(z_goal))).
+    pre_collection_env_steps: env steps that only collect data (module docstring; the
+      release: 10,000), a multiple of env_steps_per_iteration and of the epoch.
     vae_batch_size: VAE minibatch (128; the paper's table says 64).
     vae_schedule: `VAESchedule` (paper schedule 1 by default).
-    num_eval_envs: evaluation episodes per evaluation (one per env, run in parallel).
+    num_eval_envs: evaluation episodes per evaluation.
+    eval_on_exploration_envs: False: the episodes run in parallel on num_eval_envs envs of
+      their own (reset-free tasks keep those envs' state between evaluations); True (the
+      release): on the E exploration envs themselves, num_eval_envs / E rounds in a row, so
+      a reset-free task's evaluation moves the state exploration continues from.
+    eval_goal_order: "cycle" (every evaluation takes the next num_eval_envs goals of the
+      fixed set, the same for every run), "sample" (drawn with replacement from the set, the
+      release's Door / Pickup; the same draws for every alpha of a seed) or "fresh" (from the
+      `eval_goal_sampler` given to `make_train`, the release's Pusher).
     encode_chunk_size: images per chunk when the written slots are re-encoded and scored
       (only written slots are processed: `replay.map_written_slots`).
     """
@@ -138,9 +181,14 @@ class LearnerConfig:
     reward_scale: float = 1.0
     relabel_fractions: tuple[float, float, float] = replay.RELEASE_RELABEL_FRACTIONS
     goal_source: str = "skewed_buffer"
+    relabel_goal_source: str = "prior"
+    rollout_goal_images: str = "source"
+    pre_collection_env_steps: int = 0
     vae_batch_size: int = 128
     vae_schedule: VAESchedule = VAESchedule()
     num_eval_envs: int = 10
+    eval_on_exploration_envs: bool = False
+    eval_goal_order: str = "cycle"
     encode_chunk_size: int = 1024
 
     def __post_init__(self):
@@ -150,6 +198,16 @@ class LearnerConfig:
                      "vae_batch_size", "num_eval_envs", "encode_chunk_size"):
             _check_int(owner, name, getattr(self, name))
         _check_int(owner, "min_env_steps_before_training", self.min_env_steps_before_training, low=0)
+        _check_int(owner, "pre_collection_env_steps", self.pre_collection_env_steps, low=0)
+        for name, allowed in (("relabel_goal_source", RELABEL_GOAL_SOURCES), ("eval_goal_order", EVAL_GOAL_ORDERS),
+                              ("rollout_goal_images", ROLLOUT_GOAL_IMAGES)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{owner}.{name}={getattr(self, name)!r} is not one of {allowed}")
+        if not isinstance(self.eval_on_exploration_envs, bool):
+            raise ValueError(f"{owner}.eval_on_exploration_envs={self.eval_on_exploration_envs!r} must be a bool")
+        if self.eval_on_exploration_envs and self.num_eval_envs % self.num_envs:
+            raise ValueError(f"{owner}.num_eval_envs={self.num_eval_envs} must be a multiple of num_envs="
+                             f"{self.num_envs} with eval_on_exploration_envs (rounds of one episode per env)")
         _check_float(owner, "reward_scale", self.reward_scale, 0.0, low_open=True)
         replay.validate_relabel_fractions(self.relabel_fractions)
         if self.goal_source not in GOAL_SOURCES:
@@ -174,6 +232,10 @@ class LearnerConfig:
             raise ValueError(
                 f"{owner}: env_steps_per_iteration={steps} (num_envs · episodes_per_iteration · episode_length) "
                 f"must divide or be a multiple of vae_schedule.epoch_env_steps={epoch}")
+        for multiple_of, what in ((steps, "env_steps_per_iteration"), (epoch, "vae_schedule.epoch_env_steps")):
+            if self.pre_collection_env_steps % multiple_of:
+                raise ValueError(f"{owner}.pre_collection_env_steps={self.pre_collection_env_steps} must be a "
+                                 f"multiple of {what}={multiple_of}")
         skew.validate_batch_size(self.sac_batch_size)
 
     @property
@@ -185,10 +247,21 @@ class LearnerConfig:
         return self.sac_updates_per_env_step * self.env_steps_per_iteration
 
     @property
+    def skew_start_env_steps(self) -> int:
+        """The env-step count at whose VAE phase the first p̂^alpha weights are computed."""
+        return self.pre_collection_env_steps + self.vae_schedule.first_skewed_epoch * self.vae_schedule.epoch_env_steps
+
+    @property
+    def num_eval_rounds(self) -> int:
+        """Evaluation episodes in a row per env (eval_on_exploration_envs), else 1."""
+        return self.num_eval_envs // self.num_envs if self.eval_on_exploration_envs else 1
+
+    @property
     def max_epoch_ends_per_iteration(self) -> int:
         return max(1, self.env_steps_per_iteration // self.vae_schedule.epoch_env_steps)
 
     def replay_config(self, action_dim: int, latent_dim: int, observation_shape, observation_dtype) -> replay.ReplayConfig:
         return replay.ReplayConfig(capacity=self.replay_capacity, num_envs=self.num_envs, action_dim=action_dim,
                                    latent_dim=latent_dim, image_shape=tuple(int(d) for d in observation_shape),
-                                   observation_dtype=np.dtype(observation_dtype).name)
+                                   observation_dtype=np.dtype(observation_dtype).name,
+                                   min_episode_frames=self.episode_length + 1)

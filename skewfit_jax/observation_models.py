@@ -9,13 +9,17 @@ policy acts on and that supplies p_phi (goal sampling, density for skew weights)
     train_step(state, obs [B, *O], rng)     -> (state, metrics of [])  one Adam step
     log_density(state, obs [N, *O], rng)    -> [N] float32            log p̂_phi (SPEC §1.1)
     sample_prior_goals(state, rng, n)       -> [n, Z] float32         goals from p_phi
+    decode_goals(state, z [n, Z])           -> [n, *O]                a goal's observation
+                                                                       (stored with the episode,
+                                                                       re-encoded at refreshes)
     sample_goal_observations(state, rng, n) -> [n, *O]                for the goal-grid figure
 
 Two implementations:
 
 (a) `make_conv_observation_model`: the conv VAE on 48×48×3 uint8 images (SPEC §1.4).
     encode = encoder mean; density = importance-sampled `image_log_density`; goals from
-    the prior are latents z ~ N(0, I) (RIG's Pusher setting); the figure decodes them.
+    the prior are latents z ~ N(0, I) (RIG's Pusher setting); `decode_goals` is the decoder
+    mean as a uint8 image (what the release stores with a prior goal).
 
 (b) `make_state_observation_model`: 2-D states [2] float32 with the IDENTITY encoder
     (z = the state, so the RL reward is the Euclidean distance) and the MLP VAE of
@@ -53,6 +57,7 @@ class ObservationModel(NamedTuple):
     train_step: Callable
     log_density: Callable
     sample_prior_goals: Callable
+    decode_goals: Callable
     sample_goal_observations: Callable
 
 
@@ -109,6 +114,9 @@ def make_conv_observation_model(
     def sample_prior_goals(state, rng, n):
         return jax.random.normal(rng, (n, config.latent_dim), jnp.float32)
 
+    def decode_goals(state: ConvModelState, latents):
+        return vae_conv.unit_float_to_uint8(vae.decode(state.params, latents))
+
     def sample_goal_observations(state: ConvModelState, rng, n):
         return vae.sample_prior_images(state.params, rng, n, as_uint8=True)
 
@@ -116,7 +124,7 @@ def make_conv_observation_model(
         name="conv_vae", latent_dim=config.latent_dim, observation_shape=vae_conv.IMAGE_SHAPE,
         observation_dtype=jnp.uint8, init=init, encode=encode, prepare_fit=prepare_fit,
         train_step=train_step, log_density=log_density, sample_prior_goals=sample_prior_goals,
-        sample_goal_observations=sample_goal_observations,
+        decode_goals=decode_goals, sample_goal_observations=sample_goal_observations,
     )
 
 
@@ -200,9 +208,12 @@ def make_state_observation_model(config: StateModelConfig = StateModelConfig()) 
         samples = vae_mlp.sample_model(state.vae_params, rng, n, vae_config, config.goals_with_decoder_noise)
         return state.shift + state.scale * samples
 
+    def decode_goals(state, latents):  # the identity encoder: a goal latent IS the goal state
+        return latents.astype(jnp.float32)
+
     return ObservationModel(
         name="identity_mlp_vae", latent_dim=data_dim, observation_shape=(data_dim,),
         observation_dtype=jnp.float32, init=init, encode=encode, prepare_fit=prepare_fit,
         train_step=train_step, log_density=log_density, sample_prior_goals=sample_prior_goals,
-        sample_goal_observations=sample_prior_goals,
+        decode_goals=decode_goals, sample_goal_observations=sample_prior_goals,
     )

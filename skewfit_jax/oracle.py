@@ -3,8 +3,11 @@
 One iteration t, as a pure function of one carry (Algorithm 1 with the policy
 replaced by the oracle):
   1. sample N goals from p_phi_t (decoder means of z ~ N(0, I));
-  2. the oracle lands on the closest valid point to goal + N(0, 0.05^2): N states,
-     added to the empirical distribution (a FIFO buffer of `buffer_capacity` states);
+  2. the oracle lands on the closest valid point to goal + N(0, 0.05^2): N states, the
+     empirical distribution of this iteration (paper Eq. 2 and E.3: p_phi_{t+1} is fit on
+     the states of iteration t). `buffer_capacity` = N (the default) is exactly that; a
+     multiple of N keeps a FIFO of the last buffer_capacity / N iterations instead (an
+     option, not the paper's algorithm);
   3. score the buffer with p_phi_t (importance-sampled log p̂, K latents) and build
      p_skewed ∝ p̂^alpha over it (alpha = 0: uniform, i.e. MLE);
   4. fit p_phi_{t+1}: `epochs * N / batch` Adam steps on batches drawn from p_skewed.
@@ -47,7 +50,7 @@ from skewfit_jax import skew, vae_mlp
 @dataclasses.dataclass(frozen=True)
 class OracleConfig:
     num_states: int = 10_000
-    buffer_capacity: int = 100_000
+    buffer_capacity: int = 10_000
     epochs_per_iteration: int = 100
     batch_size: int = 500
     num_latent_samples: int = 10
@@ -90,7 +93,7 @@ class OracleCarry:
     vae_params: dict
     opt_state: tuple
     rng: jax.Array
-    buffer_states: jax.Array  # [C, 2] float32, FIFO of visited states
+    buffer_states: jax.Array  # [C, 2] float32, the visited states of the last C / N iterations
     buffer_valid: jax.Array  # [C] bool, slots written so far
     state_shift: jax.Array  # [2] the model's input standardisation: x_model = (x - shift) / scale
     state_scale: jax.Array  # [2]

@@ -14,7 +14,6 @@ Per-slot storage (images stored once; there is no next_obs copy):
     actions                [C, E, A] float32   action taken at this frame (unused on the
                                                last frame of an episode)
     latents                [C, E, Z] float32   encoder mean of the frame (refreshed)
-    rollout_goal_latents   [C, E, Z] float32   goal the policy was pursuing at this frame
     episode_ids            [C, E] int32        per-env episode counter (0, 1, 2, ...)
     time_in_episode        [C, E] int32        0 on the first frame of an episode
     has_successor          [C, E] bool         the next row of the same column holds the
@@ -22,6 +21,14 @@ Per-slot storage (images stored once; there is no next_obs copy):
     scored                 [C, E] bool         written before the last `refresh_latents`:
                                                valid for skew weights (§1.2); slots written
                                                since then get weight 0
+Per-episode storage (a goal is per episode; G = capacity_per_env // min_episode_frames + 2
+episode slots per env, episode k of env e in slot k % G, which covers every episode that
+still has a frame in the ring):
+    goal_latents           [G, E, Z] float32   the goal the policy pursued in that episode
+                                               (refreshed)
+    goal_observations      [G, E, *O]          the goal's observation: the buffer frame for
+                                               buffer goals, the decoded image for prior goals
+                                               (the learner decides), what the refresh encodes
 Per-env state: current_episode_ids [E], current_time_in_episode [E]; scalar steps_written.
 The env index of a slot is its column (flat index n % E); it is not stored.
 
@@ -42,7 +49,9 @@ n_rollout = B − n_sampled − n_future; rows [0, n_rollout) keep the rollout g
 [n_rollout, n_rollout + n_sampled) take the caller's sampled goals (from the skewed buffer
 or the VAE prior), the rest a future achieved state of the same episode, uniform over
 t+1 … end (inclusive). reward = −‖z_goal − z_next‖₂ on the buffer's current latents.
-Rollout goal latents are kept as written (they are not re-encoded by `refresh_latents`).
+`refresh_latents` re-encodes the frames AND the episodes' goal observations, so right after a
+refresh every latent a batch can contain (observation, next observation, rollout goal,
+future goal) is the current encoder's mean of its observation (SPEC §1.5).
 """
 
 from __future__ import annotations
@@ -79,9 +88,12 @@ class ReplayConfig:
     # Addition for low-dimensional observations (the point-mass states, [2] float32):
     # the per-slot observation is `image_shape` of this dtype; images stay uint8.
     observation_dtype: str = "uint8"
+    # Every episode has at least this many frames (the learner's: H + 1); sizes the
+    # per-episode goal storage (G = capacity_per_env // min_episode_frames + 2 per env).
+    min_episode_frames: int = 1
 
     def __post_init__(self):
-        for name in ("capacity", "num_envs", "action_dim", "latent_dim"):
+        for name in ("capacity", "num_envs", "action_dim", "latent_dim", "min_episode_frames"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"ReplayConfig.{name}={value!r} must be an int >= 1")
@@ -104,6 +116,11 @@ class ReplayConfig:
     @property
     def capacity_per_env(self) -> int:
         return self.capacity // self.num_envs
+
+    @property
+    def episode_slots_per_env(self) -> int:
+        """G: per-env episode slots; any G consecutive episode ids map to distinct slots."""
+        return self.capacity_per_env // self.min_episode_frames + 2
 
 
 def validate_relabel_fractions(fractions) -> tuple[float, float, float]:
@@ -136,7 +153,8 @@ class ReplayBuffer:
     frames: jax.Array
     actions: jax.Array
     latents: jax.Array
-    rollout_goal_latents: jax.Array
+    goal_latents: jax.Array
+    goal_observations: jax.Array
     episode_ids: jax.Array
     time_in_episode: jax.Array
     has_successor: jax.Array
@@ -153,15 +171,21 @@ class ReplayBuffer:
     def num_envs(self) -> int:
         return self.frames.shape[1]
 
+    @property
+    def episode_slots_per_env(self) -> int:
+        return self.goal_latents.shape[0]
+
 
 def init_replay_buffer(config: ReplayConfig) -> ReplayBuffer:
     """Empty buffer (all slots unwritten)."""
-    rows, envs = config.capacity_per_env, config.num_envs
+    rows, envs, episodes = config.capacity_per_env, config.num_envs, config.episode_slots_per_env
+    observation_dtype = jnp.dtype(config.observation_dtype)
     return ReplayBuffer(
-        frames=jnp.zeros((rows, envs) + tuple(config.image_shape), jnp.dtype(config.observation_dtype)),
+        frames=jnp.zeros((rows, envs) + tuple(config.image_shape), observation_dtype),
         actions=jnp.zeros((rows, envs, config.action_dim), jnp.float32),
         latents=jnp.zeros((rows, envs, config.latent_dim), jnp.float32),
-        rollout_goal_latents=jnp.zeros((rows, envs, config.latent_dim), jnp.float32),
+        goal_latents=jnp.zeros((episodes, envs, config.latent_dim), jnp.float32),
+        goal_observations=jnp.zeros((episodes, envs) + tuple(config.image_shape), observation_dtype),
         episode_ids=jnp.full((rows, envs), -1, jnp.int32),
         time_in_episode=jnp.full((rows, envs), -1, jnp.int32),
         has_successor=jnp.zeros((rows, envs), bool),
@@ -186,24 +210,31 @@ def add_step(
     frames: jax.Array,
     actions: jax.Array,
     latents: jax.Array,
-    rollout_goal_latents: jax.Array,
+    goal_latents: jax.Array,
+    goal_observations: jax.Array,
     episode_starts: jax.Array,
 ) -> ReplayBuffer:
     """Write one environment step of all E envs into row steps_written % C.
 
     Args:
-      frames: [E, 48, 48, 3] uint8, the observation of each env at this step.
+      frames: [E, *O] (uint8 images), the observation of each env at this step.
       actions: [E, A] float32, the action taken from this frame (ignored on final frames).
       latents: [E, Z] float32, encoder means of the frames.
-      rollout_goal_latents: [E, Z] float32, the goal each env is pursuing.
+      goal_latents: [E, Z] float32, the goal each env pursues in this episode.
+      goal_observations: [E, *O], that goal's observation (what `refresh_latents` encodes).
       episode_starts: [E] bool, True where this frame is the first of a new episode.
+    The goal is stored once per episode, at its first frame (the values passed on the
+    other frames are ignored): an episode has one goal.
     """
     if frames.dtype != buffer.frames.dtype or frames.shape != buffer.frames.shape[1:]:
         raise ValueError(f"frames: {frames.shape} {frames.dtype} must be {buffer.frames.shape[1:]} {buffer.frames.dtype}")
+    if goal_observations.dtype != buffer.frames.dtype or goal_observations.shape != buffer.frames.shape[1:]:
+        raise ValueError(f"goal_observations: {goal_observations.shape} {goal_observations.dtype} must be "
+                         f"{buffer.frames.shape[1:]} {buffer.frames.dtype}")
     for name, value, target in (
         ("actions", actions, buffer.actions),
         ("latents", latents, buffer.latents),
-        ("rollout_goal_latents", rollout_goal_latents, buffer.rollout_goal_latents),
+        ("goal_latents", goal_latents, buffer.goal_latents),
     ):
         if value.shape != target.shape[1:]:
             raise ValueError(f"{name}.shape={value.shape} must be {target.shape[1:]}")
@@ -221,11 +252,20 @@ def add_step(
         jnp.where(buffer.steps_written > 0, ~starts, buffer.has_successor[previous_row])
     )
     has_successor = has_successor.at[row].set(False)
+    envs = jnp.arange(buffer.num_envs)
+    episode_slots = episode_ids % buffer.episode_slots_per_env
+
+    def write_goal(stored, new):  # stored [G, E, ...], new [E, ...]: only where an episode starts
+        current = stored[episode_slots, envs]
+        mask = starts.reshape(starts.shape + (1,) * (new.ndim - 1))
+        return stored.at[episode_slots, envs].set(jnp.where(mask, new.astype(stored.dtype), current))
+
     return buffer.replace(
         frames=buffer.frames.at[row].set(frames),
         actions=buffer.actions.at[row].set(actions.astype(jnp.float32)),
         latents=buffer.latents.at[row].set(latents.astype(jnp.float32)),
-        rollout_goal_latents=buffer.rollout_goal_latents.at[row].set(rollout_goal_latents.astype(jnp.float32)),
+        goal_latents=write_goal(buffer.goal_latents, goal_latents),
+        goal_observations=write_goal(buffer.goal_observations, goal_observations),
         episode_ids=buffer.episode_ids.at[row].set(episode_ids),
         time_in_episode=buffer.time_in_episode.at[row].set(times),
         has_successor=has_successor,
@@ -234,6 +274,11 @@ def add_step(
         current_time_in_episode=times,
         steps_written=buffer.steps_written + 1,
     )
+
+
+def rollout_goal_latents(buffer: ReplayBuffer, rows: jax.Array, envs: jax.Array) -> jax.Array:
+    """[B, Z]: the goal latent of the episode each slot (rows [B], envs [B]) belongs to."""
+    return buffer.goal_latents[buffer.episode_ids[rows, envs] % buffer.episode_slots_per_env, envs]
 
 
 # ----------------------------------------------------------------------------- flat views
@@ -323,11 +368,14 @@ def map_written_slots(
 def refresh_latents(
     buffer: ReplayBuffer, encode_fn: Callable[[jax.Array], jax.Array], chunk_size: int = 1024
 ) -> ReplayBuffer:
-    """Re-encode every written slot's frame and mark the written slots as scored.
+    """Re-encode every written slot's frame and every episode's goal observation, and mark
+    the written slots as scored.
 
-    encode_fn: [b, 48, 48, 3] uint8 -> [b, Z] (e.g. the VAE's encode_mean with params bound).
-    It runs on the written slots only, `chunk_size` frames at a time (`map_written_slots`);
-    unwritten slots keep their latents (never read: they are neither scored nor sampled).
+    encode_fn: [b, *O] -> [b, Z] (e.g. the VAE's encode_mean with params bound).
+    Frames: the written slots only, `chunk_size` at a time (`map_written_slots`); unwritten
+    slots keep their latents (never read: they are neither scored nor sampled). Goals: all
+    G·E episode slots (a few thousand at most: one per episode), in chunks of `chunk_size`;
+    a slot no episode has used yet holds zeros and is never read.
     Compute the skew densities from the same frames at the same time: `scored` means
     "scored at this refresh".
     """
@@ -341,7 +389,12 @@ def refresh_latents(
         return latents
 
     latents = map_written_slots(buffer, encode_chunk, chunk_size, flat_latents(buffer))
-    return buffer.replace(latents=latents.reshape(buffer.latents.shape), scored=written_mask(buffer))
+    goal_observations = buffer.goal_observations.reshape((-1,) + buffer.goal_observations.shape[2:])
+    goal_latents = jax.lax.map(lambda obs: encode_chunk(obs[None], 0)[0], goal_observations,
+                               batch_size=min(chunk_size, goal_observations.shape[0]))
+    return buffer.replace(latents=latents.reshape(buffer.latents.shape),
+                          goal_latents=goal_latents.reshape(buffer.goal_latents.shape).astype(jnp.float32),
+                          scored=written_mask(buffer))
 
 
 # ----------------------------------------------------------------------------- RL batches
@@ -429,7 +482,7 @@ def sample_rl_batch(
     positions = jnp.arange(batch_size)[:, None]
     z_goal = jnp.where(
         positions < n_rollout,
-        buffer.rollout_goal_latents[rows, envs],
+        rollout_goal_latents(buffer, rows, envs),
         jnp.where(positions < n_rollout + n_sampled, sampled_goal_latents.astype(jnp.float32), z_future),
     )
     reward = -jnp.linalg.norm(z_goal - z_next, axis=-1)

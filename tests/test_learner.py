@@ -44,11 +44,11 @@ def trainer():
     env = PointMassEnv()
     return learner.make_train(pointmass_config(), env, observation_models.make_state_observation_model(),
                               SACConfig(policy_hidden_sizes=(32, 32), q_hidden_sizes=(32, 32)),
-                              env.eval_goal_set(jax.random.PRNGKey(7), 64))
+                              env.eval_goal_set(jax.random.PRNGKey(7), 64), ALPHAS)
 
 
 def fresh_carry(trainer):
-    return trainer.init(jax.random.PRNGKey(0), ALPHAS, NUM_SEEDS)
+    return trainer.init(jax.random.PRNGKey(0), NUM_SEEDS)
 
 
 @pytest.fixture(scope="module")
@@ -98,12 +98,17 @@ def test_fused_step_runs_under_jit_vmap_over_alphas_and_seeds(trainer, one_chunk
     capacity_per_env = 2600 // 2
     assert carry.runs.replay.frames.shape == grid + (capacity_per_env, 2, 2)
     assert carry.runs.replay.frames.dtype == jnp.float32
-    assert carry.runs.goal_latents.shape == grid + (2, 2)
+    # One goal per episode: G = 1300 rows // 26 frames per episode + 2 slots per env.
+    assert carry.runs.replay.goal_latents.shape == grid + (52, 2, 2)
+    assert carry.runs.replay.goal_observations.shape == grid + (52, 2, 2)
     assert carry.runs.skew_cdf.shape == grid + (2600,)
     np.testing.assert_array_equal(np.asarray(carry.runs.alpha), np.array([[-1.0, -1.0], [0.0, 0.0]], np.float32))
     for name, values in outputs.iteration_metrics.items():
         assert values.shape == (ITERATIONS_PER_CHUNK,) + grid, name
-        assert np.all(np.isfinite(values)), name
+        if name.startswith("skew_"):  # no density pass for alpha = 0: NaN there
+            assert np.all(np.isfinite(values[:, 0])) and np.all(np.isnan(values[outputs.phase_flags["skew"], 1])), name
+        else:
+            assert np.all(np.isfinite(values)), name
     for name, values in outputs.evaluation.items():
         assert values.shape == grid and np.all(np.isfinite(values)), name
     assert {"final_distance", "final_success", "final_latent_distance"} <= set(outputs.evaluation)
@@ -132,9 +137,10 @@ def test_alpha_is_the_only_difference_until_skewing_starts(one_chunk):
         np.testing.assert_array_equal(metrics["vae_loss"][t, 0], metrics["vae_loss"][t, 1])
         np.testing.assert_array_equal(metrics["exploration_final_latent_distance"][t, 0],
                                       metrics["exploration_final_latent_distance"][t, 1])
-    # The refresh at the end of iteration 1 is the first skewed one: alpha = -1 departs from uniform.
+    # The refresh at the end of iteration 1 is the first skewed one: alpha = -1 departs from uniform;
+    # alpha = 0 has no density pass at all.
     assert np.all(metrics["skew_effective_sample_fraction"][1, 0] < 0.9)
-    np.testing.assert_allclose(metrics["skew_effective_sample_fraction"][1:, 1], 1.0, rtol=1e-5)
+    assert np.all(np.isnan(metrics["skew_effective_sample_fraction"][1:, 1]))
     assert not np.array_equal(metrics["vae_loss"][2, 0], metrics["vae_loss"][2, 1])
 
 
@@ -147,11 +153,9 @@ def test_alpha_zero_samples_uniformly_over_written_slots(trainer, one_chunk):
         cdf = np.asarray(trainer.goal_sampling_cdf(rig, clock))
         # Exactly RIG: the CDF is the running count of written slots, whatever the density.
         np.testing.assert_array_equal(cdf, np.cumsum(written.astype(np.float32)))
-        # The cached skew weights of alpha = 0 are uniform over the scored slots too.
+        # alpha = 0 never computes skew weights (no density pass): its cached CDF stays empty.
         scored = np.asarray(replay.skew_valid_mask(rig.replay))
-        probabilities = np.diff(np.asarray(rig.skew_cdf), prepend=0.0)
-        np.testing.assert_allclose(probabilities[scored], 1.0 / scored.sum(), rtol=1e-3)
-        np.testing.assert_array_equal(probabilities[~scored], 0.0)
+        np.testing.assert_array_equal(np.asarray(rig.skew_cdf), 0.0)
         draws = np.asarray(skew.sample_indices(jax.random.PRNGKey(s), jnp.asarray(cdf), 20_000))
         assert written[draws].all()
         counts = np.bincount(draws, minlength=written.size)[written]
@@ -193,16 +197,21 @@ def test_each_phase_alone_does_its_own_work_and_nothing_else(trainer, one_chunk)
                                   np.asarray(jax.vmap(jax.vmap(replay.written_mask))(after.runs.replay)))
     assert np.all(np.asarray(metrics["vae_batches"]) == trainer.config.vae_schedule.skew_batches)
 
+    assert _changed(runs.skew_cdf[0], after.runs.skew_cdf[0])  # a new model: new weights (alpha = -1)
+    np.testing.assert_array_equal(np.asarray(after.runs.skew_cdf[1]), np.asarray(runs.skew_cdf[1]))  # alpha = 0: none
+
     after, metrics = trainer.phases["refresh"](copy())
     assert not _changed(runs.model, after.runs.model) and not _changed(runs.sac, after.runs.sac)
-    assert _changed(runs.skew_cdf, after.runs.skew_cdf)
+    # The chunk ended with a refresh of this model with the same keys: the same weights again.
+    np.testing.assert_array_equal(np.asarray(after.runs.skew_cdf), np.asarray(runs.skew_cdf))
     np.testing.assert_array_equal(np.asarray(after.runs.replay.scored),
                                   np.asarray(jax.vmap(jax.vmap(replay.written_mask))(after.runs.replay)))
 
     after, metrics = trainer.phases["density"](copy())
     assert not _changed(runs.replay, after.runs.replay) and not _changed(runs.model, after.runs.model)
-    assert _changed(runs.skew_cdf, after.runs.skew_cdf)
-    assert np.all(np.isfinite(np.asarray(metrics["skew_mean_log_density"])))
+    np.testing.assert_array_equal(np.asarray(after.runs.skew_cdf), np.asarray(runs.skew_cdf))
+    assert np.all(np.isfinite(np.asarray(metrics["skew_mean_log_density"][0])))
+    assert np.all(np.isnan(np.asarray(metrics["skew_mean_log_density"][1])))  # alpha = 0: not computed
 
     after, metrics = trainer.phases["evaluate"](copy())
     assert metrics["final_distance"].shape == (len(ALPHAS), NUM_SEEDS)
@@ -220,7 +229,7 @@ def test_checkpoint_resume_reproduces_the_uninterrupted_run(trainer, tmp_path):
     resumed, _ = trainer.run_chunk(resumed)
     checkpoint.save_checkpoint(tmp_path, 1, resumed, {"completed_chunks": 1})
     del resumed
-    target = jax.eval_shape(lambda key: trainer.init(key, ALPHAS, NUM_SEEDS), jax.random.PRNGKey(0))
+    target = jax.eval_shape(lambda key: trainer.init(key, NUM_SEEDS), jax.random.PRNGKey(0))
     restored, metadata = checkpoint.restore_checkpoint(tmp_path, checkpoint.latest_step(tmp_path), target)
     assert metadata == {"completed_chunks": 1}
     resumed_outputs = []
@@ -270,8 +279,8 @@ def test_image_pusher_smoke(tmp_path):
     model = observation_models.make_conv_observation_model(vae_conv.ConvVAEConfig(latent_dim=4), num_latent_samples=2,
                                                            density_chunk_size=16)
     trainer = learner.make_train(config, env, model, SACConfig(policy_hidden_sizes=(16,), q_hidden_sizes=(16,)),
-                                 make_eval_goal_set(env, jax.random.PRNGKey(3), 4))
-    carry = trainer.init(jax.random.PRNGKey(0), [-1.0, 0.0], 1)
+                                 make_eval_goal_set(env, jax.random.PRNGKey(3), 4), [-1.0, 0.0])
+    carry = trainer.init(jax.random.PRNGKey(0), 1)
     carry, outputs = trainer.run_chunk(carry)
     outputs = jax.device_get(outputs)
     assert carry.runs.replay.frames.dtype == jnp.uint8
@@ -279,13 +288,28 @@ def test_image_pusher_smoke(tmp_path):
     assert int(carry.runs.replay.frames[0, 0, :8].max()) > 0  # rendered frames were stored
     np.testing.assert_array_equal(outputs.phase_flags["skew"], [True, True])
     for name, values in {**outputs.iteration_metrics, **outputs.evaluation}.items():
-        assert np.all(np.isfinite(values)), name
+        assert np.all(np.isfinite(values[..., 0, :] if name.startswith("skew_") else values)), name
     assert {"final_puck_distance", "final_hand_distance", "final_success"} <= set(outputs.evaluation)
+    assert {"exploration_final_puck_distance", "exploration_final_hand_distance",
+            "exploration_episodes"} <= set(outputs.iteration_metrics)
+    # Right after a refresh (every iteration here ends with one) every stored goal latent is
+    # the current encoder's mean of that goal's image, and so is every frame's latent.
+    for a in range(2):
+        run = jax.tree.map(lambda leaf: leaf[a, 0], carry.runs)
+        goal_images = run.replay.goal_observations.reshape((-1, 48, 48, 3))
+        np.testing.assert_allclose(np.asarray(model.encode(run.model, goal_images)),
+                                   np.asarray(run.replay.goal_latents).reshape(goal_images.shape[0], -1),
+                                   rtol=1e-5, atol=1e-5)
+        written = np.asarray(replay.written_mask(run.replay)).reshape(-1)
+        frames = replay.flat_frames(run.replay)[np.flatnonzero(written)]
+        np.testing.assert_allclose(np.asarray(model.encode(run.model, frames)),
+                                   np.asarray(replay.flat_latents(run.replay))[written], rtol=1e-5, atol=1e-5)
+        assert int(np.abs(np.asarray(goal_images)).max()) > 0  # goals' images were stored
     samples = trainer.sample_goal_observations(carry, jax.random.PRNGKey(1), 3)
     assert samples.shape == (2, 1, 3, 48, 48, 3) and samples.dtype == jnp.uint8
     assert any(leaf.size == 0 for leaf in jax.tree.leaves(carry))
     checkpoint.save_checkpoint(tmp_path, 1, carry, {})
-    target = jax.eval_shape(lambda key: trainer.init(key, [-1.0, 0.0], 1), jax.random.PRNGKey(0))
+    target = jax.eval_shape(lambda key: trainer.init(key, 1), jax.random.PRNGKey(0))
     restored, _ = checkpoint.restore_checkpoint(tmp_path, 1, target)
     for a, b in zip(jax.tree.leaves(carry), jax.tree.leaves(restored)):
         assert a.shape == b.shape and a.dtype == b.dtype

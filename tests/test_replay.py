@@ -32,7 +32,7 @@ from skewfit_jax.replay import (
 
 NUM_ENVS, ROWS, ACTION_DIM, LATENT_DIM = 2, 8, 2, 3
 CONFIG = ReplayConfig(capacity=NUM_ENVS * ROWS, num_envs=NUM_ENVS, action_dim=ACTION_DIM, latent_dim=LATENT_DIM)
-ROLLOUT_GOAL_MARKER = -100.0  # rollout goal latents are (-100, episode, time)
+ROLLOUT_GOAL_MARKER = -100.0  # rollout goal latents are (-100, episode, 0): written at the episode's first frame
 SAMPLED_GOAL_MARKER = -200.0  # caller-sampled goal latents are (-200, row, 0)
 
 add = jax.jit(add_step)
@@ -58,6 +58,11 @@ def test_frame(env: int, episode: int, time: int) -> np.ndarray:
 test_frame.__test__ = False  # a helper, not a test
 
 
+def goal_frame(env: int, episode: int) -> np.ndarray:
+    """[48, 48, 3] uint8: the goal observation of (env, episode)."""
+    return test_frame(env, episode, 977)
+
+
 def fill(frames_per_episode_by_env: list[list[int]], num_steps: int):
     """Write num_steps steps; returns (buffer, schedules[env][step] = (episode, time))."""
     schedules = [episode_schedule(lengths, num_steps) for lengths in frames_per_episode_by_env]
@@ -70,6 +75,7 @@ def fill(frames_per_episode_by_env: list[list[int]], num_steps: int):
             jnp.asarray([[env + 0.5, time + 0.25] for env, _, time in ids], jnp.float32),
             jnp.asarray(ids, jnp.float32),
             jnp.asarray([[ROLLOUT_GOAL_MARKER, episode, time] for _, episode, time in ids], jnp.float32),
+            jnp.asarray(np.stack([goal_frame(env, episode) for env, episode, _ in ids])),
             jnp.asarray([time == 0 for _, _, time in ids]),
         )
     return buffer, schedules
@@ -139,7 +145,7 @@ def test_first_frame_always_starts_an_episode():
     buffer = init_replay_buffer(CONFIG)
     zeros = jnp.zeros((NUM_ENVS, LATENT_DIM))
     buffer = add(buffer, jnp.zeros((NUM_ENVS, 48, 48, 3), jnp.uint8), jnp.zeros((NUM_ENVS, ACTION_DIM)),
-                 zeros, zeros, jnp.zeros((NUM_ENVS,), bool))
+                 zeros, zeros, jnp.zeros((NUM_ENVS, 48, 48, 3), jnp.uint8), jnp.zeros((NUM_ENVS,), bool))
     assert (np.asarray(buffer.episode_ids[0]) == 0).all() and (np.asarray(buffer.time_in_episode[0]) == 0).all()
     assert not bool(buffer.has_successor.any())
 
@@ -149,16 +155,22 @@ def test_add_step_rejects_wrong_frames():
     zeros = jnp.zeros((NUM_ENVS, LATENT_DIM))
     with pytest.raises(ValueError, match="uint8"):
         add_step(buffer, jnp.zeros((NUM_ENVS, 48, 48, 3), jnp.float32), jnp.zeros((NUM_ENVS, ACTION_DIM)),
-                 zeros, zeros, jnp.ones((NUM_ENVS,), bool))
+                 zeros, zeros, jnp.zeros((NUM_ENVS, 48, 48, 3), jnp.uint8), jnp.ones((NUM_ENVS,), bool))
+    with pytest.raises(ValueError, match="goal_observations"):
+        add_step(buffer, jnp.zeros((NUM_ENVS, 48, 48, 3), jnp.uint8), jnp.zeros((NUM_ENVS, ACTION_DIM)),
+                 zeros, zeros, jnp.zeros((NUM_ENVS, 24, 24, 3), jnp.uint8), jnp.ones((NUM_ENVS,), bool))
 
 
 def test_memory_report():
-    per_slot = 48 * 48 * 3 + 4 * ACTION_DIM + 4 * LATENT_DIM * 2 + 4 + 4 + 1 + 1
-    expected = NUM_ENVS * ROWS * per_slot + NUM_ENVS * (4 + 4) + 4
+    per_slot = 48 * 48 * 3 + 4 * ACTION_DIM + 4 * LATENT_DIM + 4 + 4 + 1 + 1
+    per_episode = 48 * 48 * 3 + 4 * LATENT_DIM  # goal observation and latent
+    expected = NUM_ENVS * ROWS * per_slot + NUM_ENVS * (ROWS + 2) * per_episode + NUM_ENVS * (4 + 4) + 4
     assert replay_memory_bytes(CONFIG) == expected
     assert replay_memory_bytes(init_replay_buffer(CONFIG)) == expected
-    paper = ReplayConfig(capacity=100_000, num_envs=10, action_dim=3, latent_dim=16)  # not allocated
-    assert replay_memory_bytes(paper) == 100_000 * (6912 + 12 + 128 + 10) + 10 * 8 + 4
+    # The Pusher paper layout: 10 envs, episodes of 51 frames -> 10,000 // 51 + 2 = 198 goal slots per env.
+    paper = ReplayConfig(capacity=100_000, num_envs=10, action_dim=2, latent_dim=4, min_episode_frames=51)
+    assert replay_memory_bytes(paper) == (100_000 * (6912 + 8 + 16 + 10) + 10 * 198 * (6912 + 16)
+                                          + 10 * 8 + 4)
 
 
 def test_config_errors_name_field_and_value():
@@ -190,7 +202,7 @@ def test_refresh_latents_reencodes_the_written_slots_and_marks_them_scored():
     # A step written after the refresh gets no skew weight until the next refresh.
     zeros = jnp.zeros((NUM_ENVS, LATENT_DIM))
     later = add(refreshed, jnp.zeros((NUM_ENVS, 48, 48, 3), jnp.uint8), jnp.zeros((NUM_ENVS, ACTION_DIM)),
-                zeros, zeros, jnp.zeros((NUM_ENVS,), bool))
+                zeros, zeros, jnp.zeros((NUM_ENVS, 48, 48, 3), jnp.uint8), jnp.zeros((NUM_ENVS,), bool))
     mask = np.asarray(skew_valid_mask(later))
     assert mask.shape == (ROWS * NUM_ENVS,)
     assert mask[: 5 * NUM_ENVS].all() and not mask[5 * NUM_ENVS:].any()
@@ -211,13 +223,49 @@ def test_map_written_slots_visits_exactly_the_written_prefix(steps, chunk_size):
     np.testing.assert_array_equal(np.asarray(calls), expected)
 
 
+@pytest.mark.parametrize("min_episode_frames", [1, 3])
+def test_refresh_re_encodes_every_episode_goal_and_batches_read_the_new_latents(min_episode_frames):
+    config = ReplayConfig(capacity=NUM_ENVS * ROWS, num_envs=NUM_ENVS, action_dim=ACTION_DIM, latent_dim=LATENT_DIM,
+                          min_episode_frames=min_episode_frames)
+    assert config.episode_slots_per_env == ROWS // min_episode_frames + 2
+    lengths = [[3, 4], [5, 3]]  # >= 3 frames per episode
+    num_steps = 3 * ROWS  # the ring wraps: goal slots are reused
+    schedules = [episode_schedule(ls, num_steps) for ls in lengths]
+    buffer = init_replay_buffer(config)
+    for step in range(num_steps):
+        ids = [(env, *schedules[env][step]) for env in range(NUM_ENVS)]
+        buffer = add(buffer, jnp.asarray(np.stack([test_frame(*i) for i in ids])), jnp.zeros((NUM_ENVS, ACTION_DIM)),
+                     jnp.asarray(ids, jnp.float32), jnp.full((NUM_ENVS, LATENT_DIM), ROLLOUT_GOAL_MARKER),
+                     jnp.asarray(np.stack([goal_frame(env, episode) for env, episode, _ in ids])),
+                     jnp.asarray([time == 0 for _, _, time in ids]))
+
+    def channel_means(frames):  # a stand-in encoder: [b, 48, 48, 3] -> [b, 3]
+        return frames.astype(jnp.float32).mean(axis=(1, 2))
+
+    refreshed = refresh_latents(buffer, channel_means, chunk_size=4)
+    # Every episode still in the ring: its goal latent is the encoder's value of its goal frame.
+    for env, episode, _ in stored_slots(schedules, num_steps):
+        slot = episode % config.episode_slots_per_env
+        np.testing.assert_allclose(np.asarray(refreshed.goal_latents[slot, env]),
+                                   goal_frame(env, episode).astype(np.float32).mean(axis=(0, 1)), rtol=1e-6)
+    batch = sample(refreshed, jax.random.key(0), 256, jnp.zeros((256, LATENT_DIM)), fractions=(1.0, 0.0, 0.0))
+    rows = np.asarray(batch.z_obs)  # channel means of the transition's frame: find its episode
+    frames = np.asarray(flat_frames(refreshed)).astype(np.float32).mean(axis=(1, 2))
+    episodes = np.asarray(refreshed.episode_ids).reshape(-1)
+    for z_obs, z_goal in zip(rows, np.asarray(batch.z_goal)):
+        slot = int(np.flatnonzero(np.all(np.isclose(frames, z_obs), axis=1))[0])
+        env = slot % NUM_ENVS
+        np.testing.assert_allclose(z_goal, goal_frame(env, int(episodes[slot])).astype(np.float32).mean(axis=(0, 1)),
+                                   rtol=1e-6)
+
+
 def test_overwriting_a_scored_slot_unscores_it():
     buffer, _ = fill([[100], [100]], ROWS + 2)  # full ring, next write goes to row 2
     refreshed = refresh_latents(buffer, lambda frames: frames.astype(jnp.float32).mean(axis=(1, 2)), chunk_size=16)
     assert bool(refreshed.scored.all())
     zeros = jnp.zeros((NUM_ENVS, LATENT_DIM))
     later = add(refreshed, jnp.zeros((NUM_ENVS, 48, 48, 3), jnp.uint8), jnp.zeros((NUM_ENVS, ACTION_DIM)),
-                zeros, zeros, jnp.zeros((NUM_ENVS,), bool))
+                zeros, zeros, jnp.zeros((NUM_ENVS, 48, 48, 3), jnp.uint8), jnp.zeros((NUM_ENVS,), bool))
     scored = np.asarray(later.scored)
     assert not scored[2].any() and scored.sum() == (ROWS - 1) * NUM_ENVS
 
@@ -236,7 +284,7 @@ def check_batch_against_ring(batch, schedules, num_steps, n_rollout, n_sampled):
         assert (env, episode, time) in stored and next_id == (env, episode, time + 1) and next_id in stored
         np.testing.assert_allclose(actions[i], [env + 0.5, time + 0.25])
         if i < n_rollout:
-            assert goal == (int(ROLLOUT_GOAL_MARKER), episode, time)
+            assert goal == (int(ROLLOUT_GOAL_MARKER), episode, 0)
         elif i < n_rollout + n_sampled:
             assert goal == (int(SAMPLED_GOAL_MARKER), i, 0)
         else:  # future: same env, same episode, strictly after t, still stored
