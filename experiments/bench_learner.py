@@ -36,7 +36,6 @@ import time
 import jax
 import jax.numpy as jnp
 
-from experiments import common
 from skewfit_jax import learner, runtime, vae_conv
 
 TASKS = ("door", "pusher", "pickup")

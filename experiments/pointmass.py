@@ -27,16 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 
-import jax
-import numpy as np
-
-from envs_mjx import pointmass
-from envs_mjx.pointmass_env import PointMassConfig, PointMassEnv
-from experiments import common
-from skewfit_jax import observation_models, vae_mlp
-from skewfit_jax.eval_goals import make_eval_goal_set
-from skewfit_jax.learner_config import LearnerConfig, VAESchedule
-from skewfit_jax.sac import SACConfig
+from experiments import cli
 
 TASK = "pointmass"
 DEFAULT_ALPHAS = [-0.5, 0.0]
@@ -44,14 +35,20 @@ DEFAULT_ALPHAS = [-0.5, 0.0]
 
 def buffer_state_entropy(observations, written):
     """Entropy (nats) of the written buffer states on the paper's 60 × 60 grid (max ln 2700)."""
-    return {"state_entropy": pointmass.grid_entropy(observations, weights=written.astype(np.float32))}
+    import jax.numpy as jnp
+
+    from envs_mjx import pointmass
+
+    return {"state_entropy": pointmass.grid_entropy(observations, weights=written.astype(jnp.float32))}
 
 
-def plot_goal_samples(path: str, samples: np.ndarray, alphas) -> None:
+def plot_goal_samples(path: str, samples, alphas) -> None:
     """samples [A, S, n, 2]: scatter of seed 0's p_phi samples per alpha over the corridor."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    from experiments.plots import alpha_label
 
     fig, axes = plt.subplots(1, len(alphas), figsize=(3.2 * len(alphas), 3.3), squeeze=False)
     for a, alpha in enumerate(alphas):
@@ -61,14 +58,20 @@ def plot_goal_samples(path: str, samples: np.ndarray, alphas) -> None:
         ax.set_xlim(-1.3, 1.3)
         ax.set_ylim(-1.3, 1.3)
         ax.set_aspect("equal")
-        ax.set_title(common._alpha_label(alpha), fontsize=9)
+        ax.set_title(alpha_label(alpha), fontsize=9)
     fig.suptitle("goals sampled from the final p_phi (seed 0)", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
-def preset_configs(preset: str) -> tuple[LearnerConfig, SACConfig, observation_models.StateModelConfig, int]:
+def preset_configs(preset: str):
+    """(LearnerConfig, SACConfig, StateModelConfig, total env steps) of a preset."""
+    from envs_mjx.pointmass_env import PointMassConfig
+    from skewfit_jax import observation_models, vae_mlp
+    from skewfit_jax.learner_config import LearnerConfig, VAESchedule
+    from skewfit_jax.sac import SACConfig
+
     env_config = PointMassConfig()
     horizon = env_config.episode_length
     if preset == "paper":
@@ -95,24 +98,35 @@ def preset_configs(preset: str) -> tuple[LearnerConfig, SACConfig, observation_m
     return learner_config, sac_config, model_config, total_env_steps
 
 
-def build_task(args) -> common.Task:
+def build_task(args):
+    import jax
+
+    from envs_mjx import pointmass
+    from envs_mjx.pointmass_env import PointMassConfig, PointMassEnv
+    from experiments.host_loop import Task, jsonable, override_learner_config
+    from skewfit_jax import observation_models
+    from skewfit_jax.eval_goals import make_eval_goal_set
+
     learner_config, sac_config, model_config, total_env_steps = preset_configs(args.preset)
-    learner_config = common.override_learner_config(learner_config, args)
+    learner_config = override_learner_config(learner_config, args)
     env = PointMassEnv(PointMassConfig(episode_length=learner_config.episode_length))
     eval_goals = make_eval_goal_set(env, jax.random.PRNGKey(10_000 + args.seed), 200)
-    return common.Task(
+    return Task(
         name=TASK, env=env, model=observation_models.make_state_observation_model(model_config),
         learner_config=learner_config, sac_config=sac_config, eval_goals=eval_goals,
         total_env_steps=args.env_steps or total_env_steps, headline_metric="final_distance",
         plot_goal_samples=plot_goal_samples, buffer_metrics=buffer_state_entropy, num_goal_samples=1000,
         notes={"max_state_entropy": pointmass.max_grid_entropy(),
-               "model_config": common._jsonable(dataclasses.asdict(model_config)),
+               "model_config": jsonable(dataclasses.asdict(model_config)),
                "eval_goals": "200 uniform valid positions, cycled 50 per evaluation"},
     )
 
 
 def main(argv=None):
-    return common.main(build_task, common.build_parser(TASK, __doc__, DEFAULT_ALPHAS), argv)
+    args = cli.parse_args(cli.build_parser(TASK, __doc__, DEFAULT_ALPHAS), argv)
+    from experiments import host_loop
+
+    return host_loop.main(build_task, args)
 
 
 if __name__ == "__main__":

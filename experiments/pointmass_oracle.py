@@ -30,6 +30,12 @@ from skewfit_jax import oracle, runtime, vae_mlp
 ENTROPY_TARGET = 7.4
 
 
+def corridor_problem() -> oracle.OracleProblem:
+    """The paper's point-mass corridor (E.3): start corner, oracle reacher, 60 × 60 grid entropy."""
+    return oracle.OracleProblem(start=tuple(float(v) for v in pointmass.START), reach=pointmass.oracle_reach,
+                                entropy=lambda states, weights: pointmass.grid_entropy(states, weights=weights))
+
+
 def method_name(alpha: float) -> str:
     return "mle" if alpha == 0.0 else ("skewfit" if alpha == -0.5 else f"alpha_{alpha:g}")
 
@@ -97,8 +103,9 @@ def run(args) -> dict:
     print(f"[pointmass_oracle] {len(args.alphas)} alphas x {args.seeds} seeds, {args.iterations} iterations, "
           f"{config.steps_per_iteration} VAE steps/iteration, backend={settings['backend']}", flush=True)
 
-    carry = oracle.init_grid(jax.random.key(args.seed), args.alphas, args.seeds, config)
-    run_chunk = oracle.make_run_chunk(config, args.iterations_per_call)
+    problem = corridor_problem()
+    carry = oracle.init_grid(jax.random.key(args.seed), args.alphas, args.seeds, config, problem)
+    run_chunk = oracle.make_run_chunk(config, problem, args.iterations_per_call)
     t_compile = time.perf_counter()
     compiled = run_chunk.lower(carry).compile()
     compile_seconds = time.perf_counter() - t_compile

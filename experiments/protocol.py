@@ -60,10 +60,13 @@ BY_NAME = {"paper": PAPER, "release": RELEASE}
 OVERRIDABLE = tuple(f.name for f in dataclasses.fields(ProtocolSettings) if f.name != "name")
 
 
-def add_protocol_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """`--protocol` and one flag per setting (default: the protocol's value)."""
-    from skewfit_jax import learner_config, skew, vae_conv
+DENSITY_ESTIMATORS: tuple[str, ...] = ("logmeanexp", "mean_log_weight")  # skewfit_jax.skew
+DECODER_OUTPUTS: tuple[str, ...] = ("clamp", "sigmoid")  # skewfit_jax.vae_conv
+ROLLOUT_GOAL_IMAGES: tuple[str, ...] = ("source", "decoded")  # skewfit_jax.learner_config
 
+
+def add_protocol_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """`--protocol` and one flag per setting (default: the protocol's value). No JAX import."""
     parser.add_argument("--protocol", choices=PROTOCOLS, default="paper",
                         help="paper: the paper's text (default); release: the authors' rlkit release. Each "
                              "setting below overrides the protocol's value")
@@ -75,17 +78,17 @@ def add_protocol_arguments(parser: argparse.ArgumentParser) -> argparse.Argument
     parser.add_argument("--evaluation", choices=EVALUATIONS, default=None,
                         help="fixed: 10 episodes on envs of their own over a fixed goal set in turn (paper); "
                              "release: the release's episodes, goals and envs per task")
-    parser.add_argument("--density-estimator", choices=list(skew.DENSITY_ESTIMATORS), default=None,
+    parser.add_argument("--density-estimator", choices=DENSITY_ESTIMATORS, default=None,
                         help="log p̂ from K = 10 importance weights: logmeanexp (paper) or mean_log_weight (release)")
     parser.add_argument("--relabel-goals", choices=RELABEL_GOALS, default=None,
                         help="the 50%% sampled relabelled goals: prior (paper E.7) or exploration (release: the "
                              "exploration goal source)")
     parser.add_argument("--soft-target-entropy", choices=ON_OFF, default=None,
                         help="include -alpha log pi(a'|s') in SAC's target (paper on, release off)")
-    parser.add_argument("--vae-decoder-output", choices=list(vae_conv.DECODER_OUTPUTS), default=None,
+    parser.add_argument("--vae-decoder-output", choices=DECODER_OUTPUTS, default=None,
                         help="sigmoid (paper: unspecified; default) or clamp (release: linear output clipped to "
                              "[0, 1])")
-    parser.add_argument("--rollout-goal-images", choices=list(learner_config.ROLLOUT_GOAL_IMAGES), default=None,
+    parser.add_argument("--rollout-goal-images", choices=ROLLOUT_GOAL_IMAGES, default=None,
                         help="the image stored with a rollout goal and re-encoded at every refresh: source (the "
                              "goal's own frame or decoded prior sample; paper) or decoded (release)")
     return parser

@@ -38,27 +38,16 @@ of the cadence).
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import numpy as np
 
 from skewfit_jax import replay, skew
+from skewfit_jax._validate import check_bool, check_choice, check_float, check_int
 
 GOAL_SOURCES: tuple[str, ...] = ("skewed_buffer", "prior")
 RELABEL_GOAL_SOURCES: tuple[str, ...] = ("prior", "exploration")
 EVAL_GOAL_ORDERS: tuple[str, ...] = ("cycle", "sample", "fresh")
 ROLLOUT_GOAL_IMAGES: tuple[str, ...] = ("source", "decoded")
-
-
-def _check_int(owner: str, name: str, value, low: int = 1) -> None:
-    if not isinstance(value, int) or isinstance(value, bool) or value < low:
-        raise ValueError(f"{owner}.{name}={value!r} must be an int >= {low}")
-
-
-def _check_float(owner: str, name: str, value, low: float, low_open: bool) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or (
-            value <= low if low_open else value < low):
-        raise ValueError(f"{owner}.{name}={value!r} must be a finite float {'>' if low_open else '>='} {low}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,13 +65,13 @@ class VAESchedule:
 
     def __post_init__(self):
         for name in ("epoch_env_steps", "mle_batches", "skew_batches", "slow_every_epochs"):
-            _check_int("VAESchedule", name, getattr(self, name))
+            check_int("VAESchedule", name, getattr(self, name))
         for name in ("mle_epochs", "slow_epoch_phase"):
-            _check_int("VAESchedule", name, getattr(self, name), low=0)
+            check_int("VAESchedule", name, getattr(self, name), low=0)
         if self.slow_after_epoch is not None:
-            _check_int("VAESchedule", "slow_after_epoch", self.slow_after_epoch, low=0)
+            check_int("VAESchedule", "slow_after_epoch", self.slow_after_epoch, low=0)
         if self.skew_start_epoch is not None:
-            _check_int("VAESchedule", "skew_start_epoch", self.skew_start_epoch, low=0)
+            check_int("VAESchedule", "skew_start_epoch", self.skew_start_epoch, low=0)
 
     @property
     def first_skewed_epoch(self) -> int:
@@ -196,22 +185,19 @@ class LearnerConfig:
         for name in ("num_envs", "episode_length", "episodes_per_iteration", "iterations_per_evaluation",
                      "replay_capacity", "sac_batch_size", "sac_updates_per_env_step", "sac_updates_per_block",
                      "vae_batch_size", "num_eval_envs", "encode_chunk_size"):
-            _check_int(owner, name, getattr(self, name))
-        _check_int(owner, "min_env_steps_before_training", self.min_env_steps_before_training, low=0)
-        _check_int(owner, "pre_collection_env_steps", self.pre_collection_env_steps, low=0)
+            check_int(owner, name, getattr(self, name))
+        check_int(owner, "min_env_steps_before_training", self.min_env_steps_before_training, low=0)
+        check_int(owner, "pre_collection_env_steps", self.pre_collection_env_steps, low=0)
         for name, allowed in (("relabel_goal_source", RELABEL_GOAL_SOURCES), ("eval_goal_order", EVAL_GOAL_ORDERS),
                               ("rollout_goal_images", ROLLOUT_GOAL_IMAGES)):
-            if getattr(self, name) not in allowed:
-                raise ValueError(f"{owner}.{name}={getattr(self, name)!r} is not one of {allowed}")
-        if not isinstance(self.eval_on_exploration_envs, bool):
-            raise ValueError(f"{owner}.eval_on_exploration_envs={self.eval_on_exploration_envs!r} must be a bool")
+            check_choice(owner, name, getattr(self, name), allowed)
+        check_bool(owner, "eval_on_exploration_envs", self.eval_on_exploration_envs)
         if self.eval_on_exploration_envs and self.num_eval_envs % self.num_envs:
             raise ValueError(f"{owner}.num_eval_envs={self.num_eval_envs} must be a multiple of num_envs="
                              f"{self.num_envs} with eval_on_exploration_envs (rounds of one episode per env)")
-        _check_float(owner, "reward_scale", self.reward_scale, 0.0, low_open=True)
+        check_float(owner, "reward_scale", self.reward_scale, 0.0, low_open=True)
         replay.validate_relabel_fractions(self.relabel_fractions)
-        if self.goal_source not in GOAL_SOURCES:
-            raise ValueError(f"{owner}.goal_source={self.goal_source!r} is not one of {GOAL_SOURCES}")
+        check_choice(owner, "goal_source", self.goal_source, GOAL_SOURCES)
         if not isinstance(self.vae_schedule, VAESchedule):
             raise ValueError(f"{owner}.vae_schedule={self.vae_schedule!r} must be a VAESchedule")
         if self.replay_capacity % self.num_envs or self.replay_capacity // self.num_envs < 2:

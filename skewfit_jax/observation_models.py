@@ -42,6 +42,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from skewfit_jax import skew, vae_conv, vae_mlp
+from skewfit_jax._validate import check_bool, check_choice, check_float, check_int
 
 
 class ObservationModel(NamedTuple):
@@ -61,16 +62,6 @@ class ObservationModel(NamedTuple):
     sample_goal_observations: Callable
 
 
-def _check_int(name: str, value, low: int = 1) -> None:
-    if not isinstance(value, int) or isinstance(value, bool) or value < low:
-        raise ValueError(f"{name}={value!r} must be a Python int >= {low}")
-
-
-def _check_estimator(estimator: str) -> None:
-    if estimator not in skew.DENSITY_ESTIMATORS:
-        raise ValueError(f"density_estimator={estimator!r} is not one of {skew.DENSITY_ESTIMATORS}")
-
-
 # ----------------------------------------------------------------------------- (a) images
 
 
@@ -88,9 +79,10 @@ def make_conv_observation_model(
     density_chunk_size: int = 1024,
 ) -> ObservationModel:
     """The conv VAE on [48, 48, 3] uint8 images. Density options as in SPEC §1.1."""
-    _check_int("num_latent_samples", num_latent_samples)
-    _check_int("density_chunk_size", density_chunk_size)
-    _check_estimator(density_estimator)
+    owner = "make_conv_observation_model"
+    check_int(owner, "num_latent_samples", num_latent_samples)
+    check_int(owner, "density_chunk_size", density_chunk_size)
+    check_choice(owner, "density_estimator", density_estimator, skew.DENSITY_ESTIMATORS)
     vae = vae_conv.make_conv_vae(config)
 
     def init(rng):
@@ -155,14 +147,15 @@ class StateModelConfig:
     density_chunk_size: int = 4096
 
     def __post_init__(self):
+        owner = "StateModelConfig"
         if len(self.initial_output) != self.vae.data_dim:
-            raise ValueError(f"StateModelConfig.initial_output={self.initial_output!r} must have "
+            raise ValueError(f"{owner}.initial_output={self.initial_output!r} must have "
                              f"vae.data_dim={self.vae.data_dim} entries")
-        if not self.min_scale > 0:
-            raise ValueError(f"StateModelConfig.min_scale={self.min_scale!r} must be > 0")
-        _check_int("StateModelConfig.num_latent_samples", self.num_latent_samples)
-        _check_int("StateModelConfig.density_chunk_size", self.density_chunk_size)
-        _check_estimator(self.density_estimator)
+        check_float(owner, "min_scale", self.min_scale, 0.0, low_open=True)
+        check_bool(owner, "goals_with_decoder_noise", self.goals_with_decoder_noise)
+        check_int(owner, "num_latent_samples", self.num_latent_samples)
+        check_int(owner, "density_chunk_size", self.density_chunk_size)
+        check_choice(owner, "density_estimator", self.density_estimator, skew.DENSITY_ESTIMATORS)
 
 
 def make_state_observation_model(config: StateModelConfig = StateModelConfig()) -> ObservationModel:

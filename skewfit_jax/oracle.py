@@ -43,8 +43,24 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
-from envs_mjx import pointmass
+from typing import Callable, NamedTuple
+
 from skewfit_jax import skew, vae_mlp
+from skewfit_jax._validate import check_bool, check_choice, check_float, check_int
+
+
+class OracleProblem(NamedTuple):
+    """The environment side of the oracle experiment (the point-mass corridor supplies
+    it: `experiments.pointmass_oracle.corridor_problem`).
+
+    start: [2] the state the initial model outputs (the paper's bottom-left corner).
+    reach: (rng, goals [N, 2], noise_std) -> states [N, 2], the oracle goal reacher.
+    entropy: (states [M, 2], weights [M] or None) -> [] nats, the coverage metric.
+    """
+
+    start: tuple[float, float]
+    reach: Callable
+    entropy: Callable
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,26 +77,20 @@ class OracleConfig:
     vae: vae_mlp.MLPVAEConfig = vae_mlp.MLPVAEConfig(decoder_std=0.25)
 
     def __post_init__(self):
+        owner = "OracleConfig"
         for name in ("num_states", "buffer_capacity", "epochs_per_iteration", "batch_size", "num_latent_samples"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or value < 1:
-                raise ValueError(f"OracleConfig.{name}={value!r} must be an int >= 1")
+            check_int(owner, name, getattr(self, name))
         if self.batch_size > self.num_states:
-            raise ValueError(
-                f"OracleConfig.batch_size={self.batch_size} must be <= num_states={self.num_states}"
-            )
+            raise ValueError(f"{owner}.batch_size={self.batch_size} must be <= num_states={self.num_states}")
         if self.buffer_capacity % self.num_states:
-            raise ValueError(
-                f"OracleConfig.buffer_capacity={self.buffer_capacity} must be a multiple of num_states={self.num_states}"
-            )
-        if self.density_estimator not in skew.DENSITY_ESTIMATORS:
-            raise ValueError(
-                f"OracleConfig.density_estimator={self.density_estimator!r} is not one of {skew.DENSITY_ESTIMATORS}"
-            )
-        if not (math.isfinite(self.oracle_noise_std) and self.oracle_noise_std >= 0):
-            raise ValueError(f"OracleConfig.oracle_noise_std={self.oracle_noise_std} must be finite and >= 0")
+            raise ValueError(f"{owner}.buffer_capacity={self.buffer_capacity} must be a multiple of "
+                             f"num_states={self.num_states}")
+        check_choice(owner, "density_estimator", self.density_estimator, skew.DENSITY_ESTIMATORS)
+        check_float(owner, "oracle_noise_std", self.oracle_noise_std, 0.0)
+        check_bool(owner, "goals_with_decoder_noise", self.goals_with_decoder_noise)
+        check_float(owner, "min_state_scale", self.min_state_scale, 0.0, low_open=True)
         if self.vae.data_dim != 2:
-            raise ValueError(f"OracleConfig.vae.data_dim={self.vae.data_dim} must be 2 for the point-mass corridor")
+            raise ValueError(f"OracleConfig.vae.data_dim={self.vae.data_dim} must be 2 (planar states)")
 
     @property
     def steps_per_iteration(self) -> int:
@@ -111,7 +121,7 @@ class IterationOutputs:
     effective_sample_fraction: jax.Array  # [] 1 / (n_valid sum w^2) of the skew weights, 1 = uniform
 
 
-def init_carry(rng: jax.Array, alpha, config: OracleConfig) -> OracleCarry:
+def init_carry(rng: jax.Array, alpha, config: OracleConfig, problem: OracleProblem) -> OracleCarry:
     """A model that outputs only the start corner (the paper's initial p_phi_1)."""
     skew.validate_alpha(alpha)
     k_params, k_run = jax.random.split(rng)
@@ -124,14 +134,14 @@ def init_carry(rng: jax.Array, alpha, config: OracleConfig) -> OracleCarry:
         rng=k_run,
         buffer_states=jnp.zeros((config.buffer_capacity, 2), jnp.float32),
         buffer_valid=jnp.zeros((config.buffer_capacity,), bool),
-        state_shift=jnp.asarray(pointmass.START, jnp.float32),
+        state_shift=jnp.asarray(problem.start, jnp.float32),
         state_scale=jnp.ones((2,), jnp.float32),
         alpha=jnp.asarray(alpha, jnp.float32),
         iteration=jnp.zeros((), jnp.int32),
     )
 
 
-def make_iteration(config: OracleConfig):
+def make_iteration(config: OracleConfig, problem: OracleProblem):
     """Returns the pure `iteration(carry) -> (carry, IterationOutputs)`."""
 
     def fit_vae(params, opt_state, states, cdf, rng):
@@ -152,7 +162,7 @@ def make_iteration(config: OracleConfig):
         goals = carry.state_shift + carry.state_scale * vae_mlp.sample_model(
             carry.vae_params, k_goal, config.num_states, config.vae, config.goals_with_decoder_noise
         )
-        states = pointmass.oracle_reach(k_reach, goals, config.oracle_noise_std)
+        states = problem.reach(k_reach, goals, config.oracle_noise_std)
         write_at = (carry.iteration * config.num_states) % config.buffer_capacity
         buffer_states = jax.lax.dynamic_update_slice(carry.buffer_states, states, (write_at, 0))
         buffer_valid = jax.lax.dynamic_update_slice(
@@ -171,8 +181,8 @@ def make_iteration(config: OracleConfig):
         )
         num_valid = jnp.sum(buffer_valid)
         outputs = IterationOutputs(
-            visited_entropy=pointmass.grid_entropy(states),
-            skewed_entropy=pointmass.grid_entropy(buffer_states, weights=weights),
+            visited_entropy=problem.entropy(states, None),
+            skewed_entropy=problem.entropy(buffer_states, weights),
             visited_states=states,
             vae_loss=vae_loss,
             nonfinite_log_density=skew.count_nonfinite(log_density, buffer_valid),
@@ -200,13 +210,13 @@ def _weighted_standardisation(states: jax.Array, weights: jax.Array, min_scale: 
     return mean, jnp.maximum(std, min_scale)
 
 
-def make_run_chunk(config: OracleConfig, num_iterations: int):
+def make_run_chunk(config: OracleConfig, problem: OracleProblem, num_iterations: int):
     """`num_iterations` iterations as one `lax.scan`, vmapped over a leading [A, S] (alpha, seed) grid.
 
     Returns a jitted `run_chunk(carry[A, S]) -> (carry, IterationOutputs[A, S, T, ...])`
     whose input carry is donated.
     """
-    iteration = make_iteration(config)
+    iteration = make_iteration(config, problem)
 
     def run_one(carry):
         carry, outputs = jax.lax.scan(lambda c, _: iteration(c), carry, None, length=num_iterations)
@@ -215,11 +225,11 @@ def make_run_chunk(config: OracleConfig, num_iterations: int):
     return jax.jit(jax.vmap(jax.vmap(run_one)), donate_argnums=0)
 
 
-def init_grid(rng: jax.Array, alphas, num_seeds: int, config: OracleConfig) -> OracleCarry:
+def init_grid(rng: jax.Array, alphas, num_seeds: int, config: OracleConfig, problem: OracleProblem) -> OracleCarry:
     """Carry for every (alpha, seed) pair: leaves [A, S, ...]. Seed s uses the same key for every alpha."""
     skew.validate_alpha(alphas)
     if not isinstance(num_seeds, int) or num_seeds < 1:
         raise ValueError(f"num_seeds={num_seeds!r} must be an int >= 1")
     alphas = jnp.asarray(alphas, jnp.float32).reshape(-1)
     seed_keys = jax.random.split(rng, num_seeds)
-    return jax.vmap(lambda a: jax.vmap(lambda k: init_carry(k, a, config))(seed_keys))(alphas)
+    return jax.vmap(lambda a: jax.vmap(lambda k: init_carry(k, a, config, problem))(seed_keys))(alphas)

@@ -52,6 +52,8 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
+from skewfit_jax._validate import check_bool, check_float, check_sizes
+
 LOG_2PI = math.log(2.0 * math.pi)
 LOG_2 = math.log(2.0)
 
@@ -60,30 +62,6 @@ Metrics = dict[str, jax.Array]
 
 
 # --------------------------------------------------------------------------- config
-
-
-def _check_hidden_sizes(name: str, sizes) -> None:
-    if not isinstance(sizes, tuple):
-        raise ValueError(
-            f"SACConfig.{name}={sizes!r} must be a tuple of positive ints "
-            "(a tuple, so the config stays hashable for jit)"
-        )
-    if len(sizes) == 0 or not all(
-        isinstance(s, int) and not isinstance(s, bool) and s >= 1 for s in sizes
-    ):
-        raise ValueError(
-            f"SACConfig.{name}={sizes!r} must be a non-empty tuple of ints >= 1"
-        )
-
-
-def _check_range(name: str, value, low: float, high: float, low_open: bool, high_open: bool) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ValueError(f"SACConfig.{name}={value!r} must be a Python float")
-    ok = math.isfinite(value) and (value > low if low_open else value >= low)
-    ok = ok and (value < high if high_open else value <= high)
-    if not ok:
-        interval = f"{'(' if low_open else '['}{low}, {high}{')' if high_open else ']'}"
-        raise ValueError(f"SACConfig.{name}={value!r} is outside the allowed range {interval}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -116,23 +94,17 @@ class SACConfig:
     soft_target_entropy: bool = True
 
     def __post_init__(self):
-        _check_hidden_sizes("policy_hidden_sizes", self.policy_hidden_sizes)
-        _check_hidden_sizes("q_hidden_sizes", self.q_hidden_sizes)
-        _check_range("discount", self.discount, 0.0, 1.0, False, False)
-        _check_range("tau", self.tau, 0.0, 1.0, True, False)
+        owner = "SACConfig"
+        check_sizes(owner, "policy_hidden_sizes", self.policy_hidden_sizes)
+        check_sizes(owner, "q_hidden_sizes", self.q_hidden_sizes)
+        check_float(owner, "discount", self.discount, 0.0, 1.0)
+        check_float(owner, "tau", self.tau, 0.0, 1.0, low_open=True)
         for name in ("policy_lr", "q_lr", "alpha_lr"):
-            _check_range(name, getattr(self, name), 0.0, math.inf, True, True)
-        _check_range(
-            "target_entropy_per_action_dim", self.target_entropy_per_action_dim,
-            -math.inf, math.inf, True, True,
-        )
-        _check_range("initial_log_alpha", self.initial_log_alpha, -math.inf, math.inf, True, True)
-        _check_range("log_std_min", self.log_std_min, -math.inf, math.inf, True, True)
-        _check_range("log_std_max", self.log_std_max, self.log_std_min, math.inf, True, True)
-        if not isinstance(self.soft_target_entropy, bool):
-            raise ValueError(
-                f"SACConfig.soft_target_entropy={self.soft_target_entropy!r} must be a bool"
-            )
+            check_float(owner, name, getattr(self, name), 0.0, low_open=True)
+        for name in ("target_entropy_per_action_dim", "initial_log_alpha", "log_std_min"):
+            check_float(owner, name, getattr(self, name))
+        check_float(owner, "log_std_max", self.log_std_max, self.log_std_min, low_open=True)
+        check_bool(owner, "soft_target_entropy", self.soft_target_entropy)
 
 
 # ------------------------------------------------------------------- state, batch

@@ -89,6 +89,7 @@ import jax.numpy as jnp
 import optax
 
 from skewfit_jax import conv_layers
+from skewfit_jax._validate import check_choice, check_float, check_int
 from skewfit_jax.distributions import (
     diag_gaussian_kl_to_standard_normal,
     diag_gaussian_log_prob,
@@ -146,30 +147,14 @@ class ConvVAEConfig:
     conv_implementation: ConvImplementation = "matmul"
 
     def __post_init__(self):
-        if not isinstance(self.latent_dim, int) or isinstance(self.latent_dim, bool) or self.latent_dim < 1:
-            raise ValueError(f"ConvVAEConfig.latent_dim={self.latent_dim!r} must be an int >= 1")
-        if not (isinstance(self.beta, (int, float)) and math.isfinite(self.beta) and self.beta >= 0):
-            raise ValueError(f"ConvVAEConfig.beta={self.beta!r} must be a finite float >= 0")
-        if self.loss_convention not in LOSS_CONVENTIONS:
-            raise ValueError(
-                f"ConvVAEConfig.loss_convention={self.loss_convention!r} is not one of {LOSS_CONVENTIONS}"
-            )
-        if not (isinstance(self.gaussian_sum_decoder_log_var, (int, float))
-                and math.isfinite(self.gaussian_sum_decoder_log_var)):
-            raise ValueError(
-                f"ConvVAEConfig.gaussian_sum_decoder_log_var={self.gaussian_sum_decoder_log_var!r} "
-                "must be a finite float"
-            )
-        if self.decoder_output not in DECODER_OUTPUTS:
-            raise ValueError(
-                f"ConvVAEConfig.decoder_output={self.decoder_output!r} is not one of {DECODER_OUTPUTS}"
-            )
-        if not (isinstance(self.learning_rate, (int, float)) and math.isfinite(self.learning_rate)
-                and self.learning_rate > 0):
-            raise ValueError(f"ConvVAEConfig.learning_rate={self.learning_rate!r} must be a finite float > 0")
-        if self.conv_implementation not in CONV_IMPLEMENTATIONS:
-            raise ValueError(f"ConvVAEConfig.conv_implementation={self.conv_implementation!r} is not one of "
-                             f"{CONV_IMPLEMENTATIONS}")
+        owner = "ConvVAEConfig"
+        check_int(owner, "latent_dim", self.latent_dim)
+        check_float(owner, "beta", self.beta, 0.0)
+        check_choice(owner, "loss_convention", self.loss_convention, LOSS_CONVENTIONS)
+        check_float(owner, "gaussian_sum_decoder_log_var", self.gaussian_sum_decoder_log_var)
+        check_choice(owner, "decoder_output", self.decoder_output, DECODER_OUTPUTS)
+        check_float(owner, "learning_rate", self.learning_rate, 0.0, low_open=True)
+        check_choice(owner, "conv_implementation", self.conv_implementation, CONV_IMPLEMENTATIONS)
 
 
 def equivalent_gaussian_sum_beta(beta: float, loss_convention: str, decoder_log_var: float = 0.0,

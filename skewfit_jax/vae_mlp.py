@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import optax
 
 from skewfit_jax import distributions, skew
+from skewfit_jax._validate import check_float, check_int, check_sizes
 
 
 # Posterior log-variance range: numerical safety only (std 2.5e-3 .. 20 in standardised units).
@@ -42,18 +43,12 @@ class MLPVAEConfig:
     learning_rate: float = 1e-3
 
     def __post_init__(self):
-        if self.data_dim < 1:
-            raise ValueError(f"MLPVAEConfig.data_dim={self.data_dim} must be >= 1")
-        if self.latent_dim < 1:
-            raise ValueError(f"MLPVAEConfig.latent_dim={self.latent_dim} must be >= 1")
-        if not self.hidden_sizes or any(h < 1 for h in self.hidden_sizes):
-            raise ValueError(f"MLPVAEConfig.hidden_sizes={self.hidden_sizes} must be non-empty positive ints")
-        if not (math.isfinite(self.decoder_std) and self.decoder_std > 0):
-            raise ValueError(f"MLPVAEConfig.decoder_std={self.decoder_std} must be finite and > 0")
-        if not (math.isfinite(self.beta) and self.beta > 0):
-            raise ValueError(f"MLPVAEConfig.beta={self.beta} must be finite and > 0")
-        if not (math.isfinite(self.learning_rate) and self.learning_rate > 0):
-            raise ValueError(f"MLPVAEConfig.learning_rate={self.learning_rate} must be finite and > 0")
+        owner = "MLPVAEConfig"
+        check_int(owner, "data_dim", self.data_dim)
+        check_int(owner, "latent_dim", self.latent_dim)
+        check_sizes(owner, "hidden_sizes", tuple(self.hidden_sizes))
+        for name in ("decoder_std", "beta", "learning_rate"):
+            check_float(owner, name, getattr(self, name), 0.0, low_open=True)
 
     @property
     def decoder_log_var(self) -> float:

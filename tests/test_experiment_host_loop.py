@@ -8,7 +8,7 @@ import os
 import jax.numpy as jnp
 import pytest
 
-from experiments import common
+from experiments import host_loop
 from skewfit_jax import checkpoint
 
 
@@ -16,14 +16,14 @@ def test_a_fresh_run_into_a_dir_with_checkpoints_stops_before_any_work(tmp_path)
     checkpoint.save_checkpoint(tmp_path / "checkpoints", 6, {"x": jnp.zeros(3)}, {"completed_chunks": 6})
     args = argparse.Namespace(out=str(tmp_path), resume=None)
     with pytest.raises(SystemExit, match=r"already holds a run \(checkpoint after 6 chunks.*--resume"):
-        common.run(None, args, {})  # task=None: it must stop before touching the task
+        host_loop.run(None, args, {})  # task=None: it must stop before touching the task
     assert not (tmp_path / "args.json").exists()  # the old run's args are not overwritten
 
 
 def test_a_fresh_run_into_an_empty_dir_passes_the_check(tmp_path):
-    common.refuse_to_overwrite_a_run(str(tmp_path / "new"))
+    host_loop.refuse_to_overwrite_a_run(str(tmp_path / "new"))
     (tmp_path / "checkpoints").mkdir()
-    common.refuse_to_overwrite_a_run(str(tmp_path))  # an empty checkpoints folder holds no run
+    host_loop.refuse_to_overwrite_a_run(str(tmp_path))  # an empty checkpoints folder holds no run
 
 
 def test_an_experiment_writes_every_output_a_user_opens(tmp_path):

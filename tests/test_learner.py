@@ -150,7 +150,7 @@ def test_alpha_zero_samples_uniformly_over_written_slots(trainer, one_chunk):
     for s in range(NUM_SEEDS):
         rig, skewfit = run_of(carry, 1, s), run_of(carry, 0, s)
         written = np.asarray(replay.written_mask(rig.replay)).reshape(-1)
-        cdf = np.asarray(trainer.goal_sampling_cdf(rig, clock))
+        cdf = np.asarray(learner.goal_sampling_cdf(rig, clock))
         # Exactly RIG: the CDF is the running count of written slots, whatever the density.
         np.testing.assert_array_equal(cdf, np.cumsum(written.astype(np.float32)))
         # alpha = 0 never computes skew weights (no density pass): its cached CDF stays empty.
@@ -162,7 +162,7 @@ def test_alpha_zero_samples_uniformly_over_written_slots(trainer, one_chunk):
         assert counts.mean() == pytest.approx(20_000 / written.sum())
         assert counts.std() < 3 * math.sqrt(counts.mean())  # Poisson-like spread: no slot favoured
         # alpha = -1 samples from its cached p_skewed, which is far from uniform.
-        skew_cdf = np.asarray(trainer.goal_sampling_cdf(skewfit, clock))
+        skew_cdf = np.asarray(learner.goal_sampling_cdf(skewfit, clock))
         np.testing.assert_array_equal(skew_cdf, np.asarray(skewfit.skew_cdf))
         skew_probabilities = np.diff(skew_cdf, prepend=0.0)[scored]
         assert skew_probabilities.max() > 10.0 / scored.sum()

@@ -16,8 +16,9 @@ SMALL = dict(num_states=1000, buffer_capacity=10_000, epochs_per_iteration=100, 
 
 def test_skewfit_covers_more_of_the_corridor_than_mle():
     config = oracle.OracleConfig(**SMALL)
-    carry = oracle.init_grid(jax.random.key(0), [-0.5, 0.0], 2, config)
-    carry, out = oracle.make_run_chunk(config, 8)(carry)
+    problem = pointmass_oracle.corridor_problem()
+    carry = oracle.init_grid(jax.random.key(0), [-0.5, 0.0], 2, config, problem)
+    carry, out = oracle.make_run_chunk(config, problem, 8)(carry)
     entropy = np.asarray(out.visited_entropy)  # [alpha, seed, iteration]
     assert np.all(np.asarray(out.nonfinite_log_density) == 0)
     # Both start from the same corner model, so iteration 0 is identical.

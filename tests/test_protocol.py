@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from envs_mjx.pointmass_env import PointMassEnv
-from experiments import common, door, pickup, protocol, pusher
+from experiments import cli, door, pickup, presets, protocol, pusher
 from skewfit_jax import learner, observation_models, replay
 from skewfit_jax import learner_config as lc
 from skewfit_jax.sac import SACConfig
@@ -28,8 +28,7 @@ DECODE_OFFSET = 0.5
 
 
 def parse(*flags: str) -> argparse.Namespace:
-    parser = common.add_image_task_arguments(common.build_parser("door", "", [-0.5, 0.0]))
-    return common.parse_args(parser, ["--out", "unused", *flags])
+    return cli.parse_args(presets.parser("door", ""), ["--out", "unused", *flags])
 
 
 # ----------------------------------------------------------------------------- configuration
@@ -44,19 +43,19 @@ def test_the_switch_sets_every_setting_and_a_flag_overrides_one():
     assert record["name"] == "release" and record["overridden"] == ["density_estimator"]
     with pytest.raises(SystemExit):
         parse("--relabel-goals", "buffer")
-    with pytest.raises(ValueError, match=r"--pre-collection-steps=-5 must be >= 0"):
-        protocol.resolve(parse("--pre-collection-steps", "-5"))
+    with pytest.raises(SystemExit):
+        parse("--pre-collection-steps", "-5")
 
 
 def test_release_settings_reach_the_door_configuration():
-    config, sac_config, density, total = common.image_task_configs(door.SETTINGS, "paper", 5, protocol.RELEASE)
+    config, sac_config, density, total = presets.image_task_configs(door.SETTINGS, "paper", 5, protocol.RELEASE)
     assert total == 95_000 and config.pre_collection_env_steps == 10_000
     assert config.vae_schedule == lc.release_schedule("door")
     assert config.skew_start_env_steps == 16_000  # the refresh that ends release epoch 11
     assert (config.eval_on_exploration_envs, config.num_eval_envs, config.eval_goal_order) == (True, 5, "sample")
     assert (config.relabel_goal_source, config.rollout_goal_images) == ("exploration", "decoded")
     assert sac_config.soft_target_entropy is False and density["density_estimator"] == "mean_log_weight"
-    paper_config, paper_sac, paper_density, paper_total = common.image_task_configs(door.SETTINGS, "paper", 5,
+    paper_config, paper_sac, paper_density, paper_total = presets.image_task_configs(door.SETTINGS, "paper", 5,
                                                                                     protocol.PAPER)
     assert paper_total == 85_000 and paper_config.pre_collection_env_steps == 0
     assert paper_config.vae_schedule == lc.paper_schedule(1) and paper_config.skew_start_env_steps == 5_000
@@ -69,14 +68,14 @@ def test_release_settings_reach_the_door_configuration():
 @pytest.mark.parametrize("module, total, order, episodes", [(pusher, 510_000, "fresh", 10),
                                                             (pickup, 385_000, "sample", 10)])
 def test_release_lengths_and_evaluation_of_pusher_and_pickup(module, total, order, episodes):
-    config, _, _, steps = common.image_task_configs(module.SETTINGS, "paper", None, protocol.RELEASE)
+    config, _, _, steps = presets.image_task_configs(module.SETTINGS, "paper", None, protocol.RELEASE)
     assert steps == total
     assert (config.eval_goal_order, config.num_eval_envs, config.eval_on_exploration_envs) == (order, episodes, False)
     assert config.vae_schedule == lc.release_schedule(module.SETTINGS.name)
 
 
 def test_quick_presets_shrink_the_release_timeline():
-    config, _, _, total = common.image_task_configs(door.SETTINGS, "quick", None, protocol.RELEASE)
+    config, _, _, total = presets.image_task_configs(door.SETTINGS, "quick", None, protocol.RELEASE)
     assert (config.pre_collection_env_steps, total, config.skew_start_env_steps) == (500, 3_500, 2_500)
 
 

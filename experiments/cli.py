@@ -1,0 +1,90 @@
+"""The experiments' command line: one parser, validated before anything heavy is imported.
+
+Nothing here imports JAX or MuJoCo, so `--help` and a refused option answer at once. The
+choice lists below mirror the library's (`tests/test_cli.py` checks they agree).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+
+PRESETS = ("paper", "quick")
+PRESET_SEEDS = {"paper": 3, "quick": 2}
+MATMUL_PRECISIONS = ("highest", "high", "default", "float32", "tensorfloat32", "bfloat16")  # skewfit_jax.runtime
+VAE_LOSSES = ("release_as_run", "per_pixel_mean", "gaussian_sum")  # skewfit_jax.vae_conv.LOSS_CONVENTIONS
+CONV_IMPLEMENTATIONS = ("matmul", "lax")  # skewfit_jax.vae_conv.CONV_IMPLEMENTATIONS
+
+
+def build_parser(task_name: str, description: str, default_alphas: list[float]) -> argparse.ArgumentParser:
+    """The options every RL experiment takes."""
+    p = argparse.ArgumentParser(prog=f"python -m experiments.{task_name}", description=description,
+                                formatter_class=argparse.RawDescriptionHelpFormatter, allow_abbrev=False)
+    p.add_argument("--out", help="output directory (required unless --resume)")
+    p.add_argument("--resume", metavar="DIR", help="continue the run in DIR from its newest checkpoint "
+                   "(its args.json fixes every other option)")
+    p.add_argument("--preset", choices=PRESETS, default="paper",
+                   help="paper: the paper's settings; quick: CPU-sized (minutes on 2 cores)")
+    p.add_argument("--seeds", type=int, default=None, help=f"seeds per alpha (default {PRESET_SEEDS})")
+    p.add_argument("--alpha", type=float, nargs="+", default=default_alphas,
+                   help="skew exponents in [-1, 0], one program trains all; 0 = RIG / MLE")
+    p.add_argument("--env-steps", type=int, default=None, help="env steps per run (overrides the preset)")
+    p.add_argument("--num-envs", type=int, default=None, help="parallel exploration envs per run (overrides)")
+    p.add_argument("--iterations-per-eval", type=int, default=None, help="iterations per evaluation (overrides)")
+    p.add_argument("--checkpoint-every", type=int, default=None, help="checkpoint every this many chunks "
+                   "(default: 50 for paper, 1 for quick)")
+    p.add_argument("--seed", type=int, default=0, help="base PRNG seed")
+    p.add_argument("--matmul-precision", default="highest", choices=MATMUL_PRECISIONS,
+                   help="default matmul precision (highest: full float32; GPUs otherwise use TF32)")
+    return p
+
+
+def add_image_task_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """The conv-VAE options and the protocol switch of the image tasks (door, pusher, pickup)."""
+    from experiments import protocol
+
+    parser.add_argument("--vae-loss", default="release_as_run", choices=VAE_LOSSES,
+                        help="VAE likelihood convention (skewfit_jax/vae_conv.py): release_as_run = what the "
+                             "release computed on PyTorch 0.4.1 (squared error summed over batch and pixels); "
+                             "per_pixel_mean = the release's code as it reads today (collapses at beta 20)")
+    parser.add_argument("--beta", type=float, default=None, help="VAE KL weight (default: the task's)")
+    protocol.add_protocol_arguments(parser)
+    parser.add_argument("--vae-conv-implementation", default="matmul", choices=CONV_IMPLEMENTATIONS,
+                        help="matmul (default: strided slices + matrix products, skewfit_jax/conv_layers.py) or "
+                             "lax (flax nn.Conv / nn.ConvTranspose: cuDNN grouped convs under the runs' vmap); "
+                             "the same function and parameters")
+    return parser
+
+
+def parse_args(parser: argparse.ArgumentParser, argv=None) -> argparse.Namespace:
+    """Parse and check the options; `--resume DIR` takes the rest from DIR/args.json."""
+    args = parser.parse_args(argv)
+    if args.resume:
+        path = os.path.join(args.resume, "args.json")
+        if not os.path.isfile(path):
+            parser.error(f"--resume {args.resume}: {path} does not exist")
+        with open(path) as f:
+            saved = json.load(f)
+        resume_dir = args.resume
+        args = argparse.Namespace(**saved)
+        args.out, args.resume = resume_dir, resume_dir
+        return args
+    if not args.out:
+        parser.error("--out DIR is required (or --resume DIR)")
+    if args.seeds is None:
+        args.seeds = PRESET_SEEDS[args.preset]
+    if args.seeds < 1:
+        parser.error(f"--seeds={args.seeds} must be >= 1")
+    if len(set(args.alpha)) != len(args.alpha):
+        parser.error(f"--alpha={args.alpha} has duplicates")
+    for alpha in args.alpha:
+        if not -1.0 <= alpha <= 0.0:
+            parser.error(f"--alpha contains {alpha}, outside the allowed range [-1, 0]")
+    for name in ("env_steps", "num_envs", "iterations_per_eval", "checkpoint_every"):
+        value = getattr(args, name)
+        if value is not None and value < 1:
+            parser.error(f"--{name.replace('_', '-')}={value} must be >= 1")
+    if getattr(args, "pre_collection_steps", None) is not None and args.pre_collection_steps < 0:
+        parser.error(f"--pre-collection-steps={args.pre_collection_steps} must be >= 0")
+    return args

@@ -1,0 +1,341 @@
+"""The host loop every RL experiment shares: init or resume, compile, chunks, progress,
+checkpoints and the run folder (`experiments/README` of the outputs: module docstring).
+
+A task (`experiments.presets` for the image tasks, `experiments.pointmass`) builds a `Task`
+(env, observation model, learner / SAC configs, evaluation goals, plots) from the parsed
+arguments, and `run(task, args, settings)` trains every (alpha, seed) run in ONE jitted
+program (`skewfit_jax.learner`), calling it once per evaluation period ("chunk"); between
+chunks the host only logs, plots and checkpoints. Writes to --out DIR:
+
+    args.json          the arguments (what --resume re-reads)
+    metrics.jsonl      one line per chunk and run: chunk, env_steps, seed, alpha, evaluated,
+                       every evaluation metric (chunks after the pre-collection) and the
+                       chunk's mean training and exploration metrics (train/...)
+    summary.json       final metrics per alpha and seed, wall and compile time, configs,
+                       the protocol's settings, the runtime (precision, devices, versions)
+    learning_curve.png, eval_metrics.png, goal_samples.png (+ .npy), exploration_pickups.png
+                       (`experiments.plots`)
+    checkpoints/       the whole carry (orbax), every --checkpoint-every chunks, at the
+                       end and on Ctrl-C; `--resume DIR` continues bit-identically
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import time
+from typing import Any, Callable
+
+import jax
+import numpy as np
+
+from experiments import plots
+from skewfit_jax import checkpoint, learner, replay, runtime
+from skewfit_jax.learner_config import LearnerConfig
+from skewfit_jax.observation_models import ObservationModel
+from skewfit_jax.sac import SACConfig
+
+
+@dataclasses.dataclass
+class Task:
+    """What a task module provides. total_env_steps: per run; a multiple of the env steps
+    of one chunk. headline_metric: an evaluation metric name (e.g. "final_puck_distance")."""
+
+    name: str
+    env: Any
+    model: ObservationModel
+    learner_config: LearnerConfig
+    sac_config: SACConfig
+    eval_goals: Any
+    total_env_steps: int
+    headline_metric: str
+    plot_goal_samples: Callable[[str, np.ndarray, list[float]], None]
+    buffer_metrics: Callable | None = None
+    eval_goal_sampler: Callable | None = None
+    num_goal_samples: int = 16
+    protocol: dict | None = None
+    notes: dict = dataclasses.field(default_factory=dict)
+
+
+def override_learner_config(config: LearnerConfig, args) -> LearnerConfig:
+    """Apply --num-envs / --iterations-per-eval (validated again by LearnerConfig)."""
+    changes = {}
+    if args.num_envs is not None:
+        changes["num_envs"] = args.num_envs
+    if args.iterations_per_eval is not None:
+        changes["iterations_per_evaluation"] = args.iterations_per_eval
+    try:
+        return dataclasses.replace(config, **changes)
+    except ValueError as error:
+        raise SystemExit(f"invalid configuration: {error}") from None
+
+
+def jsonable(value):
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: jsonable(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, dict):
+        return {str(k): jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [jsonable(v) for v in value]
+    if isinstance(value, (np.floating, float)):
+        return None if not math.isfinite(float(value)) else float(value)
+    if isinstance(value, (np.integer, int, bool, str)) or value is None:
+        return value.item() if isinstance(value, np.generic) else value
+    return repr(value)
+
+
+def _rows(chunk: int, env_steps: int, alphas, num_seeds: int, evaluation: dict | None, train: dict) -> list[dict]:
+    """One row per run; `evaluated` False (and no evaluation fields) for a pre-collection chunk."""
+    rows = []
+    for a, alpha in enumerate(alphas):
+        for s in range(num_seeds):
+            row = {"chunk": chunk, "env_steps": env_steps, "seed": s, "alpha": alpha,
+                   "evaluated": evaluation is not None}
+            row.update({name: jsonable(float(v[a, s])) for name, v in sorted((evaluation or {}).items())})
+            row.update({f"train/{name}": jsonable(float(v[a, s])) for name, v in sorted(train.items())})
+            rows.append(row)
+    return rows
+
+
+def _append_rows(path: str, rows: list[dict]) -> None:
+    with open(path, "a") as f:
+        f.write("".join(json.dumps(row) + "\n" for row in rows))
+
+
+def _read_rows(path: str) -> list[dict]:
+    if not os.path.isfile(path):
+        return []
+    with open(path) as f:
+        return [json.loads(line) for line in f if line.strip()]
+
+
+def _check_finite(train: dict, chunk: int, fewest_valid_slots: float | None = None) -> None:
+    if fewest_valid_slots is not None and fewest_valid_slots < 1:
+        raise FloatingPointError(f"chunk {chunk}: a skew refresh found no valid slot (the skewed distribution "
+                                 "is empty); its weights must not be used")
+    bad = train.get("skew_nonfinite_log_density")
+    if bad is not None and np.nan_to_num(bad).max() > 0:
+        raise FloatingPointError(f"chunk {chunk}: {np.nan_to_num(bad).max():.0f} non-finite log-densities in the "
+                                 "skew refresh: the VAE diverged")
+    for name in ("sac_q_loss", "vae_loss"):
+        values = train.get(name)
+        if values is not None and np.any(np.isinf(values)):
+            raise FloatingPointError(f"chunk {chunk}: {name} is infinite: {values.tolist()}")
+
+
+def _carry_is_alive(carry) -> bool:
+    return not any(getattr(leaf, "is_deleted", lambda: False)() for leaf in jax.tree.leaves(carry))
+
+
+def _format_eval(evaluation: dict, name: str, alphas) -> str:
+    values = evaluation[name]
+    return ", ".join(f"α={alpha:g} {values[a].mean():.4f}±{values[a].std():.4f}" for a, alpha in enumerate(alphas))
+
+
+def refuse_to_overwrite_a_run(out: str) -> None:
+    """A fresh run into a DIR that already holds a run's checkpoints stops at once (not at
+    its first save, minutes later) and says how to continue or where to go instead."""
+    step = checkpoint.latest_step(os.path.join(out, "checkpoints"))
+    if step is not None:
+        raise SystemExit(f"--out {out} already holds a run (checkpoint after {step} chunks in "
+                         f"{os.path.join(out, 'checkpoints')}): continue it with --resume {out}, or pass "
+                         f"another --out, or delete that directory first")
+
+
+def run(task: Task, args, settings: dict) -> dict:
+    """The host loop; returns the summary dict (also written to summary.json).
+    `settings`: what `runtime.configure_jax` returned (call it before building the task)."""
+    out = args.out
+    resuming = bool(args.resume)
+    if not resuming:
+        refuse_to_overwrite_a_run(out)
+        os.makedirs(out, exist_ok=True)
+        with open(os.path.join(out, "args.json"), "w") as f:
+            json.dump(vars(args), f, indent=2)
+    config = task.learner_config
+    alphas = [float(a) for a in args.alpha]
+    num_seeds = args.seeds
+    num_runs = len(alphas) * num_seeds
+    steps_per_chunk = config.env_steps_per_iteration * config.iterations_per_evaluation
+    if task.total_env_steps % steps_per_chunk:
+        raise SystemExit(f"env steps per run ({task.total_env_steps}) must be a multiple of the env steps per "
+                         f"evaluation chunk ({steps_per_chunk} = {config.env_steps_per_iteration} per iteration × "
+                         f"{config.iterations_per_evaluation} iterations)")
+    num_chunks = task.total_env_steps // steps_per_chunk
+    checkpoint_every = args.checkpoint_every or (1 if args.preset == "quick" else 50)
+    checkpoint_dir = os.path.join(out, "checkpoints")
+    metrics_path = os.path.join(out, "metrics.jsonl")
+    tag = f"[{task.name}]"
+
+    trainer = learner.make_train(config, task.env, task.model, task.sac_config, task.eval_goals, alphas,
+                                 buffer_metrics=task.buffer_metrics, eval_goal_sampler=task.eval_goal_sampler)
+    buffer_bytes = replay.replay_memory_bytes(trainer.replay_config)
+    print(f"{tag} preset={args.preset} alphas={alphas} seeds={num_seeds} env_steps/run={task.total_env_steps} "
+          f"({num_chunks} chunks of {steps_per_chunk}) E={config.num_envs} backend={settings['backend']}", flush=True)
+    print(f"{tag} replay buffer: {buffer_bytes / 2**20:.1f} MiB per run × {num_runs} runs = "
+          f"{buffer_bytes * num_runs / 2**30:.3f} GiB ({config.replay_capacity} slots of "
+          f"{trainer.replay_config.image_shape} {trainer.replay_config.observation_dtype})", flush=True)
+
+    init_key = jax.random.PRNGKey(args.seed)
+    start_chunk, wall_before = 0, 0.0
+    if resuming:
+        step = checkpoint.latest_step(checkpoint_dir)
+        if step is None:
+            raise SystemExit(f"--resume {out}: no checkpoint in {checkpoint_dir}")
+        target = jax.eval_shape(lambda key: trainer.init(key, num_seeds), init_key)
+        carry, metadata = checkpoint.restore_checkpoint(checkpoint_dir, step, target)
+        start_chunk, wall_before = int(metadata["completed_chunks"]), float(metadata["wall_seconds"])
+        kept = [row for row in _read_rows(metrics_path) if row["chunk"] <= start_chunk]
+        with open(metrics_path, "w") as f:
+            f.write("".join(json.dumps(row) + "\n" for row in kept))
+        print(f"{tag} resumed from {checkpoint_dir}/{step}: {start_chunk}/{num_chunks} chunks done", flush=True)
+    else:
+        carry = trainer.init(init_key, num_seeds)
+        if os.path.exists(metrics_path):
+            os.remove(metrics_path)
+
+    t_compile = time.perf_counter()
+    run_chunk = trainer.run_chunk.lower(carry).compile()
+    # The untrained policy is evaluated at env step 0 (chunk 0), unless a pre-collection comes
+    # first: its last chunk's evaluation (nothing trained yet) is the untrained one then.
+    evaluate_untrained = not resuming and config.pre_collection_env_steps == 0
+    evaluate = trainer.evaluate.lower(carry).compile() if evaluate_untrained else None
+    compile_seconds = time.perf_counter() - t_compile
+    print(f"{tag} compiled in {compile_seconds:.1f}s", flush=True)
+
+    t_start = time.perf_counter()
+    if evaluate_untrained:
+        carry, evaluation = evaluate(carry)
+        evaluation = {k: np.asarray(v) for k, v in jax.device_get(evaluation).items()}
+        _append_rows(metrics_path, _rows(0, 0, alphas, num_seeds, evaluation, {}))
+        print(f"{tag} untrained policy: {task.headline_metric} {_format_eval(evaluation, task.headline_metric, alphas)}",
+              flush=True)
+
+    def save(completed_chunks: int) -> None:
+        wall = wall_before + time.perf_counter() - t_start
+        checkpoint.save_checkpoint(checkpoint_dir, completed_chunks, carry,
+                                   {"completed_chunks": completed_chunks, "wall_seconds": wall,
+                                    "env_steps": completed_chunks * steps_per_chunk}, keep=2)
+
+    def record(chunk_index: int, outputs) -> tuple[dict | None, int]:
+        """Write the chunk's rows; returns (evaluation or None, SAC updates per run in the chunk)."""
+        train, evaluation = learner.summarise_chunk(outputs)
+        valid_slots = np.asarray(jax.device_get(outputs.iteration_metrics["skew_valid_slots"]))
+        skewed = np.asarray(jax.device_get(outputs.phase_flags["skew"]), bool)
+        measured = valid_slots[skewed][np.isfinite(valid_slots[skewed])]
+        _check_finite(train, chunk_index + 1, float(measured.min()) if measured.size else None)
+        env_steps = int(outputs.clock.env_steps)
+        _append_rows(metrics_path, _rows(chunk_index + 1, env_steps, alphas, num_seeds, evaluation, train))
+        return evaluation, int(np.sum(jax.device_get(outputs.phase_flags["sac"]))) * config.sac_updates_per_iteration
+
+    pending = None
+    completed = start_chunk
+    last_saved = start_chunk if resuming else None
+    chunk_start_time = time.perf_counter()
+    try:
+        for chunk_index in range(start_chunk, num_chunks):
+            carry, outputs = run_chunk(carry)
+            pending = (chunk_index, outputs)
+            evaluation, sac_updates = record(chunk_index, outputs)
+            pending = None
+            completed = chunk_index + 1
+            now = time.perf_counter()
+            chunk_seconds, chunk_start_time = now - chunk_start_time, now
+            elapsed = now - t_start
+            done_here = completed - start_chunk
+            eta = elapsed / done_here * (num_chunks - completed)
+            throughput = steps_per_chunk * num_runs / chunk_seconds
+            headline = ("pre-collection (no training, no evaluation)" if evaluation is None else
+                        f"{task.headline_metric}: {_format_eval(evaluation, task.headline_metric, alphas)}")
+            print(f"{tag} chunk {completed}/{num_chunks} env steps {completed * steps_per_chunk}/{task.total_env_steps}"
+                  f" | {headline}"
+                  f" | {throughput:,.0f} env steps/s ({num_runs} runs), "
+                  f"{sac_updates * num_runs / chunk_seconds:,.0f} SAC updates/s"
+                  f" | elapsed {elapsed:.0f}s eta {eta:.0f}s", flush=True)
+            if completed % checkpoint_every == 0 or completed == num_chunks:
+                save(completed)
+                last_saved = completed
+    except KeyboardInterrupt:
+        print(f"\n{tag} interrupted", flush=True)
+        if pending is not None:
+            record(*pending)
+            completed = pending[0] + 1
+        if _carry_is_alive(carry) and last_saved != completed:
+            save(completed)
+            print(f"{tag} saved the carry after {completed} chunks to {checkpoint_dir}; "
+                  f"continue with --resume {out}", flush=True)
+        elif not _carry_is_alive(carry):
+            print(f"{tag} the carry was consumed by an unfinished call; the newest checkpoint "
+                  f"({last_saved} chunks) is in {checkpoint_dir}", flush=True)
+        raise SystemExit(130)
+    wall_seconds = wall_before + time.perf_counter() - t_start
+
+    rows = _read_rows(metrics_path)
+    summary = make_summary(task, args, rows, alphas, num_seeds, wall_seconds, compile_seconds, settings,
+                           buffer_bytes, trainer)
+    with open(os.path.join(out, "summary.json"), "w") as f:  # before the plots: results survive a plot error
+        json.dump(summary, f, indent=2)
+    samples = trainer.sample_goal_observations(carry, jax.random.PRNGKey(args.seed + 1), task.num_goal_samples)
+    np.save(os.path.join(out, "goal_samples.npy"), np.asarray(samples))
+    plots.plot_curves(out, task.name, task.headline_metric, rows, alphas)
+    task.plot_goal_samples(os.path.join(out, "goal_samples.png"), np.asarray(samples), alphas)
+    if any("train/exploration_final_episode_pickup" in row for row in rows):
+        plots.plot_exploration_pickups(os.path.join(out, "exploration_pickups.png"), rows, alphas,
+                                 config.iterations_per_evaluation)
+    print(f"{tag} final {task.headline_metric}: "
+          + ", ".join(f"α={k} {v['mean']:.4f}±{v['std']:.4f}" for k, v in summary["final_headline"].items())
+          + f" | wall {wall_seconds:.1f}s + compile {compile_seconds:.1f}s | wrote {out}", flush=True)
+    return summary
+
+
+def make_summary(task: Task, args, rows, alphas, num_seeds, wall_seconds, compile_seconds, settings, buffer_bytes,
+                 trainer) -> dict:
+    last_chunk = max(row["chunk"] for row in rows if row.get("evaluated", True))
+    final = [row for row in rows if row["chunk"] == last_chunk]
+    eval_names = sorted(k for k in final[0] if k.startswith("final_") or k.startswith("buffer_"))
+    per_run = {}
+    for row in final:
+        per_run.setdefault(f"{row['alpha']:g}", {})[str(row["seed"])] = {k: row[k] for k in eval_names}
+    headline = {}
+    for alpha in alphas:
+        values = np.array([row[task.headline_metric] for row in final if row["alpha"] == alpha], np.float64)
+        headline[f"{alpha:g}"] = {"mean": float(values.mean()), "std": float(values.std()), "per_seed": values.tolist()}
+    first_evaluated = min(row["chunk"] for row in rows if row.get("evaluated", True))
+    untrained = [row for row in rows if row["chunk"] == first_evaluated]
+    return {
+        "task": task.name,
+        "preset": args.preset,
+        "headline_metric": task.headline_metric,
+        "env_steps_per_run": final[0]["env_steps"],
+        "final_headline": headline,
+        "untrained_headline": {f"{alpha:g}": float(np.mean([r[task.headline_metric] for r in untrained
+                                                            if r["alpha"] == alpha])) for alpha in alphas}
+        if untrained else None,
+        "final_metrics": per_run,
+        "alphas": alphas,
+        "seeds": num_seeds,
+        "wall_seconds": wall_seconds,
+        "compile_seconds": compile_seconds,
+        "replay_bytes_per_run": buffer_bytes,
+        "runtime": settings,
+        "args": vars(args),
+        "learner_config": jsonable(task.learner_config),
+        "sac_config": jsonable(task.sac_config),
+        "observation_model": task.model.name,
+        "protocol": task.protocol,
+        "env_config": jsonable(task.env.config),
+        "notes": task.notes,
+    }
+
+
+def main(build_task: Callable[[argparse.Namespace], Task], args: argparse.Namespace) -> dict:
+    """Configure JAX, build the task from the parsed arguments, run it."""
+    settings = runtime.configure_jax(args.matmul_precision)
+    try:
+        task = build_task(args)
+    except ValueError as error:
+        raise SystemExit(f"invalid configuration: {error}") from None
+    return run(task, args, settings)

@@ -1,0 +1,202 @@
+"""The image tasks' settings and presets, as data (paper §1.6 of SPEC; the release: `protocol`).
+
+    IMAGE_TASKS["door" | "pusher" | "pickup"]   the paper's per-task settings
+    image_task_configs(settings, preset, num_envs, protocol)   -> learner / SAC / density configs
+    build_image_task(name, args)                 -> host_loop.Task (env, model, goals, configs)
+    main(name, argv)                             `python -m experiments.<name>`
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+
+from experiments import cli
+
+
+@dataclasses.dataclass(frozen=True)
+class ImageTaskSettings:
+    """The paper's per-task settings (SPEC §1.6) that an image task module supplies."""
+
+    name: str
+    episode_length: int
+    beta: float
+    latent_dim: int
+    alpha: float
+    vae_schedule_number: int
+    goal_source: str
+    epochs: int
+    headline_metric: str
+    release_eval_episodes: int = 10
+    release_eval_goals: str = "sample"  # "sample" from a presampled set, or "fresh" from the env
+    release_eval_set_size: int = 1000
+
+
+IMAGE_TASKS = {
+    "door": ImageTaskSettings(
+        name="door", episode_length=100, beta=20.0, latent_dim=16, alpha=-0.5, vae_schedule_number=1,
+        goal_source="skewed_buffer", epochs=170, headline_metric="final_angle_difference",
+        release_eval_episodes=5, release_eval_goals="sample", release_eval_set_size=1000),
+    "pusher": ImageTaskSettings(
+        name="pusher", episode_length=50, beta=20.0, latent_dim=4, alpha=-1.0, vae_schedule_number=2,
+        goal_source="prior", epochs=1000, headline_metric="final_puck_distance",
+        release_eval_episodes=10, release_eval_goals="fresh"),
+    "pickup": ImageTaskSettings(
+        name="pickup", episode_length=50, beta=30.0, latent_dim=16, alpha=-1.0, vae_schedule_number=2,
+        goal_source="skewed_buffer", epochs=750, headline_metric="final_object_distance",
+        release_eval_episodes=10, release_eval_goals="sample", release_eval_set_size=500),
+}
+
+
+def _env_classes(name: str):
+    if name == "door":
+        from envs_mjx.door import DoorConfig, DoorEnv
+        return DoorEnv, DoorConfig
+    if name == "pusher":
+        from envs_mjx.pusher import PusherConfig, PusherEnv
+        return PusherEnv, PusherConfig
+    from envs_mjx.pickup import PickupConfig, PickupEnv
+    return PickupEnv, PickupConfig
+
+
+FIXED_EVAL_EPISODES = {"paper": 10, "quick": 4}
+
+
+FIXED_EVAL_SET_SIZE = 100
+
+
+def image_task_configs(settings: ImageTaskSettings, preset: str, num_envs: int | None, protocol_settings=None):
+    """(LearnerConfig, SACConfig, density options, total_env_steps) for a preset and protocol.
+
+    paper: 1 env, an iteration = one epoch (500 exploration steps), evaluation every epoch,
+      SAC 400-300 / batch 1024 / 2 updates per step / first update after 10K steps, VAE
+      batch 128 on the protocol's schedule, replay 100K, density K = 10, `epochs` × 500 env
+      steps after the protocol's pre-collection.
+    quick: CPU-sized smoke run: 2 envs (Door: 5 envs of one 100-step episode), one
+      500-step iteration per evaluation, 3,000 env steps, SAC 64-64 / batch 64 / 1 update
+      per step / first update after 1,000 steps, VAE batch 32 with 60 MLE batches for 2
+      epochs then 25 skewed batches, replay 4,000, density K = 2. The release's timeline
+      shrinks with it: 500 pre-collection steps, skewed weights from epoch 4.
+    Evaluation "fixed": `FIXED_EVAL_EPISODES` episodes on envs of their own over 100 goals in
+    turn; "release": the task's release protocol (`ImageTaskSettings.release_eval_*`), on
+    the exploration envs for a reset-free task.
+    """
+    from experiments import protocol as protocol_lib
+    from skewfit_jax import learner_config
+    from skewfit_jax.learner_config import LearnerConfig
+    from skewfit_jax.sac import SACConfig
+
+    protocol_settings = protocol_settings or protocol_lib.PAPER
+    horizon = settings.episode_length
+    if preset == "paper":
+        envs = num_envs or 1
+        episodes = max(1, 500 // (envs * horizon))
+        pre_collection = protocol_settings.pre_collection_steps
+        if protocol_settings.vae_schedule == "release":
+            schedule = learner_config.release_schedule(settings.name)
+        else:
+            schedule = learner_config.paper_schedule(settings.vae_schedule_number)
+        config = LearnerConfig(
+            num_envs=envs, episode_length=horizon, episodes_per_iteration=episodes, iterations_per_evaluation=1,
+            replay_capacity=100_000 - 100_000 % envs, sac_batch_size=1024, sac_updates_per_env_step=2,
+            sac_updates_per_block=100, min_env_steps_before_training=10_000, goal_source=settings.goal_source,
+            vae_batch_size=128, vae_schedule=schedule, num_eval_envs=FIXED_EVAL_EPISODES["paper"],
+            encode_chunk_size=1024, pre_collection_env_steps=pre_collection)
+        sac_config = SACConfig()
+        density = {"num_latent_samples": 10, "density_chunk_size": 1024}
+        total = pre_collection + settings.epochs * 500
+    elif preset == "quick":
+        envs = num_envs or (5 if horizon == 100 else 2)
+        episodes = max(1, 500 // (envs * horizon))
+        pre_collection = 500 if protocol_settings.pre_collection_steps else 0
+        schedule = learner_config.VAESchedule(epoch_env_steps=500, mle_epochs=2, mle_batches=60, skew_batches=25)
+        if protocol_settings.vae_schedule == "release":
+            schedule = dataclasses.replace(schedule, skew_start_epoch=4, slow_epoch_phase=1)
+        config = LearnerConfig(
+            num_envs=envs, episode_length=horizon, episodes_per_iteration=episodes, iterations_per_evaluation=1,
+            replay_capacity=4_000 - 4_000 % envs, sac_batch_size=64, sac_updates_per_env_step=1,
+            sac_updates_per_block=100, min_env_steps_before_training=1_000, goal_source=settings.goal_source,
+            vae_batch_size=32, vae_schedule=schedule, num_eval_envs=FIXED_EVAL_EPISODES["quick"],
+            encode_chunk_size=256, pre_collection_env_steps=pre_collection)
+        sac_config = SACConfig(policy_hidden_sizes=(64, 64), q_hidden_sizes=(64, 64))
+        density = {"num_latent_samples": 2, "density_chunk_size": 256}
+        total = pre_collection + 3_000
+    else:
+        raise ValueError(f"preset={preset!r} must be 'paper' or 'quick'")
+    config = dataclasses.replace(config, relabel_goal_source=protocol_settings.relabel_goals,
+                                 rollout_goal_images=protocol_settings.rollout_goal_images)
+    if protocol_settings.evaluation == "release":
+        on_exploration = settings.name == "door"  # reset-free: the release evaluates on the exploration env
+        episodes_per_eval = settings.release_eval_episodes
+        if on_exploration:  # whole rounds of one episode per exploration env
+            episodes_per_eval = int(math.ceil(episodes_per_eval / config.num_envs)) * config.num_envs
+        config = dataclasses.replace(config, num_eval_envs=episodes_per_eval, eval_on_exploration_envs=on_exploration,
+                                     eval_goal_order=settings.release_eval_goals)
+    sac_config = dataclasses.replace(sac_config, soft_target_entropy=protocol_settings.soft_target_entropy == "on")
+    density["density_estimator"] = protocol_settings.density_estimator
+    return config, sac_config, density, total
+
+
+def build_image_task(name: str, args):
+    """The `host_loop.Task` of image task `name` for the parsed arguments."""
+    import jax
+
+    from experiments import protocol as protocol_lib
+    from experiments.host_loop import Task, override_learner_config, jsonable
+    from experiments.plots import plot_image_goal_samples
+    from skewfit_jax import observation_models, vae_conv
+    from skewfit_jax.eval_goals import make_eval_goal_set
+
+    settings = IMAGE_TASKS[name]
+    env_class, env_config_class = _env_classes(name)
+    protocol_settings = protocol_lib.resolve(args)
+    config, sac_config, density, total_env_steps = image_task_configs(settings, args.preset, args.num_envs,
+                                                                      protocol_settings)
+    if getattr(args, "pre_collection_steps", None) is not None:  # an explicit flag wins over the preset's scaling
+        total_env_steps += args.pre_collection_steps - config.pre_collection_env_steps
+        config = dataclasses.replace(config, pre_collection_env_steps=args.pre_collection_steps)
+    config = override_learner_config(config, args)
+    env = env_class(env_config_class(episode_length=config.episode_length))
+    beta = settings.beta if getattr(args, "beta", None) is None else args.beta
+    loss_convention = getattr(args, "vae_loss", "release_as_run")
+    vae_config = vae_conv.ConvVAEConfig(latent_dim=settings.latent_dim, beta=beta, loss_convention=loss_convention,
+                                        decoder_output=protocol_settings.vae_decoder_output,
+                                        conv_implementation=getattr(args, "vae_conv_implementation", "matmul"))
+    model = observation_models.make_conv_observation_model(vae_config, **density)
+    eval_goal_sampler = None
+    if config.eval_goal_order == "fresh":
+        eval_goal_sampler = env.sample_goal
+        eval_set_size = 1
+        eval_note = f"{config.num_eval_envs} fresh goals per evaluation from the env's goal sampler"
+    elif config.eval_goal_order == "sample":
+        eval_set_size = settings.release_eval_set_size if args.preset == "paper" else FIXED_EVAL_SET_SIZE
+        eval_note = (f"{config.num_eval_envs} goals per evaluation drawn with replacement from {eval_set_size} "
+                     f"presampled{', on the exploration envs' if config.eval_on_exploration_envs else ''}")
+    else:
+        eval_set_size = FIXED_EVAL_SET_SIZE
+        eval_note = f"{eval_set_size} goals from the env's evaluation sampler, cycled {config.num_eval_envs} per evaluation"
+    eval_goals = make_eval_goal_set(env, jax.random.PRNGKey(10_000 + args.seed), eval_set_size)
+    return Task(
+        name=settings.name, env=env, model=model, learner_config=config, sac_config=sac_config,
+        eval_goals=eval_goals, total_env_steps=args.env_steps or total_env_steps,
+        headline_metric=settings.headline_metric, plot_goal_samples=plot_image_goal_samples,
+        eval_goal_sampler=eval_goal_sampler,
+        protocol={**protocol_lib.as_record(protocol_settings, args),
+                  "pre_collection_steps": config.pre_collection_env_steps},
+        notes={"paper_settings": jsonable(settings), "vae_config": jsonable(vae_config), "density": density,
+               "vae_loss_convention": loss_convention, "eval_goals": eval_note},
+    )
+
+
+def parser(name: str, description: str) -> argparse.ArgumentParser:
+    settings = IMAGE_TASKS[name]
+    return cli.add_image_task_arguments(cli.build_parser(name, description, [settings.alpha, 0.0]))
+
+
+def main(name: str, description: str, argv=None) -> dict:
+    """Parse (no JAX import before this succeeds), then build and run the task."""
+    args = cli.parse_args(parser(name, description), argv)
+    from experiments import host_loop
+
+    return host_loop.main(lambda a: build_image_task(name, a), args)

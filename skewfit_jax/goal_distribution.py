@@ -1,0 +1,141 @@
+"""The goal distribution of Skew-Fit: which buffer slots goals come from, and the skew weights.
+
+    goal_sampling_cdf(run, clock)        [N] CDF over buffer slots: p_skewed (cached at the last
+                                         refresh) once skewed weights exist and alpha != 0,
+                                         else uniform over the written slots (RIG, MLE epochs)
+    exploration_goals(spec, run, ...)    the goals (latents [n, Z], observations [n, *O]) the
+                                         episodes about to start pursue: the skewed buffer or
+                                         the VAE prior (the prior while nothing is written and
+                                         during the release's pre-collection)
+    relabel_goal_sampler(spec, run, ..)  the 50 % "sampled" relabelled goals of SAC batches
+    skew_refresh(spec, runs)             the density pass p̂ over the buffer, the weights p̂^alpha
+                                         and their CDF, for the alpha != 0 runs of the grid
+                                         (`skewfit_jax.skew` has the math)
+
+`spec` is the learner's `LearnerSpec` (static settings), `run` one run's `RunState`, `runs`
+the grid of runs with leading [A, S] axes (`skewfit_jax.learner`).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from skewfit_jax import replay as replay_lib
+from skewfit_jax import skew
+
+Metrics = dict[str, jax.Array]
+RunState = Any  # skewfit_jax.learner.RunState
+Clock = Any  # skewfit_jax.learner.Clock
+LearnerSpec = Any  # skewfit_jax.learner.LearnerSpec
+
+
+def goal_sampling_cdf(run: RunState, clock: Clock, buffer: replay_lib.ReplayBuffer | None = None) -> jax.Array:
+    """[N] unnormalised CDF over buffer slots used for goals and VAE batches (module doc)."""
+    buffer = run.replay if buffer is None else buffer
+    uniform_cdf = skew.monotone_cdf(replay_lib.written_mask(buffer).reshape(-1))
+    use_skew = clock.skew_weights_ready & (run.alpha != 0.0)
+    return jnp.where(use_skew, run.skew_cdf, uniform_cdf)
+
+
+def buffer_goal_latents(buffer, cdf, rng, n: int) -> tuple[jax.Array, jax.Array]:
+    """(latents [n, Z], slot indices [n]) of buffer slots drawn from a goal-sampling CDF [N]."""
+    indices = skew.sample_indices(rng, cdf, n)
+    return replay_lib.flat_latents(buffer)[indices], indices
+
+
+def exploration_goals(spec: LearnerSpec, run: RunState, clock: Clock, buffer, rng, n: int):
+    """(goal latents [n, Z], goal observations [n, *O]) for the episodes about to start."""
+    model, config = spec.model, spec.config
+    prior_key, buffer_key = jax.random.split(rng)
+    prior_latents = model.sample_prior_goals(run.model, prior_key, n)
+    prior_observations = model.decode_goals(run.model, prior_latents)
+    if config.goal_source == "prior":
+        return prior_latents, prior_observations
+    latents, indices = buffer_goal_latents(buffer, goal_sampling_cdf(run, clock, buffer), buffer_key, n)
+    if config.rollout_goal_images == "source":
+        observations = replay_lib.flat_frames(buffer)[indices]
+    else:
+        observations = model.decode_goals(run.model, latents)
+    use_prior = (replay_lib.num_written_slots(buffer) == 0) | (clock.env_steps < config.pre_collection_env_steps)
+    return (jnp.where(use_prior, prior_latents, latents),
+            jnp.where(use_prior, prior_observations, observations))
+
+
+def relabel_goal_sampler(spec: LearnerSpec, run: RunState, clock: Clock) -> Callable[[jax.Array, int], jax.Array]:
+    """(rng, n) -> [n, Z]: the 50 % "sampled" relabelled goals."""
+    if spec.config.relabel_goal_source == "prior" or spec.config.goal_source == "prior":
+        return lambda rng, n: spec.model.sample_prior_goals(run.model, rng, n)
+    cdf = goal_sampling_cdf(run, clock)  # once per SAC phase, not per batch
+    return lambda rng, n: buffer_goal_latents(run.replay, cdf, rng, n)[0]
+
+
+SKEW_METRICS = ("skew_nonfinite_log_density", "skew_mean_log_density", "skew_effective_sample_fraction",
+                "skew_valid_slots")
+
+
+def _select_rows(tree, rows: tuple[int, ...]):
+    """Leaves [A, ...] -> [len(rows), ...]: a static slice when rows are contiguous."""
+    if rows == tuple(range(rows[0], rows[-1] + 1)):
+        return jax.tree.map(lambda leaf: leaf[rows[0]:rows[-1] + 1], tree)
+    index = np.asarray(rows)
+    return jax.tree.map(lambda leaf: leaf[index], tree)
+
+
+def skew_weights_of(log_density, valid, alpha) -> tuple[jax.Array, Metrics]:
+    """One run: log p̂ [N], valid [N] -> (CDF of p̂^alpha [N], metrics of [])."""
+    log_weights = skew.skew_log_weights(log_density, alpha, valid)
+    weights = jnp.exp(log_weights)
+    num_valid = skew.num_valid_slots(valid)
+    finite_valid = valid & jnp.isfinite(log_density)
+    mean_log_density = jnp.sum(jnp.where(finite_valid, log_density, 0.0)) / jnp.maximum(jnp.sum(finite_valid), 1)
+    metrics = {
+        "skew_nonfinite_log_density": skew.count_nonfinite(log_density, valid).astype(jnp.float32),
+        "skew_mean_log_density": mean_log_density,
+        "skew_effective_sample_fraction": 1.0 / (jnp.maximum(num_valid, 1) * jnp.sum(jnp.square(weights))),
+        "skew_valid_slots": num_valid.astype(jnp.float32),
+    }
+    return skew.skew_cdf(log_weights), metrics
+
+
+def skew_refresh(spec: LearnerSpec, runs: RunState) -> tuple[RunState, Metrics]:
+    """The density pass and p̂^alpha weights of every run with alpha != 0 (grid level:
+    runs [A, S]). The buffers are read one chunk of slots at a time for all those runs
+    together, so nothing of the size of a buffer is copied. Metrics [A, S], NaN on the
+    alpha = 0 rows."""
+    rows = spec.skewed_rows
+    num_alphas, num_seeds = runs.alpha.shape
+    nan_metrics = {name: jnp.full((num_alphas, num_seeds), jnp.nan, jnp.float32) for name in SKEW_METRICS}
+    if not rows:
+        return runs, nan_metrics
+    model = spec.model
+    frames = runs.replay.frames  # [A, S, C, E, *O]
+    flat = frames.reshape((num_alphas, num_seeds, -1) + frames.shape[4:])  # [A, S, N, *O]
+    num_slots = flat.shape[2]
+    size = min(spec.config.encode_chunk_size, num_slots)
+    # Every run has written the same number of slots (one shared schedule).
+    capacity_per_env, num_envs = frames.shape[2], frames.shape[3]
+    num_written = (jnp.minimum(runs.replay.steps_written[0, 0], capacity_per_env) * num_envs).astype(jnp.int32)
+    num_chunks = (num_written + size - 1) // size
+    skewed_models = _select_rows(runs.model, rows)
+    density_keys = jax.vmap(jax.vmap(lambda key: jax.random.fold_in(key, 2)))(_select_rows(runs.rng, rows))
+
+    def one_chunk(index, log_density):  # log_density [A', S, N]
+        start = jnp.minimum(index * size, num_slots - size).astype(jnp.int32)
+        chunk = _select_rows(jax.lax.dynamic_slice_in_dim(flat, start, size, axis=2), rows)  # [A', S, c, *O]
+        values = jax.vmap(jax.vmap(lambda m, f, k: model.log_density(m, f, jax.random.fold_in(k, start))))(
+            skewed_models, chunk, density_keys)
+        written = (start + jnp.arange(size)) < num_written
+        values = jnp.where(written, values, jax.lax.dynamic_slice_in_dim(log_density, start, size, axis=2))
+        return jax.lax.dynamic_update_slice_in_dim(log_density, values.astype(jnp.float32), start, axis=2)
+
+    log_density = jax.lax.fori_loop(0, num_chunks, one_chunk,
+                                    jnp.zeros((len(rows), num_seeds, num_slots), jnp.float32))
+    valid = jax.vmap(jax.vmap(replay_lib.skew_valid_mask))(_select_rows(runs.replay, rows))
+    cdfs, metrics = jax.vmap(jax.vmap(skew_weights_of))(log_density, valid, _select_rows(runs.alpha, rows))
+    index = np.asarray(rows)
+    runs = runs.replace(skew_cdf=runs.skew_cdf.at[index].set(cdfs))
+    return runs, {name: nan_metrics[name].at[index].set(metrics[name]) for name in SKEW_METRICS}
