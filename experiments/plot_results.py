@@ -1,0 +1,167 @@
+"""Redraw the results figures from run folders, with the release's reference values.
+
+    python -m experiments.plot_results docs/results [--smooth-epochs 25] [--out DIR]
+
+Every sub-folder of the given directory that holds a `metrics.jsonl` (a run of
+`experiments.door`, `.pusher`, `.pickup`, or one copied there with `compact_run`) becomes
+`<out>/<folder>.png`: the task's headline metric against env steps, mean ± std over seeds,
+a line per alpha, and the release's reference values (SPEC §3: read off the authors' plots,
+placed on the env-step axis with the release's 10,000-step pre-collection). The paper
+smooths its curves over 25 epochs within each seed: `--smooth-epochs 25` does the same (a
+trailing mean over the evaluations of the last 25 epochs) and says so in the title.
+
+The task is read from the metric names, so partial runs without a summary.json draw too;
+a `run.json` beside the metrics (card, date, commit, command, protocol) goes into the title.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+
+import numpy as np
+
+HEADLINES = {"final_angle_difference": "door", "final_puck_distance": "pusher",
+             "final_object_distance": "pickup", "final_distance": "pointmass"}
+UNITS = {"door": "rad", "pusher": "m", "pickup": "m", "pointmass": "(corridor units)"}
+RELEASE_PRE_COLLECTION = 10_000
+
+
+def release_epoch_end(epoch: int) -> int:
+    """Env steps at the end of release epoch e (0-based): the pre-collection, then 500 per epoch."""
+    return RELEASE_PRE_COLLECTION + 500 * (epoch + 1)
+
+
+# (env steps, value) read off the release's plots (SPEC §3), and a plateau band (start, low, high).
+REFERENCES = {
+    "door": {"points": [(20_500, 0.2), (25_500, 0.1), (30_000, 0.05)], "band": (30_000, 0.04, 0.05)},
+    "pusher": {"points": [(0, 0.10), (release_epoch_end(50), 0.063), (release_epoch_end(100), 0.055),
+                          (release_epoch_end(300), 0.047), (release_epoch_end(900), 0.04)], "band": None},
+    "pickup": {"points": [(0, 0.04), (release_epoch_end(480), 0.01)], "band": None},
+}
+
+
+def read_rows(path: str) -> list[dict]:
+    rows = []
+    with open(path) as f:
+        for line in f:
+            if line.strip():
+                rows.append(json.loads(line))
+    return [row for row in rows if row.get("evaluated", True)]
+
+
+def task_of(rows: list[dict]) -> tuple[str, str]:
+    for metric, task in HEADLINES.items():
+        if any(metric in row for row in rows):
+            return task, metric
+    raise ValueError("no headline metric (final_angle_difference, final_puck_distance, final_object_distance, "
+                     "final_distance) in these rows")
+
+
+def curves(rows: list[dict], metric: str, smooth_epochs: int = 0) -> dict[float, tuple[np.ndarray, np.ndarray]]:
+    """{alpha: (env steps [T], values [S, T])}, optionally smoothed over the last `smooth_epochs`
+    epochs' evaluations within each seed (500 env steps per epoch)."""
+    result = {}
+    for alpha in sorted({row["alpha"] for row in rows}, reverse=True):
+        mine = [row for row in rows if row["alpha"] == alpha and row.get(metric) is not None]
+        steps = np.array(sorted({row["env_steps"] for row in mine}))
+        seeds = sorted({row["seed"] for row in mine})
+        table = {(row["seed"], row["env_steps"]): row[metric] for row in mine}
+        values = np.array([[table.get((seed, step), np.nan) for step in steps] for seed in seeds], np.float64)
+        if smooth_epochs > 0:
+            window = smooth_epochs * 500
+            smoothed = np.empty_like(values)
+            for t, step in enumerate(steps):
+                inside = (steps > step - window) & (steps <= step)
+                smoothed[:, t] = np.nanmean(values[:, inside], axis=1)
+            values = smoothed
+        result[alpha] = (steps, values)
+    return result
+
+
+def plot_run(folder: str, out_path: str, smooth_epochs: int = 0) -> dict:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = read_rows(os.path.join(folder, "metrics.jsonl"))
+    task, metric = task_of(rows)
+    info = {}
+    if os.path.isfile(os.path.join(folder, "run.json")):
+        with open(os.path.join(folder, "run.json")) as f:
+            info = json.load(f)
+    fig, ax = plt.subplots(figsize=(6.2, 4.2))
+    for alpha, (steps, values) in curves(rows, metric, smooth_epochs).items():
+        mean, std = np.nanmean(values, axis=0), np.nanstd(values, axis=0)
+        label = ("RIG (α=0)" if alpha == 0.0 else f"Skew-Fit (α={alpha:g})") + f", {values.shape[0]} seeds"
+        ax.plot(steps, mean, label=label)
+        ax.fill_between(steps, mean - std, mean + std, alpha=0.25)
+    reference = REFERENCES.get(task)
+    if reference:
+        xs, ys = zip(*reference["points"])
+        ax.plot(xs, ys, "k*", ms=8, label="release (Skew-Fit, read off its plots)")
+        if reference["band"]:
+            start, low, high = reference["band"]
+            ax.fill_between([start, ax.get_xlim()[1]], low, high, color="k", alpha=0.08, label="release plateau")
+    ax.set_xlabel("env steps")
+    ax.set_ylabel(f"{metric} ({UNITS[task]})")
+    title = f"{task}: {metric}" + (f" — {info['protocol']} protocol" if info.get("protocol") else "")
+    if smooth_epochs:
+        title += f", smoothed over {smooth_epochs} epochs"
+    subtitle = ", ".join(str(info[k]) for k in ("card", "date", "commit") if info.get(k))
+    ax.set_title(title + (f"\n{subtitle}" if subtitle else "") + ("  (partial run)" if info.get("partial") else ""),
+                 fontsize=9)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out_path, dpi=120)
+    plt.close(fig)
+    return {"task": task, "metric": metric, "figure": out_path}
+
+
+def compact_run(run_dir: str, dest: str, info: dict) -> None:
+    """Copy a run folder's metrics into `dest` without the per-chunk training diagnostics
+    (evaluation and exploration metrics stay), plus summary.json if present and `info` as
+    run.json: what `docs/results/` keeps so every figure can be redrawn."""
+    os.makedirs(dest, exist_ok=True)
+    with open(os.path.join(run_dir, "metrics.jsonl")) as f, open(os.path.join(dest, "metrics.jsonl"), "w") as g:
+        for line in f:
+            if line.strip():
+                row = json.loads(line)
+                row = {k: v for k, v in row.items() if not k.startswith("train/") or k.startswith("train/exploration")}
+                g.write(json.dumps(row) + "\n")
+    for name in ("summary.json", "args.json"):
+        if os.path.isfile(os.path.join(run_dir, name)):
+            with open(os.path.join(run_dir, name)) as f, open(os.path.join(dest, name), "w") as g:
+                g.write(f.read())
+    with open(os.path.join(dest, "run.json"), "w") as f:
+        json.dump(info, f, indent=2)
+
+
+def main(argv=None) -> list[dict]:
+    parser = argparse.ArgumentParser(prog="python -m experiments.plot_results", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter, allow_abbrev=False)
+    parser.add_argument("results", help="a directory of run folders (e.g. docs/results)")
+    parser.add_argument("--out", default=None, help="where the figures go (default: the results directory)")
+    parser.add_argument("--smooth-epochs", type=int, default=0, help="trailing mean over this many epochs (paper: 25)")
+    args = parser.parse_args(argv)
+    if not os.path.isdir(args.results):
+        parser.error(f"results={args.results!r} is not a directory")
+    if args.smooth_epochs < 0:
+        parser.error(f"--smooth-epochs={args.smooth_epochs} must be >= 0")
+    out = args.out or args.results
+    os.makedirs(out, exist_ok=True)
+    drawn = []
+    for name in sorted(os.listdir(args.results)):
+        folder = os.path.join(args.results, name)
+        if os.path.isfile(os.path.join(folder, "metrics.jsonl")):
+            suffix = f"_smoothed{args.smooth_epochs}" if args.smooth_epochs else ""
+            drawn.append(plot_run(folder, os.path.join(out, f"{name}{suffix}.png"), args.smooth_epochs))
+            print(f"[plot_results] {name}: {drawn[-1]['task']} -> {drawn[-1]['figure']}", flush=True)
+    if not drawn:
+        parser.error(f"no run folder with a metrics.jsonl in {args.results}")
+    return drawn
+
+
+if __name__ == "__main__":
+    main()
