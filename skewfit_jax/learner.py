@@ -312,12 +312,16 @@ def train_vae(spec: LearnerSpec, run: RunState, clock: Clock, rng, num_batches) 
     written = replay_lib.written_mask(run.replay).reshape(-1)
     model_state = model.prepare_fit(run.model, observations, written)
     cdf = goal_sampling_cdf(run, clock)
+    # The slots of every batch the schedule can ask for, drawn in one search up front
+    # (batch i: the same keys and slots as a search inside the loop would give).
+    schedule = config.vae_schedule
+    max_batches = config.max_epoch_ends_per_iteration * max(schedule.mle_batches, schedule.skew_batches)
+    batch_keys = jax.vmap(lambda i: jax.random.split(jax.random.fold_in(rng, i)))(jnp.arange(max_batches))
+    batch_indices = skew.sample_index_blocks(batch_keys[:, 0], cdf, config.vae_batch_size)  # [max, B]
 
     def train_batch(i, carry):
         model_state, sums = carry
-        index_key, step_key = jax.random.split(jax.random.fold_in(rng, i))
-        batch = observations[skew.sample_indices(index_key, cdf, config.vae_batch_size)]
-        model_state, metrics = model.train_step(model_state, batch, step_key)
+        model_state, metrics = model.train_step(model_state, observations[batch_indices[i]], batch_keys[i, 1])
         return model_state, jax.tree.map(jnp.add, sums, metrics)
 
     metric_sums = _zeros_like_output(lambda m, b, k: model.train_step(m, b, k)[1], model_state,

@@ -145,16 +145,17 @@ def make_iteration(config: OracleConfig, problem: OracleProblem):
     """Returns the pure `iteration(carry) -> (carry, IterationOutputs)`."""
 
     def fit_vae(params, opt_state, states, cdf, rng):
-        def step(train_carry, step_rng):
+        step_keys = jax.vmap(jax.random.split)(jax.random.split(rng, config.steps_per_iteration))  # [T, 2]
+        indices = skew.sample_index_blocks(step_keys[:, 0], cdf, config.batch_size)  # [T, B], one search
+
+        def step(train_carry, inputs):
             params, opt_state = train_carry
-            k_idx, k_elbo = jax.random.split(step_rng)
-            batch = states[skew.sample_indices(k_idx, cdf, config.batch_size)]
-            params, opt_state, metrics = vae_mlp.train_step(params, opt_state, batch, k_elbo, config.vae)
+            batch_indices, k_elbo = inputs
+            params, opt_state, metrics = vae_mlp.train_step(params, opt_state, states[batch_indices], k_elbo,
+                                                            config.vae)
             return (params, opt_state), metrics["vae_loss"]
 
-        (params, opt_state), losses = jax.lax.scan(
-            step, (params, opt_state), jax.random.split(rng, config.steps_per_iteration)
-        )
+        (params, opt_state), losses = jax.lax.scan(step, (params, opt_state), (indices, step_keys[:, 1]))
         return params, opt_state, jnp.mean(losses)
 
     def iteration(carry: OracleCarry):

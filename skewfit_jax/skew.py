@@ -182,6 +182,16 @@ def sample_indices(rng: jax.Array, cdf: jax.Array, batch_size: int) -> jax.Array
     return slots_at(cdf, uniforms * cdf[-1])
 
 
+def sample_index_blocks(keys: jax.Array, cdf: jax.Array, batch_size: int) -> jax.Array:
+    """`sample_indices(key, cdf, batch_size)` for every key of keys [T] in ONE search:
+    [T, B] int32, row t equal to `sample_indices(keys[t], cdf, batch_size)` exactly. Draw the
+    indices of a whole training loop up front this way instead of searching inside it (a
+    search per step is a loop of log2 N small steps; one search over T · B targets is not)."""
+    validate_batch_size(batch_size)
+    uniforms = jax.vmap(lambda key: jax.random.uniform(key, (batch_size,), dtype=cdf.dtype))(keys)
+    return slots_at(cdf, (uniforms * cdf[-1]).reshape(-1)).reshape(uniforms.shape)
+
+
 def slots_at(cdf: jax.Array, targets: jax.Array) -> jax.Array:
     """Inverse CDF: [B] targets in [0, cdf[-1]] -> [B] int32 slots, the first slot whose
     cumulative weight exceeds the target; a target equal to the total (a uniform that

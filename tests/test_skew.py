@@ -174,3 +174,12 @@ def test_no_valid_slot_under_jit_gives_zero_weights_not_nan_and_is_detectable():
     cdf = skew.skew_cdf(log_weights)
     assert np.all(np.asarray(cdf) == 0.0)
     assert np.all(np.asarray(skew.sample_indices(jax.random.key(0), cdf, 8)) == 0)
+
+
+def test_index_blocks_equal_one_search_per_key():
+    cdf = skew.skew_cdf(skew.skew_log_weights(jax.random.normal(jax.random.key(0), (5000,)), -1.0,
+                                              jnp.arange(5000) % 7 != 0))
+    keys = jax.random.split(jax.random.key(1), 40)
+    blocks = np.asarray(jax.jit(lambda k: skew.sample_index_blocks(k, cdf, 64))(keys))
+    one_by_one = np.stack([np.asarray(skew.sample_indices(key, cdf, 64)) for key in keys])
+    np.testing.assert_array_equal(blocks, one_by_one)
