@@ -33,7 +33,10 @@ def build_parser(task_name: str, description: str, default_alphas: list[float]) 
     p.add_argument("--num-envs", type=int, default=None, help="parallel exploration envs per run (overrides)")
     p.add_argument("--iterations-per-eval", type=int, default=None, help="iterations per evaluation (overrides)")
     p.add_argument("--checkpoint-every", type=int, default=None, help="checkpoint every this many chunks "
-                   "(default: 50 for paper, 1 for quick)")
+                   "(default: 1 for quick; paper presets save by time, --checkpoint-minutes)")
+    p.add_argument("--checkpoint-minutes", type=float, default=None,
+                   help="also checkpoint when this many minutes passed since the last one (default 10 for paper "
+                        "presets unless --checkpoint-every is given)")
     p.add_argument("--seed", type=int, default=0, help="base PRNG seed")
     p.add_argument("--matmul-precision", default="highest", choices=MATMUL_PRECISIONS,
                    help="default matmul precision (highest: full float32; GPUs otherwise use TF32)")
@@ -85,6 +88,8 @@ def parse_args(parser: argparse.ArgumentParser, argv=None) -> argparse.Namespace
         value = getattr(args, name)
         if value is not None and value < 1:
             parser.error(f"--{name.replace('_', '-')}={value} must be >= 1")
+    if args.checkpoint_minutes is not None and not args.checkpoint_minutes > 0:
+        parser.error(f"--checkpoint-minutes={args.checkpoint_minutes} must be > 0")
     if getattr(args, "pre_collection_steps", None) is not None and args.pre_collection_steps < 0:
         parser.error(f"--pre-collection-steps={args.pre_collection_steps} must be >= 0")
     return args

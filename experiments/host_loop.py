@@ -33,6 +33,7 @@ import jax
 import numpy as np
 
 from experiments import plots
+from experiments.run_folder import RunLock, StopSignals, Stopped, append_rows, read_rows, write_rows
 from skewfit_jax import checkpoint, learner, replay, runtime
 from skewfit_jax.learner_config import LearnerConfig
 from skewfit_jax.observation_models import ObservationModel
@@ -100,18 +101,6 @@ def _rows(chunk: int, env_steps: int, alphas, num_seeds: int, evaluation: dict |
     return rows
 
 
-def _append_rows(path: str, rows: list[dict]) -> None:
-    with open(path, "a") as f:
-        f.write("".join(json.dumps(row) + "\n" for row in rows))
-
-
-def _read_rows(path: str) -> list[dict]:
-    if not os.path.isfile(path):
-        return []
-    with open(path) as f:
-        return [json.loads(line) for line in f if line.strip()]
-
-
 def _check_finite(train: dict, chunk: int, fewest_valid_slots: float | None = None) -> None:
     if fewest_valid_slots is not None and fewest_valid_slots < 1:
         raise FloatingPointError(f"chunk {chunk}: a skew refresh found no valid slot (the skewed distribution "
@@ -135,6 +124,15 @@ def _format_eval(evaluation: dict, name: str, alphas) -> str:
     return ", ".join(f"α={alpha:g} {values[a].mean():.4f}±{values[a].std():.4f}" for a, alpha in enumerate(alphas))
 
 
+DEFAULT_CHECKPOINT_MINUTES = 10.0  # paper presets: a checkpoint every 10 minutes of training
+
+
+def signal_name(signum: int) -> str:
+    import signal
+
+    return signal.Signals(signum).name
+
+
 def refuse_to_overwrite_a_run(out: str) -> None:
     """A fresh run into a DIR that already holds a run's checkpoints stops at once (not at
     its first save, minutes later) and says how to continue or where to go instead."""
@@ -147,12 +145,29 @@ def refuse_to_overwrite_a_run(out: str) -> None:
 
 def run(task: Task, args, settings: dict) -> dict:
     """The host loop; returns the summary dict (also written to summary.json).
-    `settings`: what `runtime.configure_jax` returned (call it before building the task)."""
+    `settings`: what `runtime.configure_jax` returned (call it before building the task).
+
+    The run folder has one writer at a time (`run_folder.RunLock`); SIGINT and SIGTERM stop
+    the run at the next chunk boundary with a checkpoint (a checkpoint being written is
+    finished first) and exit with 128 + the signal's number."""
+    out = args.out
+    if not args.resume:
+        refuse_to_overwrite_a_run(out)
+    lock = RunLock.acquire(out, report=lambda message: print(f"[{task.name}] {message}", flush=True))
+    try:
+        with StopSignals() as stop:
+            try:
+                return _run(task, args, settings, stop)
+            except Stopped as stopped:
+                raise SystemExit(stopped.exit_status) from None
+    finally:
+        lock.release()
+
+
+def _run(task: Task, args, settings: dict, stop: StopSignals) -> dict:
     out = args.out
     resuming = bool(args.resume)
     if not resuming:
-        refuse_to_overwrite_a_run(out)
-        os.makedirs(out, exist_ok=True)
         with open(os.path.join(out, "args.json"), "w") as f:
             json.dump(vars(args), f, indent=2)
     config = task.learner_config
@@ -165,7 +180,10 @@ def run(task: Task, args, settings: dict) -> dict:
                          f"evaluation chunk ({steps_per_chunk} = {config.env_steps_per_iteration} per iteration × "
                          f"{config.iterations_per_evaluation} iterations)")
     num_chunks = task.total_env_steps // steps_per_chunk
-    checkpoint_every = args.checkpoint_every or (1 if args.preset == "quick" else 50)
+    checkpoint_every = args.checkpoint_every or (1 if args.preset == "quick" else None)
+    checkpoint_minutes = getattr(args, "checkpoint_minutes", None)
+    if checkpoint_minutes is None and checkpoint_every is None:
+        checkpoint_minutes = DEFAULT_CHECKPOINT_MINUTES
     checkpoint_dir = os.path.join(out, "checkpoints")
     metrics_path = os.path.join(out, "metrics.jsonl")
     tag = f"[{task.name}]"
@@ -180,18 +198,23 @@ def run(task: Task, args, settings: dict) -> dict:
           f"{trainer.replay_config.image_shape} {trainer.replay_config.observation_dtype})", flush=True)
 
     init_key = jax.random.PRNGKey(args.seed)
-    start_chunk, wall_before = 0, 0.0
+    start_chunk, wall_before, protected_step = 0, 0.0, None
+    say = lambda message: print(f"{tag} {message}", flush=True)  # noqa: E731
     if resuming:
-        step = checkpoint.latest_step(checkpoint_dir)
-        if step is None:
+        if checkpoint.latest_step(checkpoint_dir) is None:
             raise SystemExit(f"--resume {out}: no checkpoint in {checkpoint_dir}")
         target = jax.eval_shape(lambda key: trainer.init(key, num_seeds), init_key)
-        carry, metadata = checkpoint.restore_checkpoint(checkpoint_dir, step, target)
+        try:
+            carry, metadata, step = checkpoint.restore_newest_valid(checkpoint_dir, target, report=say)
+        except checkpoint.CorruptCheckpoint as error:
+            raise SystemExit(f"--resume {out}: {error}") from None
+        except ValueError as error:
+            raise SystemExit(f"--resume {out}: the checkpoint does not fit this configuration: {error}") from None
         start_chunk, wall_before = int(metadata["completed_chunks"]), float(metadata["wall_seconds"])
-        kept = [row for row in _read_rows(metrics_path) if row["chunk"] <= start_chunk]
-        with open(metrics_path, "w") as f:
-            f.write("".join(json.dumps(row) + "\n" for row in kept))
-        print(f"{tag} resumed from {checkpoint_dir}/{step}: {start_chunk}/{num_chunks} chunks done", flush=True)
+        protected_step = step  # verified just now: the retention keeps it until newer ones exist
+        kept = [row for row in read_rows(metrics_path, report=say) if row["chunk"] <= start_chunk]
+        write_rows(metrics_path, kept)
+        say(f"resumed from {checkpoint_dir}/{step}: {start_chunk}/{num_chunks} chunks done")
     else:
         carry = trainer.init(init_key, num_seeds)
         if os.path.exists(metrics_path):
@@ -210,15 +233,37 @@ def run(task: Task, args, settings: dict) -> dict:
     if evaluate_untrained:
         carry, evaluation = evaluate(carry)
         evaluation = {k: np.asarray(v) for k, v in jax.device_get(evaluation).items()}
-        _append_rows(metrics_path, _rows(0, 0, alphas, num_seeds, evaluation, {}))
+        append_rows(metrics_path, _rows(0, 0, alphas, num_seeds, evaluation, {}))
         print(f"{tag} untrained policy: {task.headline_metric} {_format_eval(evaluation, task.headline_metric, alphas)}",
               flush=True)
 
+    checkpoint_bytes = sum(leaf.size * leaf.dtype.itemsize for leaf in jax.tree.leaves(carry)
+                           if hasattr(leaf, "dtype") and not jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key))
+    cadence = " and ".join(part for part in (f"every {checkpoint_every} chunks" if checkpoint_every else "",
+                                             f"every {checkpoint_minutes:g} minutes" if checkpoint_minutes else "")
+                           if part)
+    say(f"checkpoints: {checkpoint_bytes / 2**30:.2f} GiB each, {cadence}, at the end and on SIGINT / SIGTERM "
+        f"(in {checkpoint_dir})")
+    last_save_time = time.perf_counter()
+    last_saved = start_chunk if resuming else None
+
     def save(completed_chunks: int) -> None:
-        wall = wall_before + time.perf_counter() - t_start
-        checkpoint.save_checkpoint(checkpoint_dir, completed_chunks, carry,
-                                   {"completed_chunks": completed_chunks, "wall_seconds": wall,
-                                    "env_steps": completed_chunks * steps_per_chunk}, keep=2)
+        """Write a checkpoint; a stop signal arriving meanwhile waits until it is complete."""
+        nonlocal last_save_time, last_saved
+        with stop.deferred():
+            wall = wall_before + time.perf_counter() - t_start
+            checkpoint.save_checkpoint(checkpoint_dir, completed_chunks, carry,
+                                       {"completed_chunks": completed_chunks, "wall_seconds": wall,
+                                        "env_steps": completed_chunks * steps_per_chunk}, keep=2,
+                                       protect=protected_step)
+            last_saved, last_save_time = completed_chunks, time.perf_counter()
+
+    def save_due(completed_chunks: int) -> bool:
+        if completed_chunks == num_chunks:
+            return True
+        if checkpoint_every and completed_chunks % checkpoint_every == 0:
+            return True
+        return bool(checkpoint_minutes) and time.perf_counter() - last_save_time >= 60 * checkpoint_minutes
 
     def record(chunk_index: int, outputs) -> tuple[dict | None, int]:
         """Write the chunk's rows; returns (evaluation or None, SAC updates per run in the chunk)."""
@@ -228,12 +273,11 @@ def run(task: Task, args, settings: dict) -> dict:
         measured = valid_slots[skewed][np.isfinite(valid_slots[skewed])]
         _check_finite(train, chunk_index + 1, float(measured.min()) if measured.size else None)
         env_steps = int(outputs.clock.env_steps)
-        _append_rows(metrics_path, _rows(chunk_index + 1, env_steps, alphas, num_seeds, evaluation, train))
+        append_rows(metrics_path, _rows(chunk_index + 1, env_steps, alphas, num_seeds, evaluation, train))
         return evaluation, int(np.sum(jax.device_get(outputs.phase_flags["sac"]))) * config.sac_updates_per_iteration
 
     pending = None
     completed = start_chunk
-    last_saved = start_chunk if resuming else None
     chunk_start_time = time.perf_counter()
     try:
         for chunk_index in range(start_chunk, num_chunks):
@@ -255,25 +299,26 @@ def run(task: Task, args, settings: dict) -> dict:
                   f" | {throughput:,.0f} env steps/s ({num_runs} runs), "
                   f"{sac_updates * num_runs / chunk_seconds:,.0f} SAC updates/s"
                   f" | elapsed {elapsed:.0f}s eta {eta:.0f}s", flush=True)
-            if completed % checkpoint_every == 0 or completed == num_chunks:
+            if save_due(completed):
                 save(completed)
-                last_saved = completed
-    except KeyboardInterrupt:
-        print(f"\n{tag} interrupted", flush=True)
-        if pending is not None:
-            record(*pending)
-            completed = pending[0] + 1
-        if _carry_is_alive(carry) and last_saved != completed:
-            save(completed)
-            print(f"{tag} saved the carry after {completed} chunks to {checkpoint_dir}; "
-                  f"continue with --resume {out}", flush=True)
-        elif not _carry_is_alive(carry):
-            print(f"{tag} the carry was consumed by an unfinished call; the newest checkpoint "
-                  f"({last_saved} chunks) is in {checkpoint_dir}", flush=True)
-        raise SystemExit(130)
+    except Stopped as stopped:
+        say(f"stopped by {signal_name(stopped.signum)}")
+        with stop.deferred():  # a second signal must not cut the checkpoint short
+            if pending is not None:
+                record(*pending)
+                completed = pending[0] + 1
+            if _carry_is_alive(carry) and last_saved != completed:
+                save(completed)
+                say(f"saved the carry after {completed} chunks to {checkpoint_dir}; continue with --resume {out}")
+            elif not _carry_is_alive(carry):
+                say(f"the carry was consumed by an unfinished call; the newest checkpoint ({last_saved} chunks) "
+                    f"is in {checkpoint_dir}; continue with --resume {out}")
+            else:
+                say(f"the newest checkpoint ({completed} chunks) is in {checkpoint_dir}; continue with --resume {out}")
+        raise
     wall_seconds = wall_before + time.perf_counter() - t_start
 
-    rows = _read_rows(metrics_path)
+    rows = read_rows(metrics_path, report=say)
     summary = make_summary(task, args, rows, alphas, num_seeds, wall_seconds, compile_seconds, settings,
                            buffer_bytes, trainer)
     with open(os.path.join(out, "summary.json"), "w") as f:  # before the plots: results survive a plot error

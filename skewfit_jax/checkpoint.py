@@ -30,17 +30,26 @@ recorded in the manifest, and on restore the uint32 data is re-wrapped with
 `jax.random.wrap_key_data(data, impl=<target impl>)` after checking that the
 target's impl equals the saved one.
 
-Atomicity and retention come from orbax's CheckpointManager: a step is written to a
-temporary directory and renamed to `<step>` only once complete (on GCS-like file
-systems a commit_success.txt marks completion), so `latest_step` never sees a
-partial checkpoint; after each save only the newest `keep` steps are kept. Saving is
-synchronous: the files are complete when `save_checkpoint` returns.
+Atomicity comes from orbax's CheckpointManager: a step is written to a temporary
+directory and renamed to `<step>` only once complete, so `latest_step` never sees a
+partial checkpoint. Saving is synchronous: the files are complete when `save_checkpoint`
+returns. Retention: after each save only the newest `keep` steps are kept, and never the
+`protect`ed one (the step a run resumed from: the newest known to be good).
+
+Integrity: the manifest holds a CRC-32 of every leaf's bytes. `restore_checkpoint` checks
+them after reading, so flipped bytes, a truncated or missing file all raise
+`CorruptCheckpoint` (one line naming the step and what failed) instead of restoring
+garbage or tracebacks of the storage layer. `restore_newest_valid` walks back from the
+newest step to the newest one that restores and verifies, and moves the ones it skipped
+to `<directory>/corrupt/` (kept for inspection, out of the way of new steps).
 """
 
 from __future__ import annotations
 
 import json
 import os
+import shutil
+import zlib
 from typing import Any
 
 import jax
@@ -48,8 +57,20 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
-MANIFEST_FORMAT = 1
+MANIFEST_FORMAT = 2
 _CARRY, _MANIFEST, _METADATA = "carry", "manifest", "metadata"
+CORRUPT_DIR = "corrupt"
+
+
+class CorruptCheckpoint(ValueError):
+    """A checkpoint whose files are missing, unreadable or do not match their checksums."""
+
+
+def leaf_checksum(value) -> int:
+    """CRC-32 of an array's bytes (typed PRNG keys: of their key data), as a Python int."""
+    if _is_typed_key(value.dtype):
+        value = jax.random.key_data(value)
+    return zlib.crc32(np.ascontiguousarray(np.asarray(value)).tobytes()) & 0xFFFFFFFF
 
 
 def _is_typed_key(dtype) -> bool:
@@ -129,7 +150,7 @@ def _check_step(step) -> int:
     return int(step)
 
 
-def save_checkpoint(directory, step: int, carry, metadata: dict, keep: int = 3) -> None:
+def save_checkpoint(directory, step: int, carry, metadata: dict, keep: int = 3, protect: int | None = None) -> None:
     """Write `carry` and `metadata` as checkpoint `step`, then keep the newest `keep`.
 
     Args:
@@ -138,6 +159,7 @@ def save_checkpoint(directory, step: int, carry, metadata: dict, keep: int = 3) 
       carry: any pytree of arrays / PRNG keys / scalars (see module docstring).
       metadata: a JSON-serialisable dict with string keys.
       keep: how many of the newest steps to retain, >= 1.
+      protect: a step never deleted by the retention (the last one known to be good).
     """
     step = _check_step(step)
     if isinstance(keep, bool) or not isinstance(keep, int) or keep < 1:
@@ -154,7 +176,8 @@ def save_checkpoint(directory, step: int, carry, metadata: dict, keep: int = 3) 
         raise ValueError("carry has no leaves; there is nothing to checkpoint")
     manifest = {
         "format": MANIFEST_FORMAT,
-        "leaves": [_leaf_record(path, leaf) for path, leaf in zip(paths, leaves)],
+        "leaves": [{**_leaf_record(path, leaf), "crc32": None if _is_empty(leaf) else leaf_checksum(leaf)}
+                   for path, leaf in zip(paths, leaves)],
     }
     stored = {
         _leaf_name(i): jax.random.key_data(leaf) if _is_typed_key(leaf.dtype) else leaf
@@ -163,7 +186,7 @@ def save_checkpoint(directory, step: int, carry, metadata: dict, keep: int = 3) 
     }
     if not stored:
         stored = {"no_data": np.zeros((1,), np.int8)}  # every leaf is empty: orbax needs one item
-    manager = _manager(directory, keep)
+    manager = _manager(directory, None)
     try:
         existing = manager.all_steps()
         if existing and step <= max(existing):
@@ -184,6 +207,20 @@ def save_checkpoint(directory, step: int, carry, metadata: dict, keep: int = 3) 
         manager.wait_until_finished()
         if not saved:
             raise RuntimeError(f"orbax declined to save step {step} in {directory!s}")
+        for old in sorted(manager.all_steps())[:-keep]:
+            if old != protect:
+                manager.delete(old)
+    finally:
+        manager.close()
+
+
+def all_steps(directory) -> list[int]:
+    """The complete steps in `directory`, oldest first ([] if none)."""
+    if not os.path.isdir(directory):
+        return []
+    manager = _manager(directory, None)
+    try:
+        return sorted(manager.all_steps())
     finally:
         manager.close()
 
@@ -246,12 +283,20 @@ def restore_checkpoint(directory, step: int, target_like) -> tuple[Any, dict]:
             raise ValueError(
                 f"step={step} is not in {directory!s}; available: {sorted(manager.all_steps())}"
             )
-        header = manager.restore(
-            step,
-            args=ocp.args.Composite(
-                **{_MANIFEST: ocp.args.JsonRestore(), _METADATA: ocp.args.JsonRestore()}
-            ),
-        )
+        try:
+            header = manager.restore(
+                step,
+                args=ocp.args.Composite(
+                    **{_MANIFEST: ocp.args.JsonRestore(), _METADATA: ocp.args.JsonRestore()}
+                ),
+            )
+        except Exception as error:  # noqa: BLE001 (orbax / tensorstore raise many kinds)
+            raise CorruptCheckpoint(f"checkpoint {step} in {directory!s}: its manifest or metadata cannot be "
+                                    f"read ({_one_line(error)})") from None
+        if not isinstance(header.get(_MANIFEST), dict) or header[_MANIFEST].get("format") != MANIFEST_FORMAT:
+            found = header.get(_MANIFEST, {}).get("format") if isinstance(header.get(_MANIFEST), dict) else None
+            raise ValueError(f"checkpoint {step} in {directory!s} has manifest format {found!r}, this version "
+                             f"reads {MANIFEST_FORMAT} (written by another version of skewfit-jax)")
         _check_against_manifest(header[_MANIFEST], paths, target_leaves)
 
         abstract = {}
@@ -274,11 +319,20 @@ def restore_checkpoint(directory, step: int, target_like) -> tuple[Any, dict]:
                 abstract[_leaf_name(i)] = jax.ShapeDtypeStruct(leaf.shape, leaf.dtype, sharding=placement)
         if not abstract:
             abstract = {"no_data": jax.ShapeDtypeStruct((1,), np.int8)}
-        stored = manager.restore(
-            step, args=ocp.args.Composite(**{_CARRY: ocp.args.StandardRestore(abstract)})
-        )[_CARRY]
+        try:
+            stored = manager.restore(
+                step, args=ocp.args.Composite(**{_CARRY: ocp.args.StandardRestore(abstract)})
+            )[_CARRY]
+        except Exception as error:  # noqa: BLE001
+            raise CorruptCheckpoint(f"checkpoint {step} in {directory!s}: its arrays cannot be read "
+                                    f"({_one_line(error)})") from None
     finally:
         manager.close()
+
+    for i, record in enumerate(header[_MANIFEST]["leaves"]):
+        if record.get("crc32") is not None and leaf_checksum(stored[_leaf_name(i)]) != record["crc32"]:
+            raise CorruptCheckpoint(f"checkpoint {step} in {directory!s}: leaf {record['path']} does not match "
+                                    "its checksum (the file's bytes changed after it was written)")
 
     restored_leaves = []
     for i, leaf in enumerate(target_leaves):
@@ -290,3 +344,31 @@ def restore_checkpoint(directory, step: int, target_like) -> tuple[Any, dict]:
             value = jax.random.wrap_key_data(value, impl=_key_impl_name(leaf))
         restored_leaves.append(value)
     return jax.tree_util.tree_unflatten(treedef, restored_leaves), header[_METADATA]
+
+
+def _one_line(error: Exception) -> str:
+    text = " ".join(str(error).split())
+    return (text[:200] + "...") if len(text) > 200 else text or type(error).__name__
+
+
+def restore_newest_valid(directory, target_like, report=print) -> tuple[Any, dict, int]:
+    """Restore the newest step that reads and verifies: (carry, metadata, step).
+
+    Steps that fail (`CorruptCheckpoint`) are reported in one line each and moved to
+    `<directory>/corrupt/<step>`; a mismatch with `target_like` (another configuration)
+    is not corruption and raises ValueError at once. Raises `CorruptCheckpoint` if no
+    step is left."""
+    steps = all_steps(directory)
+    if not steps:
+        raise CorruptCheckpoint(f"no checkpoint in {directory!s}")
+    for step in reversed(steps):
+        try:
+            carry, metadata = restore_checkpoint(directory, step, target_like)
+            return carry, metadata, step
+        except CorruptCheckpoint as error:
+            quarantine = os.path.join(directory, CORRUPT_DIR)
+            os.makedirs(quarantine, exist_ok=True)
+            shutil.move(os.path.join(directory, str(step)), os.path.join(quarantine, str(step)))
+            report(f"{error}; moved it to {os.path.join(quarantine, str(step))} and trying the previous one")
+    raise CorruptCheckpoint(f"every checkpoint in {directory!s} failed its checks (moved to "
+                            f"{os.path.join(directory, CORRUPT_DIR)})")

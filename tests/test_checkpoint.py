@@ -100,6 +100,7 @@ def assert_bit_identical(actual, expected) -> None:
         np.testing.assert_array_equal(raw(a), raw(e))
 
 
+@pytest.mark.slow  # the learner's resume is checked in the fast tier too (test_learner.py)
 def test_training_resumed_from_checkpoint_is_bit_identical(tmp_path):
     start = make_carry(seed=7)
     straight, straight_loss = train(start, 2 * UPDATES_PER_CHUNK)  # one scan of 2N
@@ -177,3 +178,84 @@ def test_rejects_bad_steps_metadata_and_mismatched_targets(tmp_path):
     extra_leaf = {**carry, "y": jnp.zeros(())}
     with pytest.raises(ValueError, match="holds 2 leaves but target_like has 3"):
         restore_checkpoint(tmp_path, 10, jax.eval_shape(lambda: extra_leaf))
+
+
+# ----------------------------------------------------------------------------- integrity
+
+from skewfit_jax.checkpoint import CorruptCheckpoint, all_steps, restore_newest_valid  # noqa: E402
+
+
+def _step_carry(step):
+    """Incompressible leaves, so the arrays' data files are the checkpoint's largest."""
+    return {"counter": jnp.int32(step),
+            "buffer": jax.random.randint(jax.random.key(step), (50_000,), 0, 256).astype(jnp.uint8),
+            "weights": jax.random.normal(jax.random.key(100 + step), (4096,))}
+
+
+def _three_steps(tmp_path):
+    for step in (1, 2, 3):
+        save_checkpoint(tmp_path, step, _step_carry(step), {"step": step}, keep=3)
+    return jax.eval_shape(lambda: _step_carry(0))
+
+
+def _largest_array_file(step_dir):
+    files = [os.path.join(root, name) for root, _, names in os.walk(os.path.join(step_dir, "carry")) for name in names]
+    return max(files, key=os.path.getsize)
+
+
+def _flip_bytes(path, count=64):
+    with open(path, "r+b") as f:
+        f.seek(os.path.getsize(path) // 2)
+        chunk = f.read(count)
+        f.seek(os.path.getsize(path) // 2)
+        f.write(bytes(b ^ 0xFF for b in chunk))
+
+
+@pytest.mark.parametrize("damage", ["flip", "truncate", "delete"])
+def test_damaged_newest_checkpoint_is_refused_and_the_previous_one_restored(tmp_path, damage):
+    target = _three_steps(tmp_path)
+    victim = _largest_array_file(tmp_path / "3")
+    size = os.path.getsize(victim)
+    if damage == "flip":
+        _flip_bytes(victim)
+        assert os.path.getsize(victim) == size  # the same size: only a checksum can tell
+    elif damage == "truncate":
+        with open(victim, "r+b") as f:
+            f.truncate(size // 2)
+    else:
+        os.remove(victim)
+    with pytest.raises(CorruptCheckpoint, match=r"checkpoint 3 in .*: "):
+        restore_checkpoint(tmp_path, 3, target)
+    messages = []
+    carry, metadata, step = restore_newest_valid(tmp_path, target, report=messages.append)
+    assert step == 2 and metadata == {"step": 2} and int(carry["counter"]) == 2
+    assert_bit_identical(carry, _step_carry(2))
+    assert len(messages) == 1 and "checkpoint 3" in messages[0] and "\n" not in messages[0]
+    assert all_steps(tmp_path) == [1, 2] and os.path.isdir(tmp_path / "corrupt" / "3")
+    # The run continues: the next save (step 3 again) is not blocked by the moved one.
+    save_checkpoint(tmp_path, 3, _step_carry(3), {"step": 3}, keep=3)
+    assert all_steps(tmp_path) == [1, 2, 3]
+
+
+def test_every_checkpoint_damaged_is_a_clear_error(tmp_path):
+    target = _three_steps(tmp_path)
+    for step in (1, 2, 3):
+        _flip_bytes(_largest_array_file(tmp_path / str(step)))
+    with pytest.raises(CorruptCheckpoint, match="every checkpoint in .* failed its checks"):
+        restore_newest_valid(tmp_path, target, report=lambda message: None)
+
+
+def test_retention_never_deletes_the_protected_step(tmp_path):
+    carry = {"x": jnp.zeros((3,))}
+    for step in range(1, 6):
+        save_checkpoint(tmp_path, step, carry, {}, keep=2, protect=1)
+    assert all_steps(tmp_path) == [1, 4, 5]
+
+
+def test_another_configuration_is_not_mistaken_for_corruption(tmp_path):
+    _three_steps(tmp_path)
+    wrong = jax.eval_shape(lambda: {"counter": jnp.int32(0), "buffer": jnp.zeros((7,), jnp.uint8),
+                                    "weights": jnp.zeros((4096,), jnp.float32)})
+    with pytest.raises(ValueError, match=r"leaf \['buffer'\]: checkpoint has shape") as raised:
+        restore_newest_valid(tmp_path, wrong, report=lambda message: None)
+    assert not isinstance(raised.value, CorruptCheckpoint) and all_steps(tmp_path) == [1, 2, 3]

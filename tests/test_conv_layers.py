@@ -21,7 +21,9 @@ def _modules(out_channels, kernel, stride, transposed):
             conv_layers.MatmulConv(out_channels, kernel, stride))
 
 
-@pytest.mark.parametrize("size,cin,cout,kernel,stride,transposed", LAYERS)
+@pytest.mark.parametrize("size,cin,cout,kernel,stride,transposed",
+                         [pytest.param(*layer, marks=() if i in (0, 5) else pytest.mark.slow)  # first conv, last deconv
+                          for i, layer in enumerate(LAYERS)])
 def test_matches_flax_forward_gradient_and_init(size, cin, cout, kernel, stride, transposed):
     key_x, key_p, key_g = jax.random.split(jax.random.PRNGKey(size * 100 + kernel), 3)
     x = jax.random.normal(key_x, (3, 2, size, size, cin))  # two leading batch dims

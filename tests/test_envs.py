@@ -117,7 +117,8 @@ def test_state_observation_mode():
 
 
 
-@pytest.mark.parametrize("name", list(TASKS))
+@pytest.mark.parametrize("name", [pytest.param(name, marks=() if name == "pusher" else pytest.mark.slow)
+                                  for name in TASKS])
 def test_vmapped_shapes_and_dtypes(name):
     env, (start, final, trace), _, _ = task_run(name)
     task = TASKS[name]
@@ -293,6 +294,7 @@ def test_hand_and_object_visible_in_every_frame(name, object_colour, min_object_
 
 
 # ----- evaluation goal sets ----------------------------------------------------------------
+@pytest.mark.slow
 def test_door_eval_goals_cover_angles_and_are_reachable():
     env, goals = eval_goals("door")
     state = np.asarray(goals.sim_state)
@@ -303,6 +305,7 @@ def test_door_eval_goals_cover_angles_and_are_reachable():
     assert np.all(in_front > 0)
 
 
+@pytest.mark.slow
 def test_pickup_eval_goals_three_quarters_held_in_the_air():
     env, goals = eval_goals("pickup")
     state = np.asarray(goals.sim_state)

@@ -262,6 +262,7 @@ def test_pointmass_run_learns_to_reach_goals(trainer):
 # ----------------------------------------------------------------------------- images
 
 
+@pytest.mark.slow
 def test_image_pusher_smoke(tmp_path):
     """A few iterations of the conv-VAE path on a tiny Visual Pusher (3-step episodes), and a
     checkpoint round trip of its carry (mjx.Data holds zero-size arrays)."""

@@ -202,12 +202,17 @@ def test_source_goal_images_are_the_buffer_frames():
         assert np.any(np.all(frames == goal, axis=1)), goal
 
 
-@pytest.mark.parametrize("order", ["cycle", "sample", "fresh"])
-def test_evaluation_goal_orders(order):
+@pytest.fixture(scope="module")
+def evaluation_setup():
     env = PointMassEnv()
-    trainer = make_trainer(small_config(eval_goal_order=order), eval_goal_sampler=env.sample_goal)
-    carry = trainer.init(jax.random.PRNGKey(0), 2)
-    spec = trainer.spec
+    trainer = make_trainer(small_config(), eval_goal_sampler=env.sample_goal)
+    return trainer, trainer.init(jax.random.PRNGKey(0), 2)
+
+
+@pytest.mark.parametrize("order", ["cycle", "sample", "fresh"])
+def test_evaluation_goal_orders(order, evaluation_setup):
+    trainer, carry = evaluation_setup
+    spec = trainer.spec._replace(config=dataclasses.replace(trainer.spec.config, eval_goal_order=order))
     goal_set = np.asarray(spec.eval_goals.sim_state)
 
     def goals_of(a, s, evaluations):

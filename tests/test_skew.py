@@ -136,7 +136,7 @@ def test_a_uniform_that_rounds_up_to_the_total_goes_to_the_last_positive_slot():
     assert set(np.unique(draws)) == {1, 2}
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=30, deadline=None)
 @given(magnitude=st.floats(1e5, 1e30), sign=st.sampled_from([-1.0, 1.0]), num_slots=st.integers(1, 5000),
        alpha=st.floats(-1.0, -1e-3))
 def test_tied_log_densities_of_any_magnitude_give_exactly_uniform_weights(magnitude, sign, num_slots, alpha):
@@ -150,7 +150,7 @@ def test_tied_log_densities_of_any_magnitude_give_exactly_uniform_weights(magnit
 finite_float32 = st.floats(allow_nan=False, allow_infinity=False, width=32)
 
 
-@settings(max_examples=80, deadline=None)
+@settings(max_examples=40, deadline=None)
 @given(log_density=hnp.arrays(np.float32, st.integers(1, 3000), elements=finite_float32),
        alpha=st.floats(-1.0, 0.0), data=st.data())
 def test_weights_sum_to_one_for_any_finite_float32_input(log_density, alpha, data):

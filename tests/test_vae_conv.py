@@ -211,6 +211,7 @@ def test_config_errors_name_field_and_value():
         ConvVAEConfig(conv_implementation="cudnn")
 
 
+@pytest.mark.slow
 def test_matmul_and_lax_convs_are_the_same_vae(params):
     """conv_implementation changes how the convs are computed, not the model: the same
     parameters give the same encoding, loss, gradient and density."""
