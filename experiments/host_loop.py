@@ -330,7 +330,7 @@ def _run(task: Task, args, settings: dict, stop: StopSignals) -> dict:
     if any("train/exploration_final_episode_pickup" in row for row in rows):
         plots.plot_exploration_pickups(os.path.join(out, "exploration_pickups.png"), rows, alphas,
                                  config.iterations_per_evaluation)
-    print(f"{tag} final {task.headline_metric}: "
+    print(f"{tag} done: {task.headline_metric} at the last evaluation "
           + ", ".join(f"α={k} {v['mean']:.4f}±{v['std']:.4f}" for k, v in summary["final_headline"].items())
           + f" | wall {wall_seconds:.1f}s + compile {compile_seconds:.1f}s | wrote {out}", flush=True)
     return summary
