@@ -1,4 +1,4 @@
-"""Throughput of the fused learner at the paper's update ratio (issue acceptance).
+"""Throughput of the fused learner at the paper's update ratio, chunk by chunk and phase by phase.
 
     python -m experiments.bench_learner --out DIR [--task door|pusher|pickup]
         [--seeds 1 8] [--alpha -0.5 [0]] [--chunks 3] [--num-envs 1] [--phases]
@@ -117,7 +117,7 @@ def time_phases(trainer, carry, num_repeats: int) -> dict:
 
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(prog="python -m experiments.bench_learner", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+                                     formatter_class=argparse.RawDescriptionHelpFormatter, allow_abbrev=False)
     parser.add_argument("--out", required=True)
     parser.add_argument("--task", choices=TASKS, default="door")
     parser.add_argument("--seeds", type=int, nargs="+", default=[1, 8])

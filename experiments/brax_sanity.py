@@ -75,7 +75,7 @@ def run(num_timesteps: int = 3200, num_envs: int = 8, seed: int = 0) -> dict:
 
 
 def main(argv=None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter, allow_abbrev=False)
     parser.add_argument("--out", default=None, help="directory for brax_sanity.json")
     parser.add_argument("--num-timesteps", type=int, default=3200)
     parser.add_argument("--num-envs", type=int, default=8)

@@ -63,18 +63,36 @@ def add_image_task_arguments(parser: argparse.ArgumentParser) -> argparse.Argume
 def parse_args(parser: argparse.ArgumentParser, argv=None) -> argparse.Namespace:
     """Parse and check the options; `--resume DIR` takes the rest from DIR/args.json."""
     args = parser.parse_args(argv)
+    task = parser.prog.rsplit(".", 1)[-1]
     if args.resume:
+        given = sorted(f"--{action.dest.replace('_', '-')}" for action in parser._actions
+                       if action.dest not in ("help", "resume")
+                       and getattr(args, action.dest) != parser.get_default(action.dest))
+        if given:
+            parser.error(f"--resume {args.resume} continues a run with the options in its args.json; "
+                         f"{', '.join(given)} cannot change them: leave them out")
         path = os.path.join(args.resume, "args.json")
         if not os.path.isfile(path):
-            parser.error(f"--resume {args.resume}: {path} does not exist")
+            parser.error(f"--resume {args.resume}: {path} does not exist (not a run folder)")
         with open(path) as f:
             saved = json.load(f)
+        if saved.get("task", task) != task:
+            parser.error(f"--resume {args.resume} is a run of experiments.{saved['task']}, not of experiments.{task}")
         resume_dir = args.resume
         args = argparse.Namespace(**saved)
         args.out, args.resume = resume_dir, resume_dir
         return args
     if not args.out:
         parser.error("--out DIR is required (or --resume DIR)")
+    if os.path.exists(args.out) and not os.path.isdir(args.out):
+        parser.error(f"--out {args.out} is a file: pass a folder (new or empty)")
+    if os.path.isdir(args.out) and os.listdir(args.out):
+        entries = sorted(os.listdir(args.out))
+        hint = (f"continue it with --resume {args.out}, or pass another --out"
+                if "checkpoints" in entries else "pass a new or empty folder")
+        parser.error(f"--out {args.out} is not empty ({len(entries)} entries: {', '.join(entries[:4])}"
+                     f"{', ...' if len(entries) > 4 else ''}): {hint}")
+    args.task = task
     if args.seeds is None:
         args.seeds = PRESET_SEEDS[args.preset]
     if args.seeds < 1:

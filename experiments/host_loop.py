@@ -153,6 +153,7 @@ def run(task: Task, args, settings: dict) -> dict:
     out = args.out
     if not args.resume:
         refuse_to_overwrite_a_run(out)
+    created = not os.path.exists(out)
     lock = RunLock.acquire(out, report=lambda message: print(f"[{task.name}] {message}", flush=True))
     try:
         with StopSignals() as stop:
@@ -162,14 +163,13 @@ def run(task: Task, args, settings: dict) -> dict:
                 raise SystemExit(stopped.exit_status) from None
     finally:
         lock.release()
+        if created and os.path.isdir(out) and not os.listdir(out):
+            os.rmdir(out)  # a run refused before it wrote anything leaves nothing behind
 
 
 def _run(task: Task, args, settings: dict, stop: StopSignals) -> dict:
     out = args.out
     resuming = bool(args.resume)
-    if not resuming:
-        with open(os.path.join(out, "args.json"), "w") as f:
-            json.dump(vars(args), f, indent=2)
     config = task.learner_config
     alphas = [float(a) for a in args.alpha]
     num_seeds = args.seeds
@@ -180,6 +180,9 @@ def _run(task: Task, args, settings: dict, stop: StopSignals) -> dict:
                          f"evaluation chunk ({steps_per_chunk} = {config.env_steps_per_iteration} per iteration × "
                          f"{config.iterations_per_evaluation} iterations)")
     num_chunks = task.total_env_steps // steps_per_chunk
+    if not resuming:
+        with open(os.path.join(out, "args.json"), "w") as f:
+            json.dump(vars(args), f, indent=2)
     checkpoint_every = args.checkpoint_every or (1 if args.preset == "quick" else None)
     checkpoint_minutes = getattr(args, "checkpoint_minutes", None)
     if checkpoint_minutes is None and checkpoint_every is None:

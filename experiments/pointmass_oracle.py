@@ -41,11 +41,11 @@ def method_name(alpha: float) -> str:
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter, allow_abbrev=False)
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--iterations", type=int, default=50)
     p.add_argument("--seeds", type=int, default=3)
-    p.add_argument("--alphas", type=float, nargs="+", default=[-0.5, 0.0], help="skew exponents in [-1, 0]; 0 = MLE")
+    p.add_argument("--alpha", type=float, nargs="+", default=[-0.5, 0.0], help="skew exponents in [-1, 0]; 0 = MLE")
     p.add_argument("--num-states", type=int, default=10_000, help="states collected per iteration (paper: 10,000)")
     p.add_argument("--buffer-capacity", type=int, default=10_000,
                    help="states the model is fit on: 10,000 = this iteration's (the paper, Eq. 2 / E.3; default); "
@@ -66,11 +66,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     for name in ("iterations", "seeds", "iterations_per_call"):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')}={getattr(args, name)} must be >= 1")
-    if len(set(args.alphas)) != len(args.alphas):
-        p.error(f"--alphas={args.alphas} has duplicates")
-    for a in args.alphas:
+    if len(set(args.alpha)) != len(args.alpha):
+        p.error(f"--alpha={args.alpha} has duplicates")
+    for a in args.alpha:
         if not (-1.0 <= a <= 0.0):
-            p.error(f"--alphas contains {a}, outside the allowed range [-1, 0]")
+            p.error(f"--alpha contains {a}, outside the allowed range [-1, 0]")
     if args.iterations % args.iterations_per_call:
         p.error(f"--iterations={args.iterations} must be a multiple of --iterations-per-call={args.iterations_per_call}")
     return args
@@ -99,18 +99,18 @@ def run(args) -> dict:
     snapshots = sorted(set(args.snapshots or _default_snapshots(args.iterations)))
     if snapshots[0] < 0 or snapshots[-1] >= args.iterations:
         raise SystemExit(f"--snapshots={snapshots} must lie in [0, {args.iterations - 1}]")
-    names = [method_name(a) for a in args.alphas]
-    print(f"[pointmass_oracle] {len(args.alphas)} alphas x {args.seeds} seeds, {args.iterations} iterations, "
+    names = [method_name(a) for a in args.alpha]
+    print(f"[pointmass_oracle] {len(args.alpha)} alphas x {args.seeds} seeds, {args.iterations} iterations, "
           f"{config.steps_per_iteration} VAE steps/iteration, backend={settings['backend']}", flush=True)
 
     problem = corridor_problem()
-    carry = oracle.init_grid(jax.random.key(args.seed), args.alphas, args.seeds, config, problem)
+    carry = oracle.init_grid(jax.random.key(args.seed), args.alpha, args.seeds, config, problem)
     run_chunk = oracle.make_run_chunk(config, problem, args.iterations_per_call)
     t_compile = time.perf_counter()
     compiled = run_chunk.lower(carry).compile()
     compile_seconds = time.perf_counter() - t_compile
 
-    entropy = np.zeros((len(args.alphas), args.seeds, args.iterations))
+    entropy = np.zeros((len(args.alpha), args.seeds, args.iterations))
     rows, snapshot_states = [], {}
     t_start = time.perf_counter()
     for chunk_start in range(0, args.iterations, args.iterations_per_call):
@@ -120,7 +120,7 @@ def run(args) -> dict:
         for offset in range(args.iterations_per_call):
             it = chunk_start + offset
             entropy[:, :, it] = out.visited_entropy[:, :, offset]
-            for a, alpha in enumerate(args.alphas):
+            for a, alpha in enumerate(args.alpha):
                 for s in range(args.seeds):
                     rows.append({
                         "iteration": it, "method": names[a], "alpha": alpha, "seed": s,
@@ -177,7 +177,7 @@ def _summary(args, config, settings, names, entropy, wall_seconds, compile_secon
         "max_entropy": pointmass.max_grid_entropy(),
         "iterations": args.iterations,
         "seeds": args.seeds,
-        "alphas": {name: alpha for name, alpha in zip(names, args.alphas)},
+        "alphas": {name: alpha for name, alpha in zip(names, args.alpha)},
         "entropy": {name: mean[a].round(5).tolist() for a, name in enumerate(names)},
         "entropy_std_over_seeds": {name: entropy[a].std(axis=0).round(5).tolist() for a, name in enumerate(names)},
         "final_entropy": {name: float(mean[a, -1]) for a, name in enumerate(names)},

@@ -152,7 +152,7 @@ def plot(path: str, figures: dict[str, dict], title: str) -> None:
 
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(prog="python -m experiments.vae_check", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+                                     formatter_class=argparse.RawDescriptionHelpFormatter, allow_abbrev=False)
     parser.add_argument("--out", required=True)
     parser.add_argument("--task", choices=list(TASK_SETTINGS), default="pusher")
     parser.add_argument("--conventions", nargs="+", default=["release_as_run", "per_pixel_mean"],

@@ -49,3 +49,36 @@ def test_bad_values_are_refused_with_the_field_and_value(flags, message, capsys)
     with pytest.raises(SystemExit):
         cli.parse_args(presets.parser("door", ""), (["--out", "x"] if flags else []) + flags)
     assert message in capsys.readouterr().err
+
+
+def test_out_must_be_a_new_or_empty_folder(tmp_path, capsys):
+    parser = presets.parser("door", "")
+    (tmp_path / "a_file").write_text("x")
+    with pytest.raises(SystemExit):
+        cli.parse_args(parser, ["--out", str(tmp_path / "a_file")])
+    assert "is a file" in capsys.readouterr().err
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "notes.txt").write_text("mine")
+    with pytest.raises(SystemExit):
+        cli.parse_args(parser, ["--out", str(tmp_path / "other")])
+    assert "is not empty (1 entries: notes.txt): pass a new or empty folder" in capsys.readouterr().err
+    (tmp_path / "empty").mkdir()
+    assert cli.parse_args(parser, ["--out", str(tmp_path / "empty")]).task == "door"
+
+
+def test_resume_takes_no_other_option_and_only_its_own_task(tmp_path, capsys):
+    import json
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "args.json").write_text(json.dumps({"task": "pusher", "preset": "quick"}))
+    with pytest.raises(SystemExit):
+        cli.parse_args(presets.parser("door", ""), ["--resume", str(run), "--seeds", "5", "--env-steps", "9"])
+    assert "--env-steps, --seeds cannot change them" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        cli.parse_args(presets.parser("door", ""), ["--resume", str(run)])
+    assert "is a run of experiments.pusher, not of experiments.door" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        cli.parse_args(presets.parser("door", ""), ["--resume", str(tmp_path / "missing")])
+    assert "does not exist (not a run folder)" in capsys.readouterr().err
+    assert cli.parse_args(presets.parser("pusher", ""), ["--resume", str(run)]).preset == "quick"

@@ -46,7 +46,7 @@ def test_cli_writes_summary_csv_and_plots(tmp_path):
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["--alphas", "0.5"], "outside the allowed range"),
+    (["--alpha", "0.5"], "outside the allowed range"),
     (["--iterations", "5", "--iterations-per-call", "2"], "multiple of"),
     (["--seeds", "0"], "--seeds=0"),
 ])
