@@ -1,5 +1,7 @@
 """The goal distribution of Skew-Fit: which buffer slots goals come from, and the skew weights.
 
+    SkewCache                            a run's skew state: the CDF of p_skewed cached at the
+                                         last refresh [N] and whether it holds p̂^alpha weights
     goal_sampling_cdf(run, clock)        [N] CDF over buffer slots: p_skewed (cached at the last
                                          refresh) once skewed weights exist and alpha != 0,
                                          else uniform over the written slots (RIG, MLE epochs)
@@ -24,10 +26,26 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from flax import struct
+
 from skewfit_jax import replay as replay_lib
 from skewfit_jax import skew
 
 Metrics = dict[str, jax.Array]
+
+
+@struct.dataclass
+class SkewCache:
+    """One run's skew state. cdf [N] float32: the CDF of p_skewed over the buffer slots at
+    the last skew refresh (zeros before the first, and always for alpha = 0, which never
+    computes one); ready [] bool: the last VAE phase's refresh computed p̂^alpha weights."""
+
+    cdf: jax.Array
+    ready: jax.Array
+
+    @classmethod
+    def empty(cls, num_slots: int) -> "SkewCache":
+        return cls(cdf=jnp.zeros((num_slots,), jnp.float32), ready=jnp.zeros((), bool))
 RunState = Any  # skewfit_jax.learner.RunState
 Clock = Any  # skewfit_jax.learner.Clock
 LearnerSpec = Any  # skewfit_jax.learner.LearnerSpec
@@ -37,8 +55,8 @@ def goal_sampling_cdf(run: RunState, clock: Clock, buffer: replay_lib.ReplayBuff
     """[N] unnormalised CDF over buffer slots used for goals and VAE batches (module doc)."""
     buffer = run.replay if buffer is None else buffer
     uniform_cdf = skew.monotone_cdf(replay_lib.written_mask(buffer).reshape(-1))
-    use_skew = clock.skew_weights_ready & (run.alpha != 0.0)
-    return jnp.where(use_skew, run.skew_cdf, uniform_cdf)
+    use_skew = run.skew.ready & (run.alpha != 0.0)
+    return jnp.where(use_skew, run.skew.cdf, uniform_cdf)
 
 
 def buffer_goal_latents(buffer, cdf, rng, n: int) -> tuple[jax.Array, jax.Array]:
@@ -137,5 +155,5 @@ def skew_refresh(spec: LearnerSpec, runs: RunState) -> tuple[RunState, Metrics]:
     valid = jax.vmap(jax.vmap(replay_lib.skew_valid_mask))(_select_rows(runs.replay, rows))
     cdfs, metrics = jax.vmap(jax.vmap(skew_weights_of))(log_density, valid, _select_rows(runs.alpha, rows))
     index = np.asarray(rows)
-    runs = runs.replace(skew_cdf=runs.skew_cdf.at[index].set(cdfs))
+    runs = runs.replace(skew=runs.skew.replace(cdf=runs.skew.cdf.at[index].set(cdfs)))
     return runs, {name: nan_metrics[name].at[index].set(metrics[name]) for name in SKEW_METRICS}

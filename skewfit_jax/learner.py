@@ -63,7 +63,7 @@ obs [*O] = [48, 48, 3] uint8 images or [2] float32 states.
     RunState.eval_env_state  GoalEnvState with leading [num_eval_envs] (None when the
                              evaluation runs on the exploration envs)
     RunState.replay          ReplayBuffer (C = N / E rows × E envs, G episode slots per env)
-    RunState.skew_cdf        [N] float32 CDF of p_skewed cached at the last refresh
+    RunState.skew            SkewCache: cdf [N] float32 of p_skewed at the last refresh, ready []
     RunState.alpha           [] float32
 Per-iteration metrics are scalars per run ([T, A, S] per chunk), with per-iteration phase
 flags [T] saying which groups were measured (`skew_*` metrics are NaN for alpha = 0 runs,
@@ -82,7 +82,7 @@ from flax import struct
 from envs_mjx.base import Goal, index_goal
 from skewfit_jax import replay as replay_lib
 from skewfit_jax import skew
-from skewfit_jax.goal_distribution import (exploration_goals, goal_sampling_cdf, relabel_goal_sampler,
+from skewfit_jax.goal_distribution import (SkewCache, exploration_goals, goal_sampling_cdf, relabel_goal_sampler,
                                            skew_refresh)
 from skewfit_jax.learner_config import LearnerConfig
 from skewfit_jax.observation_models import ObservationModel
@@ -98,7 +98,6 @@ class Clock:
     iteration: jax.Array  # int32, iterations completed
     env_steps: jax.Array  # int32, env steps per run so far (over its E envs)
     vae_phases: jax.Array  # int32, VAE phases run so far
-    skew_weights_ready: jax.Array  # bool, the last refresh computed p̂^alpha weights
     evaluations: jax.Array  # int32, evaluations run so far
 
 
@@ -111,7 +110,7 @@ class RunState:
     env_state: Any
     eval_env_state: Any
     replay: replay_lib.ReplayBuffer
-    skew_cdf: jax.Array
+    skew: SkewCache
     model: Any
     sac: Any
 
@@ -223,7 +222,6 @@ def advance_clock(spec: LearnerSpec, clock: Clock) -> Clock:
         iteration=clock.iteration + 1,
         env_steps=clock.env_steps + spec.config.env_steps_per_iteration,
         vae_phases=clock.vae_phases + flags["vae"].astype(jnp.int32),
-        skew_weights_ready=jnp.where(flags["vae"], flags["skew"], clock.skew_weights_ready),
     )
 
 
@@ -379,6 +377,9 @@ def iterate_all(spec: LearnerSpec, carry: LearnerCarry) -> tuple[LearnerCarry, t
         return runs, _zeros_like_output(lambda r: skew_refresh(spec, r)[1], runs)
 
     runs, skew_metrics = jax.lax.cond(flags["skew"], lambda r: skew_refresh(spec, r), skip_skew, runs)
+    # After a VAE phase the cached weights are p̂^alpha exactly when that phase's refresh skewed.
+    ready = jnp.where(flags["vae"], flags["skew"], runs.skew.ready)
+    runs = runs.replace(skew=runs.skew.replace(ready=ready))
     return LearnerCarry(runs=runs, clock=advance_clock(spec, carry.clock)), ({**metrics, **skew_metrics}, flags)
 
 
@@ -472,7 +473,7 @@ def init_run(spec: LearnerSpec, rng, alpha) -> RunState:
         env_state=jax.vmap(env.reset)(jax.random.split(env_key, config.num_envs)),
         eval_env_state=eval_env_state,
         replay=replay_lib.init_replay_buffer(spec.replay_config),
-        skew_cdf=jnp.zeros((config.replay_capacity,), jnp.float32),
+        skew=SkewCache.empty(config.replay_capacity),
         model=model_state,
         sac=init_sac(sac_key, latent_dim, latent_dim, spec.replay_config.action_dim, spec.sac_config),
     )
@@ -482,8 +483,7 @@ def init_grid(spec: LearnerSpec, rng, alphas, num_seeds: int) -> LearnerCarry:
     seed_keys = jax.random.split(rng, num_seeds)  # seed s: the same key for every alpha
     runs = jax.vmap(lambda alpha: jax.vmap(lambda key: init_run(spec, key, alpha))(seed_keys))(alphas)
     zero = jnp.zeros((), jnp.int32)
-    clock = Clock(iteration=zero, env_steps=zero, vae_phases=zero, skew_weights_ready=jnp.zeros((), bool),
-                  evaluations=zero)
+    clock = Clock(iteration=zero, env_steps=zero, vae_phases=zero, evaluations=zero)
     return LearnerCarry(runs=runs, clock=clock)
 
 

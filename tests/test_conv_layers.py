@@ -22,7 +22,7 @@ def _modules(out_channels, kernel, stride, transposed):
 
 
 @pytest.mark.parametrize("size,cin,cout,kernel,stride,transposed",
-                         [pytest.param(*layer, marks=() if i in (0, 5) else pytest.mark.slow)  # first conv, last deconv
+                         [pytest.param(*layer, marks=() if i == 0 else pytest.mark.slow)  # the first conv
                           for i, layer in enumerate(LAYERS)])
 def test_matches_flax_forward_gradient_and_init(size, cin, cout, kernel, stride, transposed):
     key_x, key_p, key_g = jax.random.split(jax.random.PRNGKey(size * 100 + kernel), 3)

@@ -136,7 +136,7 @@ def test_vmapped_shapes_and_dtypes(name):
     assert all(np.asarray(value).shape == (NUM_ENVS,) for value in final.metrics.values())
 
 
-@pytest.mark.parametrize("name", list(TASKS))
+@pytest.mark.parametrize("name", [pytest.param(name, marks=() if name == "pusher" else pytest.mark.slow) for name in TASKS])
 def test_deterministic_under_fixed_key(name):
     _, run_a, run_a_again, run_b = task_run(name)
     leaves_a, leaves_again = jax.tree.leaves(run_a), jax.tree.leaves(run_a_again)
@@ -148,7 +148,7 @@ def test_deterministic_under_fixed_key(name):
 
 
 # ----- actions and the hand box ------------------------------------------------------------
-@pytest.mark.parametrize("name", list(TASKS))
+@pytest.mark.parametrize("name", [pytest.param(name, marks=() if name == "pusher" else pytest.mark.slow) for name in TASKS])
 def test_actions_clipped_to_unit_box(name):
     """ctrl_t = clip(ctrl_{t-1} + 0.02 * clip(action, -1, 1), hand box): recomputed in numpy
     for the envs fed actions in [-5, 5], and never more than 2 cm per step."""
@@ -170,7 +170,7 @@ def test_actions_clipped_to_unit_box(name):
         np.testing.assert_allclose(trace["ctrl"][..., 2][same_episode], closure[same_episode], atol=1e-6)
 
 
-@pytest.mark.parametrize("name", list(TASKS))
+@pytest.mark.parametrize("name", [pytest.param(name, marks=() if name == "pusher" else pytest.mark.slow) for name in TASKS])
 def test_hand_confined_to_its_box(name):
     _, (_, _, trace), _, _ = task_run(name)
     task = TASKS[name]
@@ -186,7 +186,7 @@ def test_hand_confined_to_its_box(name):
 
 
 # ----- episodes and goals ------------------------------------------------------------------
-@pytest.mark.parametrize("name", list(TASKS))
+@pytest.mark.parametrize("name", [pytest.param(name, marks=() if name == "pusher" else pytest.mark.slow) for name in TASKS])
 def test_goal_resampled_on_every_reset(name):
     _, (start, _, trace), _, _ = task_run(name)
     task = TASKS[name]
@@ -211,6 +211,7 @@ def test_pusher_and_pickup_reset_to_the_start_state():
         np.testing.assert_allclose(trace["sim_state"][end], np.broadcast_to(start_state, start.sim_state.shape), atol=1e-6)
 
 
+@pytest.mark.slow
 def test_door_is_reset_free():
     """At the episode boundary hand and door stay where they are; only the goal changes."""
     _, (start, _, trace), _, _ = task_run("door")
@@ -245,6 +246,7 @@ def test_scripted_pusher_pushes_puck_to_goal():
     assert np.median(final["hand_distance"]) < 0.02, final["hand_distance"]
 
 
+@pytest.mark.slow
 def test_scripted_door_hooks_and_reaches_angle_in_both_episodes():
     start, first = _final_metrics("door", 0)
     _, second = _final_metrics("door", 1)  # starts wherever episode 0 left the door
@@ -257,6 +259,7 @@ def test_scripted_door_hooks_and_reaches_angle_in_both_episodes():
     assert trace["sim_state"][:, :NUM_SCRIPTED, 3].max() > 0.4  # it really opened the door
 
 
+@pytest.mark.slow
 def test_scripted_pickup_grasps_and_lifts_cube():
     start, final = _final_metrics("pickup", 0)
     _, (_, _, trace), _, _ = task_run("pickup")
@@ -283,7 +286,8 @@ def _colour_pixels(images, colour):
 
 
 @pytest.mark.parametrize("name, object_colour, min_object_pixels", [
-    ("pusher", "red", 12), ("door", "yellow", 80), ("pickup", "red", 12)])
+    ("pusher", "red", 12), pytest.param("door", "yellow", 80, marks=pytest.mark.slow),
+    pytest.param("pickup", "red", 12, marks=pytest.mark.slow)])
 def test_hand_and_object_visible_in_every_frame(name, object_colour, min_object_pixels):
     _, (start, _, trace), _, _ = task_run(name)
     images = np.concatenate([trace["image"].reshape(-1, 48, 48, 3), start.goal.image])

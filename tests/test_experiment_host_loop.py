@@ -26,6 +26,7 @@ def test_a_fresh_run_into_an_empty_dir_passes_the_check(tmp_path):
     host_loop.refuse_to_overwrite_a_run(str(tmp_path))  # an empty checkpoints folder holds no run
 
 
+@pytest.mark.slow
 def test_an_experiment_writes_every_output_a_user_opens(tmp_path):
     """`python -m experiments.pointmass` end to end (quick preset cut to 2 chunks): one
     metrics row per evaluation, seed and alpha; summary.json; the three PNGs."""

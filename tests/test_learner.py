@@ -101,7 +101,7 @@ def test_fused_step_runs_under_jit_vmap_over_alphas_and_seeds(trainer, one_chunk
     # One goal per episode: G = 1300 rows // 26 frames per episode + 2 slots per env.
     assert carry.runs.replay.goal_latents.shape == grid + (52, 2, 2)
     assert carry.runs.replay.goal_observations.shape == grid + (52, 2, 2)
-    assert carry.runs.skew_cdf.shape == grid + (2600,)
+    assert carry.runs.skew.cdf.shape == grid + (2600,)
     np.testing.assert_array_equal(np.asarray(carry.runs.alpha), np.array([[-1.0, -1.0], [0.0, 0.0]], np.float32))
     for name, values in outputs.iteration_metrics.items():
         assert values.shape == (ITERATIONS_PER_CHUNK,) + grid, name
@@ -116,7 +116,7 @@ def test_fused_step_runs_under_jit_vmap_over_alphas_and_seeds(trainer, one_chunk
     np.testing.assert_array_equal(np.asarray(carry.runs.replay.steps_written), np.full(grid, 260))
     clock = jax.device_get(carry.clock)
     assert (int(clock.iteration), int(clock.env_steps), int(clock.vae_phases), int(clock.evaluations)) == (5, 500, 5, 1)
-    assert bool(clock.skew_weights_ready)
+    assert bool(np.all(np.asarray(carry.runs.skew.ready)))
     # First SAC update at >= 200 env steps (end of iteration 1); skewing from 200 steps on.
     np.testing.assert_array_equal(outputs.phase_flags["sac"], [False, True, True, True, True])
     np.testing.assert_array_equal(outputs.phase_flags["vae"], [True] * 5)
@@ -155,7 +155,7 @@ def test_alpha_zero_samples_uniformly_over_written_slots(trainer, one_chunk):
         np.testing.assert_array_equal(cdf, np.cumsum(written.astype(np.float32)))
         # alpha = 0 never computes skew weights (no density pass): its cached CDF stays empty.
         scored = np.asarray(replay.skew_valid_mask(rig.replay))
-        np.testing.assert_array_equal(np.asarray(rig.skew_cdf), 0.0)
+        np.testing.assert_array_equal(np.asarray(rig.skew.cdf), 0.0)
         draws = np.asarray(skew.sample_indices(jax.random.PRNGKey(s), jnp.asarray(cdf), 20_000))
         assert written[draws].all()
         counts = np.bincount(draws, minlength=written.size)[written]
@@ -163,7 +163,7 @@ def test_alpha_zero_samples_uniformly_over_written_slots(trainer, one_chunk):
         assert counts.std() < 3 * math.sqrt(counts.mean())  # Poisson-like spread: no slot favoured
         # alpha = -1 samples from its cached p_skewed, which is far from uniform.
         skew_cdf = np.asarray(learner.goal_sampling_cdf(skewfit, clock))
-        np.testing.assert_array_equal(skew_cdf, np.asarray(skewfit.skew_cdf))
+        np.testing.assert_array_equal(skew_cdf, np.asarray(skewfit.skew.cdf))
         skew_probabilities = np.diff(skew_cdf, prepend=0.0)[scored]
         assert skew_probabilities.max() > 10.0 / scored.sum()
 
@@ -173,6 +173,7 @@ def _changed(before, after) -> bool:
                for x, y in zip(jax.tree.leaves(before), jax.tree.leaves(after)))
 
 
+@pytest.mark.slow
 def test_each_phase_alone_does_its_own_work_and_nothing_else(trainer, one_chunk):
     """`trainer.phases` (for profiling): rollout writes the buffer, sac moves only SAC,
     vae moves only the model and the scores, refresh and density move the weights and not
@@ -197,19 +198,19 @@ def test_each_phase_alone_does_its_own_work_and_nothing_else(trainer, one_chunk)
                                   np.asarray(jax.vmap(jax.vmap(replay.written_mask))(after.runs.replay)))
     assert np.all(np.asarray(metrics["vae_batches"]) == trainer.config.vae_schedule.skew_batches)
 
-    assert _changed(runs.skew_cdf[0], after.runs.skew_cdf[0])  # a new model: new weights (alpha = -1)
-    np.testing.assert_array_equal(np.asarray(after.runs.skew_cdf[1]), np.asarray(runs.skew_cdf[1]))  # alpha = 0: none
+    assert _changed(runs.skew.cdf[0], after.runs.skew.cdf[0])  # a new model: new weights (alpha = -1)
+    np.testing.assert_array_equal(np.asarray(after.runs.skew.cdf[1]), np.asarray(runs.skew.cdf[1]))  # alpha = 0: none
 
     after, metrics = trainer.phases["refresh"](copy())
     assert not _changed(runs.model, after.runs.model) and not _changed(runs.sac, after.runs.sac)
     # The chunk ended with a refresh of this model with the same keys: the same weights again.
-    np.testing.assert_array_equal(np.asarray(after.runs.skew_cdf), np.asarray(runs.skew_cdf))
+    np.testing.assert_array_equal(np.asarray(after.runs.skew.cdf), np.asarray(runs.skew.cdf))
     np.testing.assert_array_equal(np.asarray(after.runs.replay.scored),
                                   np.asarray(jax.vmap(jax.vmap(replay.written_mask))(after.runs.replay)))
 
     after, metrics = trainer.phases["density"](copy())
     assert not _changed(runs.replay, after.runs.replay) and not _changed(runs.model, after.runs.model)
-    np.testing.assert_array_equal(np.asarray(after.runs.skew_cdf), np.asarray(runs.skew_cdf))
+    np.testing.assert_array_equal(np.asarray(after.runs.skew.cdf), np.asarray(runs.skew.cdf))
     assert np.all(np.isfinite(np.asarray(metrics["skew_mean_log_density"][0])))
     assert np.all(np.isnan(np.asarray(metrics["skew_mean_log_density"][1])))  # alpha = 0: not computed
 
@@ -248,6 +249,7 @@ def test_checkpoint_resume_reproduces_the_uninterrupted_run(trainer, tmp_path):
             np.testing.assert_array_equal(a, b, err_msg=jax.tree_util.keystr(path))
 
 
+@pytest.mark.slow
 def test_pointmass_run_learns_to_reach_goals(trainer):
     carry, untrained = trainer.evaluate(fresh_carry(trainer))
     untrained_distance = float(np.mean(untrained["final_distance"]))

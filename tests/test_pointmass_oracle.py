@@ -27,6 +27,7 @@ def test_skewfit_covers_more_of_the_corridor_than_mle():
     assert skewfit_final > mle_final + 1.0, (skewfit_final, mle_final)
 
 
+@pytest.mark.slow
 def test_cli_writes_summary_csv_and_plots(tmp_path):
     out = tmp_path / "run"
     pointmass_oracle.main([

@@ -188,6 +188,7 @@ def test_relabel_source_prior_or_exploration(release_like):
     np.testing.assert_array_equal(np.asarray(prior), PRIOR_MARKER)
 
 
+@pytest.mark.slow
 def test_source_goal_images_are_the_buffer_frames():
     trainer = make_trainer(small_config())
     carry = trainer.init(jax.random.PRNGKey(0), 1)

@@ -320,7 +320,7 @@ def _bandit_entropy_after_training(target_per_dim: float) -> float:
     return float(metrics["entropy"])
 
 
-@pytest.mark.parametrize("target_per_dim", [-2.0, 0.3])
+@pytest.mark.parametrize("target_per_dim", [-2.0, pytest.param(0.3, marks=pytest.mark.slow)])
 def test_alpha_drives_entropy_to_target(target_per_dim):
     # The fresh policy's entropy is ≈ 0.5: one target below, one above it.
     entropy = _bandit_entropy_after_training(target_per_dim)
@@ -330,6 +330,7 @@ def test_alpha_drives_entropy_to_target(target_per_dim):
 # ------------------------------------------------------------- vmap / scan
 
 
+@pytest.mark.slow
 def test_vmap_over_seeds_matches_separate_runs():
     seeds = jnp.arange(2)
     init = jax.jit(jax.vmap(lambda s: init_sac(jax.random.key(s), OBS_DIM, GOAL_DIM, ACTION_DIM, SMALL)))
@@ -403,6 +404,7 @@ def final_distance(rng, act) -> float:
     return float(jnp.mean(jnp.linalg.norm(goal - final, axis=-1)))
 
 
+@pytest.mark.slow
 def test_sac_learns_point_goal_reaching():
     """Paper hyper-parameters (γ 0.99, τ 1e-3, lr 1e-3), 64-64 nets, batch 256, 3000
     updates on 10k random-policy transitions. Measured on CPU: learned ≈ 0.013–0.037

@@ -148,6 +148,7 @@ def test_release_loss_decreases_on_a_fixed_batch(vae, params, jitted_training):
     assert float(final["vae_reconstruction_mse"]) < 0.8 * float(initial["vae_reconstruction_mse"])
 
 
+@pytest.mark.slow
 def test_reconstruction_improves_without_kl_pressure(vae, params, jitted_training):
     (_, initial), (_, final), _ = train_on_fixed_batch(vae, params, jitted_training, beta=0.0, num_steps=40)
     assert float(final["vae_reconstruction_mse"]) < 0.8 * float(initial["vae_reconstruction_mse"])
@@ -180,6 +181,7 @@ def test_per_pixel_mean_loss_is_mean_squared_error_plus_beta_times_kl(params):
     assert float(loss) == pytest.approx(mse + 20.0 * kl, rel=1e-5)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("convention", ["per_pixel_mean", "release_as_run"])
 def test_gaussian_sum_with_the_equivalent_beta_is_the_same_objective_scaled(params, convention):
     beta, log_var, batch = 20.0, math.log(0.5), 4
@@ -238,6 +240,7 @@ def density_images():
 NUM_SAMPLES = 5  # one K for all density tests: each (K, estimator, chunk_size) is one compile
 
 
+@pytest.mark.slow
 def test_chunked_density_equals_unchunked_including_remainder(params, log_density, density_images):
     key = jax.random.key(11)
     unchunked = log_density(params, density_images, key, num_latent_samples=NUM_SAMPLES, chunk_size=None)

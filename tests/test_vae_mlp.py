@@ -44,7 +44,7 @@ def test_training_lowers_the_loss_and_samples_match_the_data():
     np.testing.assert_allclose(samples.std(0), [1.0, 0.4], rtol=0.2)
 
 
-@pytest.mark.parametrize("learn_std", [False, True])
+@pytest.mark.parametrize("learn_std", [False, pytest.param(True, marks=pytest.mark.slow)])
 def test_importance_sampled_density_integrates_to_one(learn_std):
     config = vae_mlp.MLPVAEConfig(decoder_std=0.3, learn_decoder_std=learn_std)
     data = jax.random.normal(jax.random.key(4), (4096, 2)) * jnp.array([0.8, 0.5])
