@@ -13,13 +13,12 @@ def test_logmeanexp_estimator_is_log_of_mean_weight():
     np.testing.assert_allclose(skew.importance_log_density(log_w), np.log([3.0]), rtol=1e-6)
 
 
-def test_release_estimator_is_mean_of_log_weights_and_below_paper_estimator():
-    log_w = jax.random.normal(jax.random.key(0), (50, 10)) * 2.0
-    release = skew.importance_log_density(log_w, "mean_log_weight")
-    paper = skew.importance_log_density(log_w, "logmeanexp")
-    np.testing.assert_allclose(release, log_w.mean(-1), rtol=1e-6)
-    assert np.all(np.asarray(release) <= np.asarray(paper) + 1e-6)  # Jensen
-    assert np.any(np.asarray(release) < np.asarray(paper) - 1e-2)
+def test_release_estimator_is_mean_of_log_weights_and_paper_estimator_is_log_mean_exp():
+    log_w = np.asarray(jax.random.normal(jax.random.key(0), (50, 10)) * 2.0, np.float64)
+    release = skew.importance_log_density(jnp.asarray(log_w, jnp.float32), "mean_log_weight")
+    paper = skew.importance_log_density(jnp.asarray(log_w, jnp.float32), "logmeanexp")
+    np.testing.assert_allclose(release, log_w.mean(-1), rtol=1e-5)
+    np.testing.assert_allclose(paper, np.log(np.exp(log_w).mean(-1)), rtol=1e-5)
 
 
 def test_unknown_estimator_is_rejected():

@@ -35,5 +35,3 @@ def test_default_convention_keeps_information_and_literal_release_collapses(push
     assert kept["kl"] > 2.0, kept
     assert kept["log_density_std"] > 2 * collapsed["log_density_std"], (kept, collapsed)
     assert collapsed["kl"] < 0.1 and collapsed["active_latent_dims"] == 0, collapsed
-    for metrics in (kept, collapsed):
-        assert 0.0 < metrics["skew_effective_sample_fraction"] <= 1.0

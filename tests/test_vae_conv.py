@@ -281,15 +281,6 @@ def test_density_matches_the_importance_sampling_formula(vae, params, log_densit
         assert float(release[image_index]) == pytest.approx(float(jnp.mean(log_w)), rel=1e-5)
 
 
-def test_mean_log_weight_is_below_logmeanexp(params, log_density, density_images):
-    key = jax.random.key(13)
-    paper = log_density(params, density_images, key, num_latent_samples=NUM_SAMPLES, chunk_size=None)
-    release = log_density(params, density_images, key, num_latent_samples=NUM_SAMPLES,
-                          estimator="mean_log_weight", chunk_size=None)
-    assert bool(jnp.all(release <= paper))
-    assert bool(jnp.any(release < paper - 1e-3))  # strict somewhere: the K samples differ
-
-
 def test_density_argument_errors(vae, params, log_density, density_images):
     key = jax.random.key(0)
     with pytest.raises(ValueError, match="estimator='mean'"):

@@ -56,14 +56,18 @@ def test_importance_sampled_density_integrates_to_one(learn_std):
     assert abs(integral - 1.0) < 0.1, integral
 
 
-def test_release_estimator_is_a_lower_bound_of_the_paper_estimator():
+def test_both_estimators_reduce_the_same_importance_weights():
+    """The two estimators are the log-mean-exp (paper) and the mean (release) of the SAME K
+    log-weights log p(z_k) + log p(x|z_k) - log q(z_k|x) of each state."""
     config = vae_mlp.MLPVAEConfig(decoder_std=0.2)
     data = jax.random.normal(jax.random.key(6), (2048, 2))
     params, _ = _train(config, data, 300)
-    x = data[:500]
-    paper = vae_mlp.log_density(params, x, jax.random.key(7), config, 10, "logmeanexp")
-    release = vae_mlp.log_density(params, x, jax.random.key(7), config, 10, "mean_log_weight")
-    assert bool(jnp.all(release <= paper + 1e-5))
+    x, key = data[:500], jax.random.key(7)
+    log_w = vae_mlp.log_importance_weights(params, x, key, 10, config)  # [N, K]
+    paper = vae_mlp.log_density(params, x, key, config, 10, "logmeanexp")
+    release = vae_mlp.log_density(params, x, key, config, 10, "mean_log_weight")
+    np.testing.assert_allclose(paper, jax.nn.logsumexp(log_w, axis=-1) - jnp.log(10.0), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(release, jnp.mean(log_w, axis=-1), rtol=1e-5, atol=1e-5)
 
 
 @pytest.mark.parametrize(
