@@ -1,4 +1,5 @@
-"""Goal-conditioned MJX environments with brax's `Env` / `State` conventions.
+"""Goal-conditioned MJX environments (field names follow brax's `State`, so
+`envs_mjx.brax_compat` can hand them to brax's trainers; nothing here imports brax).
 
 An environment is a small object with pure methods; nothing in it is mutated after
 construction, so every method can be `jax.jit`-ed and `jax.vmap`-ed:
@@ -27,9 +28,9 @@ Shapes for one environment (`jax.vmap` adds a leading [E]):
   state.metrics          dict of [] float32, the task metrics at the current step
 
 `done` is 1 when step_count reaches config.episode_length (a time limit: the tasks never
-terminate). Nothing here resets automatically; `GoalAutoResetWrapper` does, drawing a NEW
+terminate). Nothing here resets automatically; `brax_compat.GoalAutoResetWrapper` does, drawing a NEW
 goal for every episode (brax's and Playground's AutoResetWrapper instead restore a cached
-first state, which would repeat one goal forever).
+first state, which would repeat one goal forever); it lives in `envs_mjx.brax_compat`.
 """
 
 from __future__ import annotations
@@ -42,8 +43,6 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from brax.envs import base as brax_base
-from brax.envs.wrappers import training as brax_training
 from flax import struct
 from mujoco import mjx
 
@@ -64,9 +63,16 @@ GoalSource = Callable[[jax.Array], Goal]  # rng key -> Goal (pure; vmap it for b
 
 
 @struct.dataclass(kw_only=True)
-class GoalEnvState(brax_base.State):
-    """brax `State` (pipeline_state = mjx.Data, obs, reward, done, metrics, info) plus goal data."""
+class GoalEnvState:
+    """One env's state (shapes in the module docstring). The first six fields are brax
+    `State`'s (pipeline_state = mjx.Data, or None without a simulator), the rest goal data."""
 
+    pipeline_state: Any
+    obs: jax.Array
+    reward: jax.Array
+    done: jax.Array
+    metrics: dict = struct.field(default_factory=dict)
+    info: dict = struct.field(default_factory=dict)
     image: jax.Array
     sim_state: jax.Array
     goal: Goal
@@ -132,7 +138,7 @@ def first_valid(valid: jax.Array) -> jax.Array:
     return jnp.argmax(valid).astype(jnp.int32)
 
 
-class GoalEnv(brax_base.Env, abc.ABC):
+class GoalEnv(abc.ABC):
     """Base of the MJX goal-reaching tasks. Subclasses provide the scene and the task maps.
 
     Subclass contract (all pure functions of arrays, no Python state):
@@ -187,7 +193,7 @@ class GoalEnv(brax_base.Env, abc.ABC):
     @abc.abstractmethod
     def sample_goal_configuration(self, rng: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]: ...
 
-    # ----- brax Env properties -----------------------------------------------------------
+    # ----- sizes ------------------------------------------------------------------------
     @property
     def observation_size(self):
         obs = jax.eval_shape(self.reset, jax.random.PRNGKey(0)).obs
@@ -196,10 +202,6 @@ class GoalEnv(brax_base.Env, abc.ABC):
     @property
     def action_size(self) -> int:
         return self.action_dim
-
-    @property
-    def backend(self) -> str:
-        return "mjx"
 
     @property
     def dt(self) -> float:
@@ -358,58 +360,3 @@ def make_settled_goal_set(env: GoalEnv, key: jax.Array, group_sizes: tuple[int, 
         chosen.append(kept[:size])
     chosen = np.concatenate(chosen)
     return jax.tree.map(lambda leaf: leaf[chosen], goals)
-
-
-class GoalAutoResetWrapper(brax_base.Wrapper):
-    """Auto-reset for BATCHED states (wrap a VmapWrapper): every finished episode starts a
-    new one with a goal freshly drawn from goal_source (default: the task's goal_source).
-
-    Brax conventions: the state returned with done = 1 already holds the new episode (its
-    obs, image, goal, simulator), while reward and metrics are those of the final step; done
-    is cleared at the start of the next step. Reset-free tasks keep their simulator state.
-    The new-episode work runs under lax.cond only when some env finished (episodes of a
-    batch usually end together), so it costs nothing on the other steps.
-    """
-
-    def __init__(self, env: brax_base.Env, goal_source: GoalSource | None = None):
-        super().__init__(env)
-        goal_env = env.unwrapped
-        if not isinstance(goal_env, GoalEnv):
-            raise ValueError(f"env={env!r}: GoalAutoResetWrapper needs a GoalEnv underneath")
-        self._goal_source = goal_env.goal_source if goal_source is None else goal_source
-
-    def step(self, state: GoalEnvState, action: jax.Array) -> GoalEnvState:
-        if "steps" in state.info:  # brax EpisodeWrapper's counter
-            state.info["steps"] = jnp.where(state.done > 0, jnp.zeros_like(state.info["steps"]), state.info["steps"])
-        state = state.replace(done=jnp.zeros_like(state.done))
-        state = self.env.step(state, action)
-        goal_env = self.env.unwrapped
-
-        def restart_finished(finished_state: GoalEnvState) -> GoalEnvState:
-            restarted = jax.vmap(lambda s: start_next_episode(goal_env, s, self._goal_source))(finished_state)
-            done = finished_state.done > 0
-
-            def select(new, old):
-                return jnp.where(jnp.reshape(done, done.shape + (1,) * (new.ndim - done.ndim)), new, old)
-
-            merged = jax.tree.map(select, restarted, finished_state)
-            return merged.replace(reward=finished_state.reward, done=finished_state.done,
-                                  metrics=finished_state.metrics, info=finished_state.info)
-
-        return jax.lax.cond(jnp.any(state.done > 0), restart_finished, lambda s: s, state)
-
-
-def wrap_for_brax_training(env: GoalEnv, episode_length: int, action_repeat: int = 1,
-                           randomization_fn=None) -> brax_base.Wrapper:
-    """Drop-in for brax.envs.training.wrap (pass as wrap_env_fn= to brax's ppo/sac train):
-    VmapWrapper -> brax EpisodeWrapper (steps, truncation, episode metrics) -> GoalAutoResetWrapper."""
-    if episode_length != env.config.episode_length:
-        raise ValueError(f"episode_length={episode_length!r}: must equal env.config.episode_length="
-                         f"{env.config.episode_length} (the env's own time limit)")
-    if action_repeat != 1:
-        raise ValueError(f"action_repeat={action_repeat!r}: only 1 is supported (the env sets its own control period)")
-    if randomization_fn is not None:
-        raise ValueError("randomization_fn: domain randomisation is not supported by these envs (pass None)")
-    wrapped = brax_training.VmapWrapper(env)
-    wrapped = brax_training.EpisodeWrapper(wrapped, episode_length, action_repeat)
-    return GoalAutoResetWrapper(wrapped)

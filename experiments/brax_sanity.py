@@ -4,7 +4,7 @@
 
 The env is the same MJX Pusher (rendering off, observation = hand/puck state ++ goal
 state), handed to `brax.training.agents.ppo.train` with `wrap_env_fn=
-envs_mjx.base.wrap_for_brax_training` (VmapWrapper -> brax EpisodeWrapper -> our
+envs_mjx.brax_compat.wrap_for_brax_training` (BraxGoalEnv -> VmapWrapper -> brax EpisodeWrapper -> our
 GoalAutoResetWrapper, which draws a fresh goal per episode instead of brax's cached first
 state). It only proves the plumbing: a few thousand steps do not learn the task. Prints
 brax's eval metrics and writes DIR/brax_sanity.json when --out is given.
@@ -50,7 +50,7 @@ def run(num_timesteps: int = 3200, num_envs: int = 8, seed: int = 0) -> dict:
     """Train PPO for num_timesteps env steps; returns the last eval metrics (floats) and timings."""
     from brax.training.agents.ppo import train as ppo
 
-    from envs_mjx import base, pusher
+    from envs_mjx import brax_compat, pusher
 
     shim = install_device_put_replicated_shim()
     env = pusher.PusherEnv(pusher.PusherConfig(observation="state", render_images=False))
@@ -64,8 +64,8 @@ def run(num_timesteps: int = 3200, num_envs: int = 8, seed: int = 0) -> dict:
 
     start = time.time()
     _, _, metrics = ppo.train(
-        environment=env, num_timesteps=num_timesteps, episode_length=env.config.episode_length,
-        wrap_env_fn=base.wrap_for_brax_training, num_envs=num_envs, batch_size=num_envs,
+        environment=brax_compat.BraxGoalEnv(env), num_timesteps=num_timesteps, episode_length=env.config.episode_length,
+        wrap_env_fn=brax_compat.wrap_for_brax_training, num_envs=num_envs, batch_size=num_envs,
         num_minibatches=2, unroll_length=10, num_updates_per_batch=2, num_evals=2, num_eval_envs=num_envs,
         learning_rate=3e-4, entropy_cost=1e-3, discounting=0.97, normalize_observations=True, seed=seed,
         progress_fn=progress_fn)

@@ -7,6 +7,8 @@ rendering on) and one evaluation-goal-set program; the tests assert on their out
 
 import dataclasses
 import functools
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -14,7 +16,7 @@ import numpy as np
 import pytest
 from brax.envs.wrappers import training as brax_training
 
-from envs_mjx import base, door, pickup, pusher
+from envs_mjx import base, brax_compat, door, pickup, pusher
 
 NUM_ENVS = 8
 NUM_SCRIPTED = 6  # envs 0..5 follow the scripted controller, 6..7 take random actions in [-5, 5]
@@ -46,7 +48,7 @@ TASKS = {
 
 def make_rollout(env: base.GoalEnv, scripted, num_steps: int):
     """jitted (keys [E, 2], random_actions [T, E, A], use_scripted [E]) -> (final state, trace)."""
-    wrapped = base.GoalAutoResetWrapper(brax_training.VmapWrapper(env))
+    wrapped = brax_compat.GoalAutoResetWrapper(brax_training.VmapWrapper(brax_compat.BraxGoalEnv(env)))
 
     def rollout(keys, random_actions, use_scripted):
         state = wrapped.reset(keys)
@@ -202,13 +204,16 @@ def test_goal_resampled_on_every_reset(name):
     assert np.any(start.goal.image[0] != start.goal.image[1])
 
 
-def test_pusher_and_pickup_reset_to_the_start_state():
-    for name, start_state in [("pusher", np.concatenate([pusher.HAND_START, pusher.PUCK_START])),
-                              ("pickup", np.array([0.0, *pickup.HAND_START, 0.0, *pickup.CUBE_START]))]:
-        _, (start, _, trace), _, _ = task_run(name)
-        end = boundary_index(TASKS[name])
-        np.testing.assert_allclose(start.sim_state, np.broadcast_to(start_state, start.sim_state.shape), atol=1e-6)
-        np.testing.assert_allclose(trace["sim_state"][end], np.broadcast_to(start_state, start.sim_state.shape), atol=1e-6)
+START_STATES = {"pusher": np.concatenate([pusher.HAND_START, pusher.PUCK_START]),
+                "pickup": np.array([0.0, *pickup.HAND_START, 0.0, *pickup.CUBE_START])}
+
+
+@pytest.mark.parametrize("name", ["pusher", pytest.param("pickup", marks=pytest.mark.slow)])
+def test_resetting_tasks_start_every_episode_at_the_start_state(name):
+    _, (start, _, trace), _, _ = task_run(name)
+    start_state = np.broadcast_to(START_STATES[name], start.sim_state.shape)
+    np.testing.assert_allclose(start.sim_state, start_state, atol=1e-6)
+    np.testing.assert_allclose(trace["sim_state"][boundary_index(TASKS[name])], start_state, atol=1e-6)
 
 
 @pytest.mark.slow
@@ -322,12 +327,14 @@ def test_pickup_eval_goals_three_quarters_held_in_the_air():
     np.testing.assert_allclose(state[~in_air, 5], pickup.CUBE_HALF, atol=0.002)
 
 
-def test_goal_set_source_draws_from_the_set():
-    _, goals = eval_goals("pickup")
-    source = base.goal_set_source(goals)
-    drawn = jax.vmap(source)(jax.random.split(jax.random.PRNGKey(3), 16))
-    matches = (np.asarray(drawn.sim_state)[:, None, :] == np.asarray(goals.sim_state)[None]).all(-1)
-    assert np.all(matches.any(axis=1))
+def test_goal_set_source_draws_only_and_every_goal_of_the_set():
+    goals = base.Goal(sim_state=jnp.arange(12.0).reshape(4, 3), image=jnp.arange(4, dtype=jnp.uint8)[:, None, None, None]
+                      * jnp.ones((4, 2, 2, 3), jnp.uint8))
+    drawn = jax.vmap(base.goal_set_source(goals))(jax.random.split(jax.random.PRNGKey(3), 64))
+    index = np.asarray(drawn.sim_state)[:, 0] / 3.0
+    np.testing.assert_array_equal(np.asarray(drawn.sim_state), np.asarray(goals.sim_state)[index.astype(int)])
+    np.testing.assert_array_equal(np.asarray(drawn.image)[:, 0, 0, 0], index.astype(int))  # image goes with its state
+    assert set(index.astype(int).tolist()) == {0, 1, 2, 3}
 
 
 # ----- brax compatibility ------------------------------------------------------------------
@@ -343,9 +350,31 @@ def test_brax_ppo_runs_on_pusher_state_observations():
     assert len(result["progress"]) == 2
 
 
+def test_envs_and_learner_do_not_import_brax():
+    """brax is an adapter (envs_mjx.brax_compat), not a requirement of the envs or the learner."""
+    code = ("import sys\nimport envs_mjx, envs_mjx.door, envs_mjx.pusher, envs_mjx.pickup, envs_mjx.pointmass_env\n"
+            "import skewfit_jax.learner\nprint('BRAX', 'brax' in sys.modules)\n")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert "BRAX False" in result.stdout, result.stdout[-500:] + result.stderr[-2000:]
+
+
+def test_brax_adapter_is_a_brax_env_with_the_goal_envs_sizes():
+    from brax.envs import base as brax_base
+
+    env = pusher.PusherEnv(pusher.PusherConfig(observation="state", render_images=False))
+    adapted = brax_compat.BraxGoalEnv(env)
+    assert isinstance(adapted, brax_base.Env) and not isinstance(env, brax_base.Env)
+    assert adapted.observation_size == env.observation_size == 2 * env.sim_state_size
+    assert adapted.action_size == env.action_size and adapted.goal_source == env.goal_source
+    with pytest.raises(ValueError, match="need an envs_mjx.base.GoalEnv"):
+        brax_compat.BraxGoalEnv(object())
+    with pytest.raises(ValueError, match="need a BraxGoalEnv underneath"):
+        brax_compat.GoalAutoResetWrapper(brax_training.VmapWrapper(env))
+
+
 def test_wrap_for_brax_training_validates_arguments():
     env = pusher.PusherEnv(pusher.PusherConfig(observation="state", render_images=False))
     with pytest.raises(ValueError, match="episode_length=10"):
-        base.wrap_for_brax_training(env, episode_length=10)
+        brax_compat.wrap_for_brax_training(env, episode_length=10)
     with pytest.raises(ValueError, match="action_repeat=2"):
-        base.wrap_for_brax_training(env, episode_length=50, action_repeat=2)
+        brax_compat.wrap_for_brax_training(env, episode_length=50, action_repeat=2)

@@ -110,6 +110,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
+# Buffer sizes the properties are drawn at: edge cases and large ones, a fixed set so the eager
+# ops compile once per size instead of once per example.
+SLOT_COUNTS = [1, 2, 3, 7, 64, 1000, 3000, 5000]
+
 
 @pytest.mark.parametrize("scale, alpha", [(1.0, -0.5), (0.1, -1.0)])
 def test_cdf_never_decreases_and_zero_weight_slots_are_never_drawn_at_100k_slots(scale, alpha):
@@ -136,7 +140,7 @@ def test_a_uniform_that_rounds_up_to_the_total_goes_to_the_last_positive_slot():
 
 
 @settings(max_examples=30, deadline=None)
-@given(magnitude=st.floats(1e5, 1e30), sign=st.sampled_from([-1.0, 1.0]), num_slots=st.integers(1, 5000),
+@given(magnitude=st.floats(1e5, 1e30), sign=st.sampled_from([-1.0, 1.0]), num_slots=st.sampled_from(SLOT_COUNTS),
        alpha=st.floats(-1.0, -1e-3))
 def test_tied_log_densities_of_any_magnitude_give_exactly_uniform_weights(magnitude, sign, num_slots, alpha):
     log_w = skew.skew_log_weights(jnp.full((num_slots,), sign * magnitude, jnp.float32), alpha,
@@ -150,7 +154,7 @@ finite_float32 = st.floats(allow_nan=False, allow_infinity=False, width=32)
 
 
 @settings(max_examples=40, deadline=None)
-@given(log_density=hnp.arrays(np.float32, st.integers(1, 3000), elements=finite_float32),
+@given(log_density=hnp.arrays(np.float32, st.sampled_from(SLOT_COUNTS), elements=finite_float32),
        alpha=st.floats(-1.0, 0.0), data=st.data())
 def test_weights_sum_to_one_for_any_finite_float32_input(log_density, alpha, data):
     valid = data.draw(hnp.arrays(bool, log_density.shape, elements=st.booleans()))
