@@ -37,6 +37,12 @@ def build_parser(task_name: str, description: str, default_alphas: list[float]) 
     p.add_argument("--checkpoint-minutes", type=float, default=None,
                    help="also checkpoint when this many minutes passed since the last one (default 10 for paper "
                         "presets unless --checkpoint-every is given)")
+    p.add_argument("--video-every", type=int, default=None, metavar="N",
+                   help="a video of each run's evaluation episodes every N evaluations, in videos/ (default: 1 for "
+                        "quick, 10 for paper presets; 0: only the final one); image tasks")
+    p.add_argument("--video-episodes", type=int, default=2, metavar="K", help="evaluation episodes per video (2)")
+    p.add_argument("--keep-exports", type=int, default=3, metavar="K",
+                   help="policy + VAE exports kept in exports/ (one per evaluation, newest K; default 3)")
     p.add_argument("--seed", type=int, default=0, help="base PRNG seed")
     p.add_argument("--matmul-precision", default="highest", choices=MATMUL_PRECISIONS,
                    help="default matmul precision (highest: full float32; GPUs otherwise use TF32)")
@@ -102,7 +108,10 @@ def parse_args(parser: argparse.ArgumentParser, argv=None) -> argparse.Namespace
     for alpha in args.alpha:
         if not -1.0 <= alpha <= 0.0:
             parser.error(f"--alpha contains {alpha}, outside the allowed range [-1, 0]")
-    for name in ("env_steps", "num_envs", "iterations_per_eval", "checkpoint_every"):
+    if args.video_every is not None and args.video_every < 0:
+        parser.error(f"--video-every={args.video_every} must be >= 0 (0: only the final video)")
+    for name in ("env_steps", "num_envs", "iterations_per_eval", "checkpoint_every", "video_episodes",
+                 "keep_exports"):
         value = getattr(args, name)
         if value is not None and value < 1:
             parser.error(f"--{name.replace('_', '-')}={value} must be >= 1")

@@ -15,6 +15,14 @@ chunks the host only logs, plots and checkpoints. Writes to --out DIR:
                        the protocol's settings, the runtime (precision, devices, versions)
     learning_curve.png, eval_metrics.png, goal_samples.png (+ .npy), exploration_pickups.png
                        (`experiments.plots`)
+    videos/            image tasks: `<chunk>/alpha=<a>_seed=<s>.mp4`, the first --video-episodes
+                       episodes of that evaluation (goal | observation), every --video-every
+                       evaluations, and `final/` (`experiments.videos`)
+    tensorboard/       every metrics row as scalars, one subfolder per run, plus images of the
+                       videos' episodes and the goal samples (`experiments.tensorboard_log`;
+                       a resumed run rewrites the scalars from metrics.jsonl, not the images)
+    exports/           policy + VAE of every run before each evaluation, the newest
+                       --keep-exports (`experiments.policy_export`, `experiments.evaluate`)
     checkpoints/       the whole carry (orbax), every --checkpoint-every chunks, at the
                        end and on Ctrl-C; `--resume DIR` continues bit-identically
 """
@@ -32,7 +40,7 @@ from typing import Any, Callable
 import jax
 import numpy as np
 
-from experiments import plots
+from experiments import plots, policy_export, videos
 from experiments.run_folder import RunLock, StopSignals, Stopped, append_rows, read_rows, write_rows
 from skewfit_jax import checkpoint, learner, replay, runtime
 from skewfit_jax.learner_config import LearnerConfig
@@ -125,12 +133,53 @@ def _format_eval(evaluation: dict, name: str, alphas) -> str:
 
 
 DEFAULT_CHECKPOINT_MINUTES = 10.0  # paper presets: a checkpoint every 10 minutes of training
+DEFAULT_VIDEO_EVERY = {"quick": 1, "paper": 10}  # evaluations between videos
+
+
+def observations_are_images(model: ObservationModel) -> bool:
+    return len(model.observation_shape) == 3 and model.observation_shape[-1] == 3
+
+
+def goal_grid(samples: np.ndarray, columns: int = 4) -> np.ndarray:
+    """[n, H, W, 3] images -> one [rows * H, columns * W, 3] uint8 grid (blank cells white)."""
+    samples = np.asarray(samples)
+    if samples.dtype != np.uint8:
+        samples = (np.clip(samples, 0.0, 1.0) * 255).round().astype(np.uint8)
+    n, h, w, c = samples.shape
+    rows = -(-n // columns)
+    grid = np.full((rows * h, columns * w, c), 255, np.uint8)
+    for i in range(n):
+        grid[(i // columns) * h:(i // columns + 1) * h, (i % columns) * w:(i % columns + 1) * w] = samples[i]
+    return grid
+
+
+def write_evaluation_videos(trainer, snapshots, evaluation_index: int, folder: str, episodes: int,
+                            metric: str, writers, env_steps: int) -> list[str]:
+    """Repeat evaluation `evaluation_index` from the snapshots with its frames recorded, write
+    one video per run of its first `episodes` episodes, and an image of each run's first
+    episode to TensorBoard; returns the video paths."""
+    _, per_episode, frames, goals = trainer.evaluate_snapshots(snapshots, np.int32(evaluation_index), True)
+    frames, goals = np.asarray(frames)[:, :, :episodes], np.asarray(goals)[:, :, :episodes]
+    final = np.asarray(per_episode[metric])[:, :, :episodes]
+    paths = videos.write_run_videos(folder, frames, goals, final, metric, trainer.alphas)
+    if writers is not None:
+        for a in range(frames.shape[0]):
+            for s in range(frames.shape[1]):
+                writers.image(a, s, "evaluation_episode", videos.frame_strip(frames[a, s, 0], goals[a, s, 0]),
+                              env_steps)
+    return paths
 
 
 def signal_name(signum: int) -> str:
     import signal
 
     return signal.Signals(signum).name
+
+
+def make_trainer(task: Task, alphas) -> learner.Trainer:
+    """The learner of a task (training, `experiments.evaluate`)."""
+    return learner.make_train(task.learner_config, task.env, task.model, task.sac_config, task.eval_goals, alphas,
+                              buffer_metrics=task.buffer_metrics, eval_goal_sampler=task.eval_goal_sampler)
 
 
 def refuse_to_overwrite_a_run(out: str) -> None:
@@ -191,8 +240,7 @@ def _run(task: Task, args, settings: dict, stop: StopSignals) -> dict:
     metrics_path = os.path.join(out, "metrics.jsonl")
     tag = f"[{task.name}]"
 
-    trainer = learner.make_train(config, task.env, task.model, task.sac_config, task.eval_goals, alphas,
-                                 buffer_metrics=task.buffer_metrics, eval_goal_sampler=task.eval_goal_sampler)
+    trainer = make_trainer(task, alphas)
     buffer_bytes = replay.replay_memory_bytes(trainer.replay_config)
     print(f"{tag} preset={args.preset} alphas={alphas} seeds={num_seeds} env_steps/run={task.total_env_steps} "
           f"({num_chunks} chunks of {steps_per_chunk}) E={config.num_envs} backend={settings['backend']}", flush=True)
@@ -217,6 +265,7 @@ def _run(task: Task, args, settings: dict, stop: StopSignals) -> dict:
         protected_step = step  # verified just now: the retention keeps it until newer ones exist
         kept = [row for row in read_rows(metrics_path, report=say) if row["chunk"] <= start_chunk]
         write_rows(metrics_path, kept)
+        policy_export.drop_exports_after(out, start_chunk)
         say(f"resumed from {checkpoint_dir}/{step}: {start_chunk}/{num_chunks} chunks done")
     else:
         carry = trainer.init(init_key, num_seeds)
@@ -232,11 +281,30 @@ def _run(task: Task, args, settings: dict, stop: StopSignals) -> dict:
     compile_seconds = time.perf_counter() - t_compile
     print(f"{tag} compiled in {compile_seconds:.1f}s", flush=True)
 
+    from experiments.tensorboard_log import RunWriters
+
+    writers = RunWriters(os.path.join(out, "tensorboard"), alphas, num_seeds)
+    if resuming:
+        writers.scalars(read_rows(metrics_path, report=say))
+    video_every = getattr(args, "video_every", None)
+    video_every = DEFAULT_VIDEO_EVERY[args.preset] if video_every is None else video_every
+    video_episodes = min(getattr(args, "video_episodes", 2), config.num_eval_envs)
+    keep_exports = getattr(args, "keep_exports", 3)
+    make_videos = observations_are_images(task.model)
+    if make_videos:
+        say(f"videos: {video_episodes} evaluation episodes per run every {video_every} evaluations and at the end "
+            f"({'MP4' if videos.mp4_available() else 'GIF: imageio-ffmpeg is not installed'}) in {out}/videos")
+    else:
+        say(f"videos: none (the observations are {task.model.observation_shape} states, not images)")
+    last_snapshot = None
+
     t_start = time.perf_counter()
     if evaluate_untrained:
         carry, evaluation = evaluate(carry)
         evaluation = {k: np.asarray(v) for k, v in jax.device_get(evaluation).items()}
-        append_rows(metrics_path, _rows(0, 0, alphas, num_seeds, evaluation, {}))
+        untrained_rows = _rows(0, 0, alphas, num_seeds, evaluation, {})
+        append_rows(metrics_path, untrained_rows)
+        writers.scalars(untrained_rows)
         print(f"{tag} untrained policy: {task.headline_metric} {_format_eval(evaluation, task.headline_metric, alphas)}",
               flush=True)
 
@@ -276,7 +344,9 @@ def _run(task: Task, args, settings: dict, stop: StopSignals) -> dict:
         measured = valid_slots[skewed][np.isfinite(valid_slots[skewed])]
         _check_finite(train, chunk_index + 1, float(measured.min()) if measured.size else None)
         env_steps = int(outputs.clock.env_steps)
-        append_rows(metrics_path, _rows(chunk_index + 1, env_steps, alphas, num_seeds, evaluation, train))
+        rows = _rows(chunk_index + 1, env_steps, alphas, num_seeds, evaluation, train)
+        append_rows(metrics_path, rows)
+        writers.scalars(rows)
         return evaluation, int(np.sum(jax.device_get(outputs.phase_flags["sac"]))) * config.sac_updates_per_iteration
 
     pending = None
@@ -289,6 +359,17 @@ def _run(task: Task, args, settings: dict, stop: StopSignals) -> dict:
             evaluation, sac_updates = record(chunk_index, outputs)
             pending = None
             completed = chunk_index + 1
+            if evaluation is not None:
+                evaluation_index = int(outputs.clock.evaluations) - 1
+                last_snapshot = (outputs.snapshot, evaluation_index, int(outputs.clock.env_steps))
+                with stop.deferred():
+                    policy_export.save_export(out, completed, outputs.snapshot,
+                                              {"env_steps": last_snapshot[2], "evaluation_index": evaluation_index,
+                                               "alphas": alphas, "seeds": num_seeds}, keep=keep_exports)
+                if make_videos and video_every and evaluation_index % video_every == 0:
+                    write_evaluation_videos(trainer, outputs.snapshot, evaluation_index,
+                                            os.path.join(out, "videos", f"{completed:06d}"), video_episodes,
+                                            task.headline_metric, writers, last_snapshot[2])
             now = time.perf_counter()
             chunk_seconds, chunk_start_time = now - chunk_start_time, now
             elapsed = now - t_start
@@ -306,6 +387,7 @@ def _run(task: Task, args, settings: dict, stop: StopSignals) -> dict:
                 save(completed)
     except Stopped as stopped:
         say(f"stopped by {signal_name(stopped.signum)}")
+        writers.close()
         with stop.deferred():  # a second signal must not cut the checkpoint short
             if pending is not None:
                 record(*pending)
@@ -330,6 +412,15 @@ def _run(task: Task, args, settings: dict, stop: StopSignals) -> dict:
     np.save(os.path.join(out, "goal_samples.npy"), np.asarray(samples))
     plots.plot_curves(out, task.name, task.headline_metric, rows, alphas)
     task.plot_goal_samples(os.path.join(out, "goal_samples.png"), np.asarray(samples), alphas)
+    final_env_steps = rows[-1]["env_steps"] if rows else 0
+    if make_videos:
+        if last_snapshot is not None:
+            write_evaluation_videos(trainer, last_snapshot[0], last_snapshot[1], os.path.join(out, "videos", "final"),
+                                    video_episodes, task.headline_metric, writers, last_snapshot[2])
+        for a in range(len(alphas)):
+            for s in range(num_seeds):
+                writers.image(a, s, "goal_samples", goal_grid(np.asarray(samples)[a, s]), final_env_steps)
+    writers.close()
     if any("train/exploration_final_episode_pickup" in row for row in rows):
         plots.plot_exploration_pickups(os.path.join(out, "exploration_pickups.png"), rows, alphas,
                                  config.iterations_per_evaluation)

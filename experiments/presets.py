@@ -49,6 +49,26 @@ IMAGE_TASKS = {
 }
 
 
+ENV_FACTORIES = {}  # name -> episode_length -> env, for image tasks registered outside envs_mjx
+
+
+def register_image_task(settings: ImageTaskSettings, make_env) -> None:
+    """Make `settings.name` an image task like door / pusher / pickup: `make_env(episode_length)`
+    returns its env (a `envs_mjx.base.GoalEnv` with 48 x 48 uint8 image observations).
+    `experiments/reacher.py` is the worked example."""
+    if settings.name in IMAGE_TASKS and settings.name not in ENV_FACTORIES:
+        raise ValueError(f"settings.name={settings.name!r} is a built-in task; pick another name")
+    IMAGE_TASKS[settings.name] = settings
+    ENV_FACTORIES[settings.name] = make_env
+
+
+def _make_env(name: str, episode_length: int):
+    if name in ENV_FACTORIES:
+        return ENV_FACTORIES[name](episode_length)
+    env_class, env_config_class = _env_classes(name)
+    return env_class(env_config_class(episode_length=episode_length))
+
+
 def _env_classes(name: str):
     if name == "door":
         from envs_mjx.door import DoorConfig, DoorEnv
@@ -149,7 +169,6 @@ def build_image_task(name: str, args):
     from skewfit_jax.eval_goals import make_eval_goal_set
 
     settings = IMAGE_TASKS[name]
-    env_class, env_config_class = _env_classes(name)
     protocol_settings = protocol_lib.resolve(args)
     config, sac_config, density, total_env_steps = image_task_configs(settings, args.preset, args.num_envs,
                                                                       protocol_settings)
@@ -157,7 +176,7 @@ def build_image_task(name: str, args):
         total_env_steps += args.pre_collection_steps - config.pre_collection_env_steps
         config = dataclasses.replace(config, pre_collection_env_steps=args.pre_collection_steps)
     config = override_learner_config(config, args)
-    env = env_class(env_config_class(episode_length=config.episode_length))
+    env = _make_env(name, config.episode_length)
     beta = settings.beta if getattr(args, "beta", None) is None else args.beta
     loss_convention = getattr(args, "vae_loss", "release_as_run")
     vae_config = vae_conv.ConvVAEConfig(latent_dim=settings.latent_dim, beta=beta, loss_convention=loss_convention,

@@ -133,6 +133,8 @@ class ChunkOutputs(NamedTuple):
       (zeros when `evaluated` is False).
     evaluated: [] bool, False during the pre-collection (no evaluation ran).
     clock: the Clock after the chunk.
+    snapshot: PolicySnapshot [A, S] taken before the evaluation (that evaluation is number
+      clock.evaluations - 1 when `evaluated`).
     """
 
     iteration_metrics: Metrics
@@ -140,6 +142,7 @@ class ChunkOutputs(NamedTuple):
     evaluation: Metrics
     evaluated: jax.Array
     clock: Clock
+    snapshot: Any
 
 
 PHASES = ("rollout", "sac", "vae", "refresh", "density", "evaluate")
@@ -172,6 +175,9 @@ class Trainer(NamedTuple):
     evaluate: Callable  # carry -> (carry, evaluation [A, S])    (jitted, donates carry)
     sample_goal_observations: Callable  # (carry, rng, n) -> [A, S, n, *O]  (jitted; n static)
     phases: dict  # name -> carry -> (carry, metrics [A, S]); one phase alone (jitted, for profiling)
+    snapshot_like: Callable  # num_seeds -> PolicySnapshot of shape structs [A, S] (a restore target)
+    evaluate_snapshots: Callable  # (snapshots, evaluation_index, record) -> see evaluate_snapshots (jitted)
+    run_policy: Callable  # (snapshots, keys [n], goals [n]) , record -> see run_policy (jitted)
 
 
 # ----------------------------------------------------------------------------- schedule
@@ -386,49 +392,104 @@ def iterate_all(spec: LearnerSpec, carry: LearnerCarry) -> tuple[LearnerCarry, t
 # ----------------------------------------------------------------------------- evaluation
 
 
-def evaluation_goals(spec: LearnerSpec, run: RunState, clock: Clock) -> Goal:
-    """Goal leaves [num_eval_envs, ...] for this evaluation (`eval_goal_order`)."""
+@struct.dataclass
+class PolicySnapshot:
+    """What one run's evaluation reads, taken just before it runs ([A, S] leading axes in
+    `ChunkOutputs.snapshot`): enough to repeat that evaluation exactly or to run the policy
+    elsewhere (`experiments.evaluate`), megabytes instead of the full carry.
+
+    model:            the observation model's state without its optimiser state
+    policy_params:    the SAC policy's parameters
+    rng:              the run's key (the evaluation goals are drawn from it)
+    start_env_state:  the env states the evaluation begins from (leading [num_eval_envs],
+                      or [E] when it runs on the exploration envs)
+    """
+
+    model: Any
+    policy_params: Any
+    rng: jax.Array
+    start_env_state: Any
+
+
+def inference_model_state(model_state):
+    """The model state without what only training reads (an `opt_state` field)."""
+    return model_state.replace(opt_state=None) if hasattr(model_state, "opt_state") else model_state
+
+
+def policy_snapshot(spec: LearnerSpec, run: RunState) -> PolicySnapshot:
+    start = run.env_state if spec.config.eval_on_exploration_envs else run.eval_env_state
+    return PolicySnapshot(model=inference_model_state(run.model), policy_params=run.sac.policy_params, rng=run.rng,
+                          start_env_state=start)
+
+
+def evaluation_goals(spec: LearnerSpec, rng: jax.Array, evaluation_index) -> Goal:
+    """Goal leaves [num_eval_envs, ...] of evaluation number `evaluation_index` (0, 1, ...)
+    of the run whose key is rng (`eval_goal_order`)."""
     config = spec.config
     count = config.num_eval_envs
-    key = jax.random.fold_in(jax.random.fold_in(run.rng, 7), clock.evaluations)
+    key = jax.random.fold_in(jax.random.fold_in(rng, 7), evaluation_index)
     if config.eval_goal_order == "fresh":
         return jax.vmap(spec.eval_goal_sampler)(jax.random.split(key, count))
     num_goals = spec.eval_goals.image.shape[0]
     if config.eval_goal_order == "sample":
         goal_ids = jax.random.randint(key, (count,), 0, num_goals)
     else:
-        goal_ids = (clock.evaluations * count + jnp.arange(count)) % num_goals
+        goal_ids = (evaluation_index * count + jnp.arange(count)) % num_goals
     return index_goal(spec.eval_goals, goal_ids)
 
 
-def evaluation_episode(spec: LearnerSpec, run: RunState, env_state, goals: Goal):
+def evaluation_episode(spec: LearnerSpec, model_state, policy_params, env_state, goals: Goal, record: bool = False):
     """One deterministic episode of each env of env_state towards goals (leaves [n, ...]).
-    Returns (final env_state, metrics dict of [n])."""
+    Returns (final env_state, metrics dict of [n], frames [n, H + 1, *O] of the observations
+    from the episode's start to its end when `record`, else None)."""
     model, env = spec.model, spec.env
-    z_goal = model.encode(run.model, goals.image)
+    z_goal = model.encode(model_state, goals.image)
     env_state = jax.vmap(env.begin_episode)(env_state, goals)
 
     def env_step(env_state, _):
-        z_obs = model.encode(run.model, env_state.obs)
-        actions = policy_action(run.sac.policy_params, z_obs, z_goal, None, True, spec.sac_config)
-        return jax.vmap(env.step)(env_state, actions), None
+        z_obs = model.encode(model_state, env_state.obs)
+        actions = policy_action(policy_params, z_obs, z_goal, None, True, spec.sac_config)
+        next_state = jax.vmap(env.step)(env_state, actions)
+        return next_state, (next_state.obs if record else None)
 
-    env_state, _ = jax.lax.scan(env_step, env_state, None, length=spec.config.episode_length)
+    first_obs = env_state.obs
+    env_state, observed = jax.lax.scan(env_step, env_state, None, length=spec.config.episode_length)
     metrics = {f"final_{name}": value.astype(jnp.float32) for name, value in env_state.metrics.items()}
-    metrics["final_latent_distance"] = jnp.linalg.norm(model.encode(run.model, env_state.obs) - z_goal, axis=-1)
-    return env_state, metrics
+    metrics["final_latent_distance"] = jnp.linalg.norm(model.encode(model_state, env_state.obs) - z_goal, axis=-1)
+    frames = None
+    if record:
+        frames = jnp.swapaxes(jnp.concatenate([first_obs[None], observed], axis=0), 0, 1)
+    return env_state, metrics, frames
+
+
+def evaluate_policy(spec: LearnerSpec, snapshot: PolicySnapshot, evaluation_index, record: bool = False):
+    """Evaluation number `evaluation_index` of one run, from its snapshot: (final env states,
+    per-episode metrics dict of [num_eval_envs], frames [num_eval_envs, H + 1, *O] or None,
+    goals). Episode i of the result went towards goal i of `evaluation_goals`."""
+    config = spec.config
+    goals = evaluation_goals(spec, snapshot.rng, evaluation_index)
+    episode = lambda env_state, g: evaluation_episode(spec, snapshot.model, snapshot.policy_params,  # noqa: E731
+                                                      env_state, g, record)
+    if not config.eval_on_exploration_envs:
+        env_state, metrics, frames = episode(snapshot.start_env_state, goals)
+        return env_state, metrics, frames, goals
+    # On the exploration envs: num_eval_rounds rounds of E episodes, one after another.
+    rounds = jax.tree.map(lambda leaf: leaf.reshape((config.num_eval_rounds, config.num_envs) + leaf.shape[1:]), goals)
+
+    def one_round(env_state, round_goals):
+        env_state, metrics, frames = episode(env_state, round_goals)
+        return env_state, (metrics, frames)
+
+    env_state, (metrics, frames) = jax.lax.scan(one_round, snapshot.start_env_state, rounds)
+    flatten = lambda leaf: leaf.reshape((-1,) + leaf.shape[2:])  # noqa: E731  [R, E, ...] -> [R * E, ...]
+    return env_state, jax.tree.map(flatten, metrics), None if frames is None else flatten(frames), goals
 
 
 def evaluate_run(spec: LearnerSpec, run: RunState, clock: Clock) -> tuple[RunState, Metrics]:
-    config = spec.config
-    goals = evaluation_goals(spec, run, clock)
-    if config.eval_on_exploration_envs:
-        rounds = jax.tree.map(lambda leaf: leaf.reshape((config.num_eval_rounds, config.num_envs) + leaf.shape[1:]),
-                              goals)
-        env_state, metrics = jax.lax.scan(lambda s, g: evaluation_episode(spec, run, s, g), run.env_state, rounds)
+    env_state, metrics, _, _ = evaluate_policy(spec, policy_snapshot(spec, run), clock.evaluations)
+    if spec.config.eval_on_exploration_envs:
         run = run.replace(env_state=env_state)
     else:
-        env_state, metrics = evaluation_episode(spec, run, run.eval_env_state, goals)
         run = run.replace(eval_env_state=env_state)
     metrics = {name: jnp.mean(value) for name, value in metrics.items()}
     if spec.buffer_metrics is not None:
@@ -436,6 +497,28 @@ def evaluate_run(spec: LearnerSpec, run: RunState, clock: Clock) -> tuple[RunSta
         extra = spec.buffer_metrics(replay_lib.flat_frames(run.replay), written)
         metrics.update({f"buffer_{name}": value for name, value in extra.items()})
     return run, metrics
+
+
+def evaluate_snapshots(spec: LearnerSpec, snapshots: PolicySnapshot, evaluation_index, record: bool):
+    """`evaluate_policy` for every run of snapshots ([A, S]): (means dict of [A, S] as the
+    run's evaluation reports them, per-episode metrics [A, S, n], frames [A, S, n, H + 1, *O]
+    or None, goal observations [A, S, n, *O])."""
+    def one(snapshot):
+        _, metrics, frames, goals = evaluate_policy(spec, snapshot, evaluation_index, record)
+        return {name: jnp.mean(value) for name, value in metrics.items()}, metrics, frames, goals.image
+
+    return jax.vmap(jax.vmap(one))(snapshots)
+
+
+def run_policy(spec: LearnerSpec, snapshots: PolicySnapshot, keys, goals: Goal, record: bool):
+    """Episodes of every run's policy from FRESH envs (keys [n]) towards goals (leaves [n, ...],
+    the same for every run): (per-episode metrics [A, S, n], frames [A, S, n, H + 1, *O] or None)."""
+    def one(snapshot):
+        env_state = jax.vmap(spec.env.reset)(keys)
+        _, metrics, frames = evaluation_episode(spec, snapshot.model, snapshot.policy_params, env_state, goals, record)
+        return metrics, frames
+
+    return jax.vmap(jax.vmap(one))(snapshots)
 
 
 def evaluate_all(spec: LearnerSpec, carry: LearnerCarry) -> tuple[LearnerCarry, Metrics]:
@@ -448,13 +531,14 @@ def run_chunk(spec: LearnerSpec, carry: LearnerCarry) -> tuple[LearnerCarry, Chu
     carry, (metrics, flags) = jax.lax.scan(lambda c, _: iterate_all(spec, c), carry, None,
                                            length=spec.config.iterations_per_evaluation)
     evaluated = carry.clock.env_steps >= spec.config.pre_collection_env_steps
+    snapshot = over_runs(lambda run, _: policy_snapshot(spec, run))(carry.runs, carry.clock)
 
     def skip(c):
         return c, _zeros_like_output(lambda c_: evaluate_all(spec, c_)[1], c)
 
     carry, evaluation = jax.lax.cond(evaluated, lambda c: evaluate_all(spec, c), skip, carry)
     return carry, ChunkOutputs(iteration_metrics=metrics, phase_flags=flags, evaluation=evaluation,
-                               evaluated=evaluated, clock=carry.clock)
+                               evaluated=evaluated, clock=carry.clock, snapshot=snapshot)
 
 
 # ----------------------------------------------------------------------------- init
@@ -568,6 +652,13 @@ def make_train(
         evaluate=jax.jit(lambda carry: evaluate_all(spec, carry), donate_argnums=0),
         sample_goal_observations=jax.jit(sample_goal_observations, static_argnums=2),
         phases={name: phase_alone(spec, name) for name in PHASES},
+        snapshot_like=lambda num_seeds: jax.eval_shape(
+            lambda rng: over_runs(lambda run, _: policy_snapshot(spec, run))(
+                init_grid(spec, rng, jnp.asarray(alpha_values), num_seeds).runs, None), jax.random.PRNGKey(0)),
+        evaluate_snapshots=jax.jit(lambda snapshots, index, record: evaluate_snapshots(spec, snapshots, index, record),
+                                   static_argnums=2),
+        run_policy=jax.jit(lambda snapshots, keys, goals, record: run_policy(spec, snapshots, keys, goals, record),
+                           static_argnums=3),
     )
 
 

@@ -217,9 +217,8 @@ def test_evaluation_goal_orders(order, evaluation_setup):
     goal_set = np.asarray(spec.eval_goals.sim_state)
 
     def goals_of(a, s, evaluations):
-        run = jax.tree.map(lambda leaf: leaf[a, s], carry.runs)
-        clock = carry.clock.replace(evaluations=jnp.asarray(evaluations, jnp.int32))
-        return np.asarray(learner.evaluation_goals(spec, run, clock).sim_state)
+        rng = carry.runs.rng[a, s]
+        return np.asarray(learner.evaluation_goals(spec, rng, jnp.asarray(evaluations, jnp.int32)).sim_state)
 
     first, second = goals_of(0, 0, 0), goals_of(0, 0, 1)
     assert first.shape == (4, 2)

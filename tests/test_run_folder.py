@@ -46,7 +46,7 @@ def after_two_chunks(tmp_path_factory):
 
     def save_then_stop(directory, step, *args, **kwargs):
         real_save(directory, step, *args, **kwargs)
-        if step == 2:
+        if step == 2 and os.path.basename(str(directory)) == "checkpoints":  # not the export of chunk 2
             os.kill(os.getpid(), signal.SIGTERM)
 
     host_loop.checkpoint.save_checkpoint = save_then_stop

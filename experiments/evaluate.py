@@ -1,0 +1,167 @@
+"""Evaluate the policies of a run folder from its exports, on any machine.
+
+    python -m experiments.evaluate RUN_DIR [--checkpoint CHUNK] [--episodes N]
+                                   [--goals eval|uniform] [--video] [--out DIR]
+
+Loads every run's policy and VAE from RUN_DIR/exports (written before each evaluation; a run
+trained on a GPU evaluates on a CPU) and the task's settings from RUN_DIR/args.json.
+
+- Without --episodes and with --goals eval: repeats that chunk's evaluation of the run
+  itself (the same goals, start states and deterministic policy) and compares every
+  metric with the run's metrics.jsonl row (`buffer_*` metrics describe the replay buffer,
+  which exports do not hold, and are left out).
+- With --episodes N: N episodes per run from fresh envs, towards the first N goals of
+  the task's evaluation set (cycled) or, with --goals uniform, goals drawn from the
+  task's goal space.
+
+Writes metrics.json (means and per-episode values per run) and, with --video, one video
+per run (`experiments.videos`) to --out (default RUN_DIR/evaluations/<chunk>_<goals>_<N>).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import os
+import sys
+
+GOAL_CHOICES = ("eval", "uniform")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m experiments.evaluate", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter, allow_abbrev=False)
+    p.add_argument("run_dir", metavar="RUN_DIR", help="a run folder (args.json, exports/)")
+    p.add_argument("--checkpoint", type=int, default=None, metavar="CHUNK",
+                   help="the export after this chunk (default: the newest; RUN_DIR/exports lists them)")
+    p.add_argument("--episodes", type=int, default=None, metavar="N",
+                   help="N episodes per run from fresh envs (default: repeat the run's own evaluation)")
+    p.add_argument("--goals", choices=GOAL_CHOICES, default="eval",
+                   help="eval: the task's evaluation goals; uniform: goals drawn from the task's goal space")
+    p.add_argument("--video", action="store_true", help="also write one video per run")
+    p.add_argument("--video-episodes", type=int, default=2, metavar="K", help="episodes per video (2)")
+    p.add_argument("--seed", type=int, default=0, help="PRNG seed of the fresh envs and uniform goals")
+    p.add_argument("--out", default=None, help="output folder (new or empty)")
+    return p
+
+
+def parse_args(argv=None) -> tuple[argparse.Namespace, argparse.Namespace]:
+    """(evaluate's arguments, the run's saved arguments); refuses before JAX is imported."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    path = os.path.join(args.run_dir, "args.json")
+    if not os.path.isfile(path):
+        parser.error(f"RUN_DIR={args.run_dir}: {path} does not exist (not a run folder)")
+    with open(path) as f:
+        saved = argparse.Namespace(**json.load(f))
+    if getattr(saved, "task", None) is None:
+        parser.error(f"RUN_DIR={args.run_dir}: args.json names no task (a run from before tasks were recorded)")
+    if args.episodes is not None and args.episodes < 1:
+        parser.error(f"--episodes={args.episodes} must be >= 1")
+    if args.episodes is None and args.goals == "uniform":
+        parser.error("--goals uniform needs --episodes N (the run's own evaluation uses its evaluation goals)")
+    if args.video_episodes < 1:
+        parser.error(f"--video-episodes={args.video_episodes} must be >= 1")
+    if not os.path.isdir(os.path.join(args.run_dir, "exports")):
+        parser.error(f"RUN_DIR={args.run_dir}: no exports/ folder (runs write one at every evaluation)")
+    if args.out is not None and os.path.exists(args.out) and (not os.path.isdir(args.out) or os.listdir(args.out)):
+        parser.error(f"--out {args.out} exists and is not an empty folder")
+    return args, saved
+
+
+def compare_with_run(means: dict, rows: list[dict], chunk: int, alphas, num_seeds: int) -> dict:
+    """For each metric: the largest |difference| from the run's own row of that chunk."""
+    import numpy as np
+
+    by_run = {(row["alpha"], row["seed"]): row for row in rows if row["chunk"] == chunk and row.get("evaluated")}
+    differences = {}
+    for name, values in means.items():
+        worst = 0.0
+        for a, alpha in enumerate(alphas):
+            for s in range(num_seeds):
+                row = by_run.get((alpha, s))
+                if row is None or name not in row:
+                    raise SystemExit(f"metrics.jsonl has no {name} for chunk {chunk}, alpha {alpha:g}, seed {s}")
+                worst = max(worst, abs(float(np.float32(values[a, s])) - float(np.float32(row[name]))))
+        differences[name] = worst
+    return differences
+
+
+def main(argv=None) -> dict:
+    args, saved = parse_args(argv)
+    import jax
+    import numpy as np
+
+    from experiments import host_loop, policy_export, videos
+    from experiments.run_folder import read_rows
+    from envs_mjx.base import index_goal
+    from skewfit_jax import runtime
+
+    runtime.configure_jax(saved.matmul_precision)
+    task = importlib.import_module(f"experiments.{saved.task}").build_task(saved)
+    alphas = [float(a) for a in saved.alpha]
+    trainer = host_loop.make_trainer(task, alphas)
+    snapshots, metadata, chunk = policy_export.load_export(args.run_dir, trainer, saved.seeds, args.checkpoint)
+    tag = f"[evaluate {saved.task}]"
+    mode = "run" if args.episodes is None else str(args.episodes)
+    out = args.out or os.path.join(args.run_dir, "evaluations", f"{chunk:06d}_{args.goals}_{mode}")
+    if os.path.isdir(out) and os.listdir(out):
+        raise SystemExit(f"{out} already holds an evaluation: pass --out")
+    print(f"{tag} export after chunk {chunk} ({metadata['env_steps']} env steps per run), "
+          f"{len(alphas)} alphas x {saved.seeds} seeds, backend {jax.default_backend()}", flush=True)
+
+    if args.episodes is None:
+        means, per_episode, frames, goal_images = trainer.evaluate_snapshots(
+            snapshots, np.int32(metadata["evaluation_index"]), args.video)
+        means = {k: np.asarray(v) for k, v in means.items()}
+        rows = read_rows(os.path.join(args.run_dir, "metrics.jsonl"))
+        differences = compare_with_run(means, rows, chunk, alphas, saved.seeds)
+        matches = all(d == 0.0 for d in differences.values())
+        print(f"{tag} repeated evaluation {metadata['evaluation_index']} of the run: "
+              + ("identical to metrics.jsonl in every metric" if matches else
+                 "differs from metrics.jsonl: " + ", ".join(f"{k} by {v:.3g}" for k, v in differences.items() if v)),
+              flush=True)
+        comparison = {"identical_to_the_run": matches, "largest_abs_difference": differences}
+    else:
+        key = jax.random.PRNGKey(args.seed)
+        env_key, goal_key = jax.random.split(key)
+        env_keys = jax.random.split(env_key, args.episodes)
+        if args.goals == "uniform":
+            goals = jax.vmap(task.env.sample_goal)(jax.random.split(goal_key, args.episodes))
+        else:
+            goals = index_goal(task.eval_goals, np.arange(args.episodes) % task.eval_goals.image.shape[0])
+        per_episode, frames = trainer.run_policy(snapshots, env_keys, goals, args.video)
+        goal_images = np.broadcast_to(np.asarray(goals.image), (len(alphas), saved.seeds) + goals.image.shape)
+        means = {k: np.asarray(v).mean(axis=-1) for k, v in per_episode.items()}
+        comparison = None
+
+    os.makedirs(out, exist_ok=True)
+    headline = task.headline_metric
+    result = {
+        "run_dir": args.run_dir, "task": saved.task, "chunk": chunk, "env_steps": metadata["env_steps"],
+        "goals": args.goals, "episodes": args.episodes, "alphas": alphas, "seeds": saved.seeds,
+        "backend": jax.default_backend(), "headline_metric": headline, "comparison": comparison,
+        "means": {name: {f"{alpha:g}": np.asarray(values)[a].tolist() for a, alpha in enumerate(alphas)}
+                  for name, values in means.items()},
+        "per_episode": {name: {f"{alpha:g}": np.asarray(values)[a].tolist() for a, alpha in enumerate(alphas)}
+                        for name, values in per_episode.items()},
+    }
+    with open(os.path.join(out, "metrics.json"), "w") as f:
+        json.dump(host_loop.jsonable(result), f, indent=2)
+    for a, alpha in enumerate(alphas):
+        values = np.asarray(means[headline])[a]
+        print(f"{tag} α={alpha:g}: {headline} {values.mean():.4f}±{values.std():.4f} over {saved.seeds} seeds", flush=True)
+    if args.video:
+        if not host_loop.observations_are_images(task.model):
+            raise SystemExit(f"--video: the observations of {saved.task} are states, not images")
+        k = min(args.video_episodes, np.asarray(frames).shape[2])
+        paths = videos.write_run_videos(out, np.asarray(frames)[:, :, :k], np.asarray(goal_images)[:, :, :k],
+                                        np.asarray(per_episode[headline])[:, :, :k], headline, alphas)
+        print(f"{tag} wrote {len(paths)} videos", flush=True)
+    print(f"{tag} wrote {out}/metrics.json", flush=True)
+    return result
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
