@@ -43,6 +43,9 @@ def build_parser(task_name: str, description: str, default_alphas: list[float]) 
     p.add_argument("--video-episodes", type=int, default=2, metavar="K", help="evaluation episodes per video (2)")
     p.add_argument("--keep-exports", type=int, default=3, metavar="K",
                    help="policy + VAE exports kept in exports/ (one per evaluation, newest K; default 3)")
+    p.add_argument("--devices", type=int, default=None, metavar="N",
+                   help="shard the alpha x seed runs over the first N devices of this host (default: all "
+                        "visible); the runs must split over them as a grid")
     p.add_argument("--seed", type=int, default=0, help="base PRNG seed")
     p.add_argument("--matmul-precision", default="highest", choices=MATMUL_PRECISIONS,
                    help="default matmul precision (highest: full float32; GPUs otherwise use TF32)")
@@ -111,7 +114,7 @@ def parse_args(parser: argparse.ArgumentParser, argv=None) -> argparse.Namespace
     if args.video_every is not None and args.video_every < 0:
         parser.error(f"--video-every={args.video_every} must be >= 0 (0: only the final video)")
     for name in ("env_steps", "num_envs", "iterations_per_eval", "checkpoint_every", "video_episodes",
-                 "keep_exports"):
+                 "keep_exports", "devices"):
         value = getattr(args, name)
         if value is not None and value < 1:
             parser.error(f"--{name.replace('_', '-')}={value} must be >= 1")

@@ -176,10 +176,27 @@ def signal_name(signum: int) -> str:
     return signal.Signals(signum).name
 
 
-def make_trainer(task: Task, alphas) -> learner.Trainer:
-    """The learner of a task (training, `experiments.evaluate`)."""
+def make_trainer(task: Task, alphas, devices=None) -> learner.Trainer:
+    """The learner of a task (training, `experiments.evaluate`), on `devices` (default one)."""
     return learner.make_train(task.learner_config, task.env, task.model, task.sac_config, task.eval_goals, alphas,
-                              buffer_metrics=task.buffer_metrics, eval_goal_sampler=task.eval_goal_sampler)
+                              buffer_metrics=task.buffer_metrics, eval_goal_sampler=task.eval_goal_sampler,
+                              devices=devices)
+
+
+def select_devices(requested: int | None, num_alphas: int, num_seeds: int) -> list:
+    """The first `requested` devices (default: all visible), checked against the run grid."""
+    from skewfit_jax import sharding
+
+    visible = jax.devices()
+    count = len(visible) if requested is None else requested
+    if count > len(visible):
+        raise SystemExit(f"--devices {count}: only {len(visible)} {visible[0].platform} device(s) visible")
+    try:
+        sharding.grid_shape(num_alphas, num_seeds, count)
+    except ValueError as error:
+        hint = "" if requested is not None else " (--devices defaults to every visible device; pass --devices)"
+        raise SystemExit(f"--{error}{hint}") from None
+    return visible[:count]
 
 
 def refuse_to_overwrite_a_run(out: str) -> None:
@@ -240,10 +257,12 @@ def _run(task: Task, args, settings: dict, stop: StopSignals) -> dict:
     metrics_path = os.path.join(out, "metrics.jsonl")
     tag = f"[{task.name}]"
 
-    trainer = make_trainer(task, alphas)
+    devices = select_devices(getattr(args, "devices", None), len(alphas), num_seeds)
+    trainer = make_trainer(task, alphas, devices)
     buffer_bytes = replay.replay_memory_bytes(trainer.replay_config)
     print(f"{tag} preset={args.preset} alphas={alphas} seeds={num_seeds} env_steps/run={task.total_env_steps} "
-          f"({num_chunks} chunks of {steps_per_chunk}) E={config.num_envs} backend={settings['backend']}", flush=True)
+          f"({num_chunks} chunks of {steps_per_chunk}) E={config.num_envs} backend={settings['backend']} "
+          f"devices={len(devices)}", flush=True)
     print(f"{tag} replay buffer: {buffer_bytes / 2**20:.1f} MiB per run × {num_runs} runs = "
           f"{buffer_bytes * num_runs / 2**30:.3f} GiB ({config.replay_capacity} slots of "
           f"{trainer.replay_config.image_shape} {trainer.replay_config.observation_dtype})", flush=True)
@@ -261,6 +280,7 @@ def _run(task: Task, args, settings: dict, stop: StopSignals) -> dict:
             raise SystemExit(f"--resume {out}: {error}") from None
         except ValueError as error:
             raise SystemExit(f"--resume {out}: the checkpoint does not fit this configuration: {error}") from None
+        carry = trainer.place(carry)  # on this run's devices (any count: the checkpoint is not sharded on disk)
         start_chunk, wall_before = int(metadata["completed_chunks"]), float(metadata["wall_seconds"])
         protected_step = step  # verified just now: the retention keeps it until newer ones exist
         kept = [row for row in read_rows(metrics_path, report=say) if row["chunk"] <= start_chunk]
@@ -459,7 +479,7 @@ def make_summary(task: Task, args, rows, alphas, num_seeds, wall_seconds, compil
         "wall_seconds": wall_seconds,
         "compile_seconds": compile_seconds,
         "replay_bytes_per_run": buffer_bytes,
-        "runtime": settings,
+        "runtime": {**settings, "devices_used": len(trainer.spec.devices or (None,))},
         "args": vars(args),
         "learner_config": jsonable(task.learner_config),
         "sac_config": jsonable(task.sac_config),

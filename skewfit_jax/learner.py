@@ -81,7 +81,7 @@ from flax import struct
 
 from envs_mjx.base import Goal, index_goal
 from skewfit_jax import replay as replay_lib
-from skewfit_jax import skew
+from skewfit_jax import sharding, skew
 from skewfit_jax.goal_distribution import (SkewCache, exploration_goals, goal_sampling_cdf, relabel_goal_sampler,
                                            skew_refresh)
 from skewfit_jax.learner_config import LearnerConfig
@@ -161,6 +161,15 @@ class LearnerSpec(NamedTuple):
     eval_goal_sampler: Callable[[jax.Array], Goal] | None
     skewed_rows: tuple[int, ...]
     buffer_metrics: Callable[[jax.Array, jax.Array], Metrics] | None
+    devices: tuple | None = None  # more than one: the runs are sharded over them (`skewfit_jax.sharding`)
+
+
+def run_mesh_of(spec: LearnerSpec, carry: LearnerCarry):
+    """The device mesh of the carry's runs, or None on one device."""
+    if spec.devices is None or len(spec.devices) < 2:
+        return None
+    num_alphas, num_seeds = carry.runs.alpha.shape
+    return sharding.run_mesh(num_alphas, num_seeds, spec.devices)
 
 
 class Trainer(NamedTuple):
@@ -170,7 +179,8 @@ class Trainer(NamedTuple):
     sac_config: SACConfig
     replay_config: replay_lib.ReplayConfig
     alphas: tuple[float, ...]
-    init: Callable  # (rng, num_seeds) -> LearnerCarry   (jitted; num_seeds static)
+    init: Callable  # (rng, num_seeds) -> LearnerCarry   (jitted; num_seeds static), placed
+    place: Callable  # carry -> carry on the trainer's devices (a restored checkpoint)
     run_chunk: Callable  # carry -> (carry, ChunkOutputs)        (jitted, donates carry)
     evaluate: Callable  # carry -> (carry, evaluation [A, S])    (jitted, donates carry)
     sample_goal_observations: Callable  # (carry, rng, n) -> [A, S, n, *O]  (jitted; n static)
@@ -523,7 +533,8 @@ def run_policy(spec: LearnerSpec, snapshots: PolicySnapshot, keys, goals: Goal, 
 
 def evaluate_all(spec: LearnerSpec, carry: LearnerCarry) -> tuple[LearnerCarry, Metrics]:
     runs, metrics = over_runs(lambda run, clock: evaluate_run(spec, run, clock))(carry.runs, carry.clock)
-    return LearnerCarry(runs=runs, clock=carry.clock.replace(evaluations=carry.clock.evaluations + 1)), metrics
+    carry = LearnerCarry(runs=runs, clock=carry.clock.replace(evaluations=carry.clock.evaluations + 1))
+    return sharding.constrain_carry(carry, run_mesh_of(spec, carry)), metrics
 
 
 def run_chunk(spec: LearnerSpec, carry: LearnerCarry) -> tuple[LearnerCarry, ChunkOutputs]:
@@ -537,6 +548,7 @@ def run_chunk(spec: LearnerSpec, carry: LearnerCarry) -> tuple[LearnerCarry, Chu
         return c, _zeros_like_output(lambda c_: evaluate_all(spec, c_)[1], c)
 
     carry, evaluation = jax.lax.cond(evaluated, lambda c: evaluate_all(spec, c), skip, carry)
+    carry = sharding.constrain_carry(carry, run_mesh_of(spec, carry))
     return carry, ChunkOutputs(iteration_metrics=metrics, phase_flags=flags, evaluation=evaluation,
                                evaluated=evaluated, clock=carry.clock, snapshot=snapshot)
 
@@ -593,6 +605,7 @@ def make_train(
     alphas,
     buffer_metrics: Callable[[jax.Array, jax.Array], Metrics] | None = None,
     eval_goal_sampler: Callable[[jax.Array], Goal] | None = None,
+    devices=None,
 ) -> Trainer:
     """Build the learner's pure functions for one static configuration.
 
@@ -605,6 +618,8 @@ def make_train(
     buffer_metrics: optional (observations [N, *O], written [N] bool) -> dict of [],
       evaluated on each run's buffer at every evaluation (e.g. the point-mass state entropy).
     eval_goal_sampler: rng -> Goal, needed by `eval_goal_order="fresh"`.
+    devices: the devices the runs are sharded over (default: one, `jax.devices()[0]`); the
+      A x S runs must split over them as a grid (`sharding.grid_shape`).
     """
     if not isinstance(config, LearnerConfig):
         raise ValueError(f"config must be a LearnerConfig, got {type(config).__name__}")
@@ -630,24 +645,28 @@ def make_train(
                                            model.observation_dtype),
         eval_goals=eval_goals, eval_goal_sampler=eval_goal_sampler,
         skewed_rows=tuple(int(i) for i in np.flatnonzero(alpha_values != 0.0)),
-        buffer_metrics=buffer_metrics)
+        buffer_metrics=buffer_metrics, devices=None if devices is None else tuple(devices))
 
     init_grid_jit = jax.jit(lambda rng, alphas, num_seeds: init_grid(spec, rng, alphas, num_seeds), static_argnums=2)
 
     def init(rng, num_seeds: int) -> LearnerCarry:
         if not isinstance(num_seeds, int) or isinstance(num_seeds, bool) or num_seeds < 1:
             raise ValueError(f"num_seeds={num_seeds!r} must be an int >= 1")
-        carry = init_grid_jit(rng, jnp.asarray(alpha_values), num_seeds)
-        # Committed to one device, as a restored checkpoint is: jit's cache keys on
-        # committedness, so a fresh and a restored carry then share one compiled program.
-        return jax.device_put(carry, jax.devices()[0])
+        return place(init_grid_jit(rng, jnp.asarray(alpha_values), num_seeds))
+
+    def place(carry: LearnerCarry) -> LearnerCarry:
+        """The carry on the trainer's devices: committed to one device, as a restored
+        checkpoint is (jit's cache keys on committedness, so a fresh and a restored carry
+        share one compiled program), or sharded over several."""
+        mesh = run_mesh_of(spec, carry)
+        return jax.device_put(carry, jax.devices()[0]) if mesh is None else sharding.place_carry(carry, mesh)
 
     def sample_goal_observations(carry: LearnerCarry, rng, n: int):
         return over_runs(lambda run, _: model.sample_goal_observations(run.model, rng, n))(carry.runs, carry.clock)
 
     return Trainer(
         spec=spec, config=config, model=model, sac_config=sac_config, replay_config=spec.replay_config,
-        alphas=tuple(float(a) for a in alpha_values), init=init,
+        alphas=tuple(float(a) for a in alpha_values), init=init, place=place,
         run_chunk=jax.jit(lambda carry: run_chunk(spec, carry), donate_argnums=0),
         evaluate=jax.jit(lambda carry: evaluate_all(spec, carry), donate_argnums=0),
         sample_goal_observations=jax.jit(sample_goal_observations, static_argnums=2),
