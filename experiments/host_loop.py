@@ -162,11 +162,9 @@ def write_evaluation_videos(trainer, snapshots, evaluation_index: int, folder: s
     frames, goals = np.asarray(frames)[:, :, :episodes], np.asarray(goals)[:, :, :episodes]
     final = np.asarray(per_episode[metric])[:, :, :episodes]
     paths = videos.write_run_videos(folder, frames, goals, final, metric, trainer.alphas)
-    if writers is not None:
-        for a in range(frames.shape[0]):
-            for s in range(frames.shape[1]):
-                writers.image(a, s, "evaluation_episode", videos.frame_strip(frames[a, s, 0], goals[a, s, 0]),
-                              env_steps)
+    for a in range(frames.shape[0]):
+        for s in range(frames.shape[1]):
+            writers.image(a, s, "evaluation_episode", videos.frame_strip(frames[a, s, 0], goals[a, s, 0]), env_steps)
     return paths
 
 

@@ -172,6 +172,16 @@ def run_mesh_of(spec: LearnerSpec, carry: LearnerCarry):
     return sharding.run_mesh(num_alphas, num_seeds, spec.devices)
 
 
+def keeping_layout(spec: LearnerSpec, step: Callable) -> Callable:
+    """step (carry -> (carry, outputs)) whose returned carry keeps the runs' device layout
+    (`sharding.constrain_carry`; nothing on one device): applied once, at the jit boundary."""
+    def constrained(carry):
+        carry, outputs = step(carry)
+        return sharding.constrain_carry(carry, run_mesh_of(spec, carry)), outputs
+
+    return constrained
+
+
 class Trainer(NamedTuple):
     spec: LearnerSpec  # the static settings the phases close over (module-level functions take it)
     config: LearnerConfig
@@ -187,7 +197,7 @@ class Trainer(NamedTuple):
     phases: dict  # name -> carry -> (carry, metrics [A, S]); one phase alone (jitted, for profiling)
     snapshot_like: Callable  # num_seeds -> PolicySnapshot of shape structs [A, S] (a restore target)
     evaluate_snapshots: Callable  # (snapshots, evaluation_index, record) -> see evaluate_snapshots (jitted)
-    run_policy: Callable  # (snapshots, keys [n], goals [n]) , record -> see run_policy (jitted)
+    run_policy: Callable  # (snapshots, keys [n], goals [n], record) -> see run_policy (jitted)
 
 
 # ----------------------------------------------------------------------------- schedule
@@ -517,7 +527,7 @@ def evaluate_snapshots(spec: LearnerSpec, snapshots: PolicySnapshot, evaluation_
         _, metrics, frames, goals = evaluate_policy(spec, snapshot, evaluation_index, record)
         return {name: jnp.mean(value) for name, value in metrics.items()}, metrics, frames, goals.image
 
-    return jax.vmap(jax.vmap(one))(snapshots)
+    return over_runs(lambda snapshot, _: one(snapshot))(snapshots, None)
 
 
 def run_policy(spec: LearnerSpec, snapshots: PolicySnapshot, keys, goals: Goal, record: bool):
@@ -528,13 +538,12 @@ def run_policy(spec: LearnerSpec, snapshots: PolicySnapshot, keys, goals: Goal, 
         _, metrics, frames = evaluation_episode(spec, snapshot.model, snapshot.policy_params, env_state, goals, record)
         return metrics, frames
 
-    return jax.vmap(jax.vmap(one))(snapshots)
+    return over_runs(lambda snapshot, _: one(snapshot))(snapshots, None)
 
 
 def evaluate_all(spec: LearnerSpec, carry: LearnerCarry) -> tuple[LearnerCarry, Metrics]:
     runs, metrics = over_runs(lambda run, clock: evaluate_run(spec, run, clock))(carry.runs, carry.clock)
-    carry = LearnerCarry(runs=runs, clock=carry.clock.replace(evaluations=carry.clock.evaluations + 1))
-    return sharding.constrain_carry(carry, run_mesh_of(spec, carry)), metrics
+    return LearnerCarry(runs=runs, clock=carry.clock.replace(evaluations=carry.clock.evaluations + 1)), metrics
 
 
 def run_chunk(spec: LearnerSpec, carry: LearnerCarry) -> tuple[LearnerCarry, ChunkOutputs]:
@@ -548,7 +557,6 @@ def run_chunk(spec: LearnerSpec, carry: LearnerCarry) -> tuple[LearnerCarry, Chu
         return c, _zeros_like_output(lambda c_: evaluate_all(spec, c_)[1], c)
 
     carry, evaluation = jax.lax.cond(evaluated, lambda c: evaluate_all(spec, c), skip, carry)
-    carry = sharding.constrain_carry(carry, run_mesh_of(spec, carry))
     return carry, ChunkOutputs(iteration_metrics=metrics, phase_flags=flags, evaluation=evaluation,
                                evaluated=evaluated, clock=carry.clock, snapshot=snapshot)
 
@@ -667,8 +675,8 @@ def make_train(
     return Trainer(
         spec=spec, config=config, model=model, sac_config=sac_config, replay_config=spec.replay_config,
         alphas=tuple(float(a) for a in alpha_values), init=init, place=place,
-        run_chunk=jax.jit(lambda carry: run_chunk(spec, carry), donate_argnums=0),
-        evaluate=jax.jit(lambda carry: evaluate_all(spec, carry), donate_argnums=0),
+        run_chunk=jax.jit(keeping_layout(spec, lambda carry: run_chunk(spec, carry)), donate_argnums=0),
+        evaluate=jax.jit(keeping_layout(spec, lambda carry: evaluate_all(spec, carry)), donate_argnums=0),
         sample_goal_observations=jax.jit(sample_goal_observations, static_argnums=2),
         phases={name: phase_alone(spec, name) for name in PHASES},
         snapshot_like=lambda num_seeds: jax.eval_shape(

@@ -66,7 +66,3 @@ def constrain_carry(carry, mesh: Mesh | None):
         return carry
     return jax.lax.with_sharding_constraint(carry, carry_shardings(carry, mesh))
 
-
-def place_runs(tree, mesh: Mesh):
-    """Any pytree whose leaves have leading [A, S] axes (e.g. policy snapshots), on the mesh."""
-    return jax.device_put(tree, jax.tree.map(lambda leaf: _leaf_sharding(mesh, leaf, True), tree))
