@@ -2,7 +2,7 @@
 
     python -m experiments.bench_learner --out DIR [--task door|pusher|pickup]
         [--seeds 1 8] [--alpha -0.5 [0]] [--chunks 3] [--num-envs 1] [--phases]
-        [--matmul-precision highest] [--vae-conv-implementation matmul lax]
+        [--matmul-precision highest] [--vae-conv-implementation matmul lax] [--trace]
 
 The Door experiment's program (3 Skew-Fit + 3 RIG seeds, 5 envs each) is
 `--seeds 3 --alpha -0.5 0 --num-envs 5`.
@@ -21,6 +21,7 @@ after one warm-up chunk, env steps/s = 500 · A · S / t and SAC updates/s = 100
 rollout, sac, vae, refresh, density, evaluate; refresh and density are parts of vae),
 `--chunks` repeats each after a warm-up, to show where the chunk's time goes.
 `--vae-conv-implementation matmul lax` repeats everything for each conv implementation.
+`--trace` profiles one more chunk (`experiments.trace_summary`): kernels summed by name.
 Writes DIR/bench_learner.json and prints one line per configuration (and phase).
 """
 
@@ -36,6 +37,7 @@ import time
 import jax
 import jax.numpy as jnp
 
+from experiments import trace_summary
 from skewfit_jax import learner, runtime, vae_conv
 
 TASKS = ("door", "pusher", "pickup")
@@ -49,7 +51,7 @@ def task_module(name: str):
 
 def bench_one(task_name: str, num_seeds: int, num_chunks: int, num_envs: int | None, alphas: list[float],
               full_buffer: bool = True, replay_capacity: int | None = None, phases: bool = False,
-              conv_implementation: str = "matmul") -> dict:
+              conv_implementation: str = "matmul", trace_dir: str | None = None) -> dict:
     module = task_module(task_name)
     args = argparse.Namespace(preset="paper", num_envs=num_envs, iterations_per_eval=None, seed=0, env_steps=None,
                               vae_loss="release_as_run", beta=None, vae_conv_implementation=conv_implementation,
@@ -82,6 +84,16 @@ def bench_one(task_name: str, num_seeds: int, num_chunks: int, num_envs: int | N
     median = statistics.median(times)
     steps = config.env_steps_per_iteration * config.iterations_per_evaluation
     updates = config.sac_updates_per_iteration * config.iterations_per_evaluation
+    trace = None
+    if trace_dir is not None:  # one more chunk under the profiler: its kernels, summed by name
+        def traced_chunk():
+            nonlocal carry
+            carry, traced_outputs = run_chunk(carry)
+            jax.block_until_ready(traced_outputs.evaluation)
+        trace = trace_summary.trace_call(traced_chunk, trace_dir)
+        trace["optimized_hlo"] = trace_summary.write_hlo(run_chunk, os.path.join(trace_dir, "run_chunk.hlo.txt.gz"))
+        print(f"[bench_learner]   traced chunk: {trace['traced_wall_s']:.2f}s wall, {trace['kernels']:,} kernels "
+              f"({trace['distinct_kernels']:,} distinct), device busy {trace['device_time_s']:.2f}s", flush=True)
     phase_times = time_phases(trainer, carry, num_chunks) if phases else None
     num_runs = num_seeds * len(alphas)
     return {"task": task_name, "seeds": num_seeds, "alphas": alphas, "runs": num_runs, "num_envs": config.num_envs,
@@ -90,7 +102,7 @@ def bench_one(task_name: str, num_seeds: int, num_chunks: int, num_envs: int | N
             "sac_batch_size": config.sac_batch_size, "vae_batches_per_chunk": config.vae_schedule.skew_batches,
             "replay_capacity": config.replay_capacity, "full_buffer": full_buffer, "compile_s": compile_s, "chunk_s": times,
             "median_chunk_s": median, "env_steps_per_s": steps * num_runs / median,
-            "sac_updates_per_s": updates * num_runs / median, "phases": phase_times}
+            "sac_updates_per_s": updates * num_runs / median, "phases": phase_times, "trace": trace}
 
 
 def time_phases(trainer, carry, num_repeats: int) -> dict:
@@ -135,6 +147,9 @@ def main(argv=None) -> dict:
     parser.add_argument("--vae-conv-implementation", nargs="+", default=["matmul"],
                         choices=list(vae_conv.CONV_IMPLEMENTATIONS),
                         help="time each (in this order, same call): matmul (default) and/or lax (cuDNN convs)")
+    parser.add_argument("--trace", action="store_true",
+                        help="also trace one more chunk with jax.profiler (DIR/trace_*/trace: Perfetto / TensorBoard) "
+                             "and report its kernels summed by name: where the device time goes")
     args = parser.parse_args(argv)
     if args.chunks < 1 or min(args.seeds) < 1:
         parser.error(f"--chunks={args.chunks} and every --seeds value {args.seeds} must be >= 1")
@@ -145,7 +160,8 @@ def main(argv=None) -> dict:
     results = []
     for conv_implementation, num_seeds in [(c, s) for c in args.vae_conv_implementation for s in args.seeds]:
         result = bench_one(args.task, num_seeds, args.chunks, args.num_envs, args.alpha,
-                           not args.empty_buffer, args.replay_capacity, args.phases, conv_implementation)
+                           not args.empty_buffer, args.replay_capacity, args.phases, conv_implementation,
+                           os.path.join(args.out, f"trace_{conv_implementation}_S{num_seeds}") if args.trace else None)
         results.append(result)
         print(f"[bench_learner] {args.task} convs={conv_implementation} alphas={args.alpha} S={num_seeds} "
               f"E={result['num_envs']}: compile {result['compile_s']:.1f}s, chunk "
