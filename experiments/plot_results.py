@@ -12,6 +12,8 @@ trailing mean over the evaluations of the last 25 epochs) and says so in the tit
 
 The task is read from the metric names, so partial runs without a summary.json draw too;
 a `run.json` beside the metrics (card, date, commit, command, protocol) goes into the title.
+A sub-folder written by `experiments.offline_vae` (offline_vae.json and prior_samples.npz:
+Fig. 8) is drawn again by that module's `redraw`.
 """
 
 from __future__ import annotations
@@ -158,8 +160,14 @@ def main(argv=None) -> list[dict]:
             suffix = f"_smoothed{args.smooth_epochs}" if args.smooth_epochs else ""
             drawn.append(plot_run(folder, os.path.join(out, f"{name}{suffix}.png"), args.smooth_epochs))
             print(f"[plot_results] {name}: {drawn[-1]['task']} -> {drawn[-1]['figure']}", flush=True)
+        elif os.path.isfile(os.path.join(folder, "offline_vae.json")):  # a run of experiments.offline_vae (Fig. 8)
+            from experiments import offline_vae
+
+            drawn.append({"task": "door_offline_vae", "metric": "open_fraction",
+                          "figure": offline_vae.redraw(folder, os.path.join(out, f"{name}.png"))})
+            print(f"[plot_results] {name}: offline VAE (Fig. 8) -> {drawn[-1]['figure']}", flush=True)
     if not drawn:
-        parser.error(f"no run folder with a metrics.jsonl in {args.results}")
+        parser.error(f"no run folder with a metrics.jsonl or an offline_vae.json in {args.results}")
     return drawn
 
 

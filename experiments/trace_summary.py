@@ -6,8 +6,9 @@ writes `out_dir/trace/` (the profiler's files, openable in Perfetto or TensorBoa
 plugin) and returns, from the Perfetto trace, the device's events grouped by name: how many
 launches, their total and mean time, and the share of the traced wall time the device was
 busy. Kernels are the events of the trace's device processes ("/device:GPU:0" and the like);
-on a CPU backend, with no device process, the XLA threads' events are summed instead, so the
-summary is still meaningful (and testable) there.
+on a CPU backend, with no device process, the events XLA tags with an HLO op are summed
+instead (nested ones too, so there the busy time can exceed the wall time), which keeps the
+summary testable on CPU.
 """
 
 from __future__ import annotations
@@ -57,7 +58,7 @@ def write_hlo(compiled, path: str) -> str:
 def summarize(events: list[dict], top: int = 60, scope_depth: int = 6) -> dict:
     """{"device_processes", "lines_ms", "kernels", "distinct_kernels", "device_time_s",
     "top": [{"line", "name", "count", "total_ms", "mean_us"}]} over the complete ("X") events of
-    the device processes (the XLA CPU threads where no device process exists), grouped by trace
+    the device processes (the HLO-tagged events where no device process exists), grouped by trace
     line and event name, largest total first, `top` rows (each with its first event's args), and
     "scopes_ms": the stream kernels' time summed by the first `scope_depth` parts of their JAX
     name stack where the trace gives one."""
@@ -69,7 +70,7 @@ def summarize(events: list[dict], top: int = 60, scope_depth: int = 6) -> dict:
     if device_pids:
         keep = lambda e: e["pid"] in device_pids
     else:
-        keep = lambda e: thread_names.get((e["pid"], e.get("tid")), "").startswith("tf_XLAEigen")
+        keep = lambda e: "hlo_op" in e.get("args", {})  # XLA's CPU runtime tags each op it runs
     totals = collections.defaultdict(float)
     counts = collections.Counter()
     sample_args = {}
