@@ -58,14 +58,28 @@ DOOR_CAMERA = Camera(pos=(-0.4, 0.2, 0.62), lookat=(-0.01, 0.58, 0.11), up=(0.0,
 
 @dataclasses.dataclass(frozen=True)
 class DoorConfig(base.EnvConfig):
+    """Door's settings. draw_arm: also draw a forearm, a capsule (2 cm radius, 17 cm) rising from
+    the hand towards the robot and up, as multiworld's Sawyer arm links are in view; drawn only
+    (no mass, no contacts), so the physics is the same either way and only the images change."""
+
     episode_length: int = 100
     control_period_s: float = 0.15
     physics_timestep_s: float = 0.025
     camera: Camera = DOOR_CAMERA
+    draw_arm: bool = False
 
 
-def door_xml(timestep: float) -> str:
+FOREARM_FROM = (0.0, -0.02, 0.02)  # hand frame: just behind and above the hand sphere's centre
+FOREARM_TO = (0.0, -0.11, 0.17)
+FOREARM_RADIUS = 0.02
+
+
+def door_xml(timestep: float, draw_arm: bool = False) -> str:
     bar_y = -BAR_OFFSET
+    forearm = ""
+    if draw_arm:
+        forearm = (f'<geom name="forearm" type="capsule" fromto="{" ".join(map(str, FOREARM_FROM + FOREARM_TO))}" '
+                   f'size="{FOREARM_RADIUS}" mass="0" rgba="{scene.ARM_RGBA}" contype="0" conaffinity="0"/>')
     standoff_half_length = (BAR_OFFSET - PANEL_HALF_THICKNESS) / 2
     standoff_y = -(PANEL_HALF_THICKNESS + standoff_half_length)
     hook_bottom = -HOOK_LENGTH
@@ -92,6 +106,7 @@ def door_xml(timestep: float) -> str:
                 contype="1" conaffinity="0"/>
           <geom name="hook" type="capsule" fromto="0 0 0 0 0 {hook_bottom}" size="{HOOK_RADIUS}" mass="0.05"
                 rgba="{scene.HAND_RGBA}" contype="2" conaffinity="0"/>
+          {forearm}
         </body>
       </body>
     </body>
@@ -160,7 +175,7 @@ class DoorEnv(base.GoalEnv):
         super().__init__(config, goal_source)
 
     def scene_xml(self) -> str:
-        return door_xml(self.config.physics_timestep_s)
+        return door_xml(self.config.physics_timestep_s, self.config.draw_arm)
 
     def initial_qpos_ctrl(self):
         return np.concatenate([HAND_START, [0.0]]).astype(np.float32), HAND_START.copy()

@@ -16,6 +16,7 @@ OBJECT_RGBA = "1.0 0.2 0.05 1"
 DOOR_RGBA = "0.95 0.8 0.1 1"
 HANDLE_RGBA = "1.0 1.0 1.0 1"
 MARKER_RGBA = "0.05 0.1 0.35 1"
+ARM_RGBA = "0.7 0.15 0.15 1"  # a Sawyer-red forearm (Door's draw_arm)
 
 
 def option_xml(timestep: float, gravity: bool, iterations: int = 4, ls_iterations: int = 8,

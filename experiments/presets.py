@@ -62,11 +62,12 @@ def register_image_task(settings: ImageTaskSettings, make_env) -> None:
     ENV_FACTORIES[settings.name] = make_env
 
 
-def _make_env(name: str, episode_length: int):
+def _make_env(name: str, episode_length: int, args=None):
     if name in ENV_FACTORIES:
         return ENV_FACTORIES[name](episode_length)
     env_class, env_config_class = _env_classes(name)
-    return env_class(env_config_class(episode_length=episode_length))
+    options = {"draw_arm": bool(getattr(args, "door_arm", False))} if name == "door" else {}
+    return env_class(env_config_class(episode_length=episode_length, **options))
 
 
 def _env_classes(name: str):
@@ -176,7 +177,7 @@ def build_image_task(name: str, args):
         total_env_steps += args.pre_collection_steps - config.pre_collection_env_steps
         config = dataclasses.replace(config, pre_collection_env_steps=args.pre_collection_steps)
     config = override_learner_config(config, args)
-    env = _make_env(name, config.episode_length)
+    env = _make_env(name, config.episode_length, args)
     beta = settings.beta if getattr(args, "beta", None) is None else args.beta
     loss_convention = getattr(args, "vae_loss", "release_as_run")
     vae_config = vae_conv.ConvVAEConfig(latent_dim=settings.latent_dim, beta=beta, loss_convention=loss_convention,
@@ -210,7 +211,12 @@ def build_image_task(name: str, args):
 
 def parser(name: str, description: str) -> argparse.ArgumentParser:
     settings = IMAGE_TASKS[name]
-    return cli.add_image_task_arguments(cli.build_parser(name, description, [settings.alpha, 0.0]))
+    result = cli.add_image_task_arguments(cli.build_parser(name, description, [settings.alpha, 0.0]))
+    if name == "door":
+        result.add_argument("--door-arm", action="store_true",
+                            help="draw a forearm on the hand (images only, same physics): the hand's moves change "
+                                 "1.6-3x more pixels (docs/scenes.md); default off, as in the runs of docs/results.md")
+    return result
 
 
 def main(name: str, description: str, argv=None) -> dict:

@@ -378,3 +378,36 @@ def test_wrap_for_brax_training_validates_arguments():
         brax_compat.wrap_for_brax_training(env, episode_length=10)
     with pytest.raises(ValueError, match="action_repeat=2"):
         brax_compat.wrap_for_brax_training(env, episode_length=50, action_repeat=2)
+
+
+@pytest.mark.slow
+def test_door_arm_changes_the_images_and_not_the_physics():
+    """draw_arm: the same states step for step under the same actions, different frames, and
+    every 2 cm move of the hand (x, y, z) changes more pixels than without the arm."""
+    from envs_mjx import door
+
+    plain, with_arm = door.DoorEnv(), door.DoorEnv(door.DoorConfig(draw_arm=True))
+    actions = jax.random.uniform(jax.random.PRNGKey(3), (12, 3), minval=-1.0, maxval=1.0)
+
+    def roll(env):
+        def step(state, action):
+            state = env.step(state, action)
+            return state, (state.sim_state, state.image)
+        return jax.lax.scan(step, env.reset(jax.random.PRNGKey(0)), actions)[1]
+
+    plain_states, plain_images = jax.jit(lambda: roll(plain))()
+    arm_states, arm_images = jax.jit(lambda: roll(with_arm))()
+    np.testing.assert_array_equal(np.asarray(plain_states), np.asarray(arm_states))
+    assert np.all(np.any(np.asarray(plain_images) != np.asarray(arm_images), axis=(1, 2, 3)))
+
+    goals = plain.eval_goal_set(jax.random.PRNGKey(0), 16)
+    qpos = np.asarray(goals.sim_state)
+    for axis in range(3):
+        moved = qpos.copy()
+        moved[:, axis] = np.clip(moved[:, axis] + 0.02, door.HAND_LOW[axis], door.HAND_HIGH[axis])
+        changed = {}
+        for name, env in (("plain", plain), ("arm", with_arm)):
+            frames = jax.jit(jax.vmap(lambda q: env.render(env.data_from_configuration(q, q[:3]))))
+            difference = np.abs(np.asarray(frames(jnp.asarray(moved)), int) - np.asarray(frames(jnp.asarray(qpos)), int))
+            changed[name] = (difference.sum(-1) > 30).sum(axis=(1, 2)).mean()
+        assert changed["arm"] > 1.3 * changed["plain"], (axis, changed)
