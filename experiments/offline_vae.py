@@ -1,7 +1,7 @@
 """Skew-Fit against MLE on a fixed, imbalanced image set: the paper's Fig. 8 (section E.4).
 
     python -m experiments.offline_vae --out DIR [--envs 100] [--steps 100] [--epochs 10]
-        [--batches-per-epoch 400] [--alpha -0.5] [--seeds 2] [--samples 64]
+        [--batches-per-epoch 400] [--alpha -0.5] [--seeds 2] [--samples 256]
 
 Data: Visual Door under a policy of uniformly random actions, `--envs` envs from the start
 state for `--steps` steps each (reset-free, as the task is): the door is closed in most
@@ -48,6 +48,7 @@ from skewfit_jax import runtime, skew, vae_conv
 from skewfit_jax.eval_goals import make_eval_goal_set
 
 OPEN_ANGLE = 0.1  # rad: a door "open" in the readout
+SHOWN_SAMPLES = 64  # prior samples drawn in the figure's grids (the statistics use all --samples)
 RECOGNISABLE_QUANTILE = 0.99  # a sample is read only if as near the atlas as 99 % of real frames are
 ANGLE_BINS = 8
 ANGLE_RANGE = (0.0, 0.83)  # Door's hinge range (envs_mjx.door.ANGLE_RANGE)
@@ -224,7 +225,8 @@ def run(args) -> dict:
     with open(os.path.join(args.out, "offline_vae.json"), "w") as f:
         json.dump(summary, f, indent=2)
     np.savez_compressed(os.path.join(args.out, "prior_samples.npz"),
-                        **{method: vae_conv.unit_float_to_uint8(jnp.asarray(shown[method])) for method in METHODS})
+                        **{method: vae_conv.unit_float_to_uint8(jnp.asarray(shown[method][:SHOWN_SAMPLES]))
+                           for method in METHODS})
     redraw(args.out)
     for method in METHODS:
         m = summary["methods"][method]
@@ -260,7 +262,7 @@ def redraw(folder: str, out_path: str | None = None) -> str:
 
     fig, axes = plt.subplots(1, 3, figsize=(13, 4.6), gridspec_kw={"width_ratios": [1, 1, 1.1]})
     for ax, method, label in zip(axes, METHODS, ("(a) Skew-Fit", "(b) MLE")):
-        ax.imshow(grid(shown[method][0]))
+        ax.imshow(grid(shown[method][:SHOWN_SAMPLES]))
         stats = summary["methods"][method]
         ax.set_title(f"{label}: prior samples; {stats['recognisable_fraction']['mean']:.0%} recognisable, "
                      f"{_shown(stats['open_fraction']['mean'], '.0%')} of those open", fontsize=9)
@@ -297,7 +299,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--alpha", type=float, default=presets.IMAGE_TASKS["door"].alpha,
                         help="Skew-Fit's exponent, in [-1, 0) (default: Door's, -0.5)")
     parser.add_argument("--seeds", type=int, default=2)
-    parser.add_argument("--samples", type=int, default=64, help="prior samples per VAE")
+    parser.add_argument("--samples", type=int, default=256,
+                        help=f"prior samples per VAE read for the statistics (256; the figure shows {SHOWN_SAMPLES})")
     parser.add_argument("--atlas-size", type=int, default=2000, help="frames of known state for the readout")
     parser.add_argument("--seed", type=int, default=0, help="seed of the data and the atlas")
     parser.add_argument("--matmul-precision", default="highest", choices=list(runtime.MATMUL_PRECISIONS))
