@@ -113,11 +113,12 @@ def angle_statistics(angles: np.ndarray) -> dict:
 
 
 def train(vae, images: jax.Array, key: jax.Array, alpha: float, num_epochs: int, batches_per_epoch: int,
-          batch_size: int, num_latent_samples: int = 10):
+          batch_size: int, num_latent_samples: int = 10, progress=None):
     """One VAE on `images` [N, 48, 48, 3] uint8 -> (params, [num_epochs] per-epoch dicts, last
     epoch's sampling weights [N]). alpha = 0 is MLE (uniform batches throughout); alpha < 0 is
     Skew-Fit: uniform in the first epoch, then weights ∝ p̂(x)^alpha recomputed at each
-    epoch's start from the current VAE."""
+    epoch's start from the current VAE. `progress(epoch_dict)`, if given, is called after
+    each epoch."""
     num_images = images.shape[0]
     valid = jnp.ones((num_images,), bool)
 
@@ -152,6 +153,8 @@ def train(vae, images: jax.Array, key: jax.Array, alpha: float, num_epochs: int,
         params, opt_state, loss = epoch(params, opt_state, skew.skew_cdf(log_weights), epoch_key)
         history.append({"epoch": index, "vae_loss": float(loss),
                         "effective_sample_fraction": float(1.0 / (num_images * jnp.sum(jnp.square(weights))))})
+        if progress is not None:
+            progress(history[-1])
     return params, history, np.asarray(weights)
 
 
@@ -185,8 +188,16 @@ def run(args) -> dict:
         for method in METHODS:
             alpha = args.alpha if method == "skew_fit" else 0.0
             start = time.perf_counter()
+
+            def progress(epoch, method=method, seed=seed, start=start):
+                done = epoch["epoch"] + 1
+                elapsed = time.perf_counter() - start
+                print(f"[offline_vae]   seed {seed} {method} epoch {done}/{args.epochs}: loss "
+                      f"{epoch['vae_loss']:,.0f}, effective sample fraction {epoch['effective_sample_fraction']:.4f}"
+                      f"; {elapsed:.0f}s, ETA of this VAE {elapsed / done * (args.epochs - done):.0f}s", flush=True)
+
             params, history, weights = train(vae, data_images, jax.random.PRNGKey(1000 * (seed + 1)), alpha,
-                                             args.epochs, args.batches_per_epoch, args.batch_size)
+                                             args.epochs, args.batches_per_epoch, args.batch_size, progress=progress)
             samples = vae.sample_prior_images(params, jax.random.PRNGKey(7 + seed), args.samples)
             sample_index, sample_distance = nearest_atlas_frames(atlas_images, samples)
             recognisable = sample_distance <= recognisable_distance
