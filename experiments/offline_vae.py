@@ -275,7 +275,7 @@ def redraw(folder: str, out_path: str | None = None) -> str:
     for ax, method, label in zip(axes, METHODS, ("(a) Skew-Fit", "(b) MLE")):
         ax.imshow(grid(shown[method][:SHOWN_SAMPLES]))
         stats = summary["methods"][method]
-        ax.set_title(f"{label}: prior samples; {stats['recognisable_fraction']['mean']:.0%} recognisable, "
+        ax.set_title(f"{label}: prior samples\n{stats['recognisable_fraction']['mean']:.0%} recognisable, "
                      f"{_shown(stats['open_fraction']['mean'], '.0%')} of those open", fontsize=9)
         ax.axis("off")
     bins = np.linspace(*ANGLE_RANGE, ANGLE_BINS + 1)
@@ -286,13 +286,14 @@ def redraw(folder: str, out_path: str | None = None) -> str:
                for method, name in zip(METHODS, ("Skew-Fit samples", "MLE samples"))]
     for k, (name, shares) in enumerate(series):
         axes[2].bar(centres + (k - 1) * width, shares, width=width, label=name)
-    axes[2].set_xlabel("door angle (rad; samples: recognisable ones, by their nearest atlas frame)")
+    axes[2].set_xlabel("door angle (rad); samples: the recognisable ones,\nread off their nearest atlas frame",
+                       fontsize=9)
     axes[2].set_ylabel("share")
     axes[2].legend(fontsize=8)
     fig.suptitle(f"Visual Door, VAE trained offline on {summary['data']['frames']:,} random-policy frames "
                  f"(alpha {summary['alpha']}, {summary['epochs']} x {summary['batches_per_epoch']} batches)",
                  fontsize=10)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 1, 0.94))  # room for the suptitle
     fig.savefig(out_path, dpi=110)
     plt.close(fig)
     return out_path
