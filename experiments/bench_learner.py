@@ -149,7 +149,7 @@ def main(argv=None) -> dict:
                         help="time each (in this order, same call): matmul (default) and/or lax (cuDNN convs)")
     parser.add_argument("--trace", action="store_true",
                         help="also trace one more chunk with jax.profiler (DIR/trace_*/trace: Perfetto / TensorBoard) "
-                             "and report its kernels summed by name: where the device time goes")
+                             "and report its kernels' time summed by name")
     args = parser.parse_args(argv)
     if args.chunks < 1 or min(args.seeds) < 1:
         parser.error(f"--chunks={args.chunks} and every --seeds value {args.seeds} must be >= 1")

@@ -69,6 +69,13 @@ def add_image_task_arguments(parser: argparse.ArgumentParser) -> argparse.Argume
     return parser
 
 
+def require_at_least(parser: argparse.ArgumentParser, args: argparse.Namespace, minimums: dict[str, int]) -> None:
+    """parser.error naming the flag and its value for the first args.<name> below minimums[name]."""
+    for name, low in minimums.items():
+        if getattr(args, name) < low:
+            parser.error(f"--{name.replace('_', '-')}={getattr(args, name)} must be >= {low}")
+
+
 def parse_args(parser: argparse.ArgumentParser, argv=None) -> argparse.Namespace:
     """Parse and check the options; `--resume DIR` takes the rest from DIR/args.json."""
     args = parser.parse_args(argv)

@@ -24,13 +24,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import offline_vae, presets
+from experiments import cli, offline_vae, presets
 from skewfit_jax import runtime, vae_conv
 
 HAND_GEOMS = ("hand", "hook", "hand_marker", "forearm")
@@ -113,9 +114,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--matmul-precision", default="highest", choices=list(runtime.MATMUL_PRECISIONS))
     args = parser.parse_args(argv)
-    for name, low in (("goals", 128), ("batches", 2), ("probes", 2)):
-        if getattr(args, name) < low:
-            parser.error(f"--{name}={getattr(args, name)} must be >= {low}")
+    cli.require_at_least(parser, args, {"goals": 128, "batches": 2, "probes": 2})
     if args.probes > args.goals:
         parser.error(f"--probes={args.probes} must be <= --goals={args.goals}")
     settings = runtime.configure_jax(args.matmul_precision)
@@ -133,8 +132,7 @@ def main(argv=None) -> dict:
               + ", ".join(f"{k} {v:.2f}" for k, v in r["latent_distance"].items())
               + f"; reconstruction mse hand {r['reconstruction_mse']['hand']:.3f} door "
                 f"{r['reconstruction_mse']['door']:.3f} rest {r['reconstruction_mse']['rest']:.4f}", flush=True)
-    summary = {"command": "python -m experiments.hand_visibility " + " ".join(argv if argv is not None else
-                                                                             __import__("sys").argv[1:]),
+    summary = {"command": "python -m experiments.hand_visibility " + " ".join(argv if argv is not None else sys.argv[1:]),
                "runtime": settings, "goals": args.goals, "batches": args.batches, "probes": args.probes,
                "hand_step_m": HAND_STEP_M, "angle_step_rad": ANGLE_STEP_RAD, "scenes": results}
     with open(os.path.join(args.out, "hand_visibility.json"), "w") as f:

@@ -37,13 +37,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import presets
+from experiments import cli, presets
 from skewfit_jax import runtime, skew, vae_conv
 from skewfit_jax.eval_goals import make_eval_goal_set
 
@@ -85,13 +86,14 @@ def nearest_atlas_frames(atlas: jax.Array, queries: jax.Array, chunk: int = 256)
     atlas_norms = jnp.sum(jnp.square(flat_atlas), axis=-1)
 
     @jax.jit
-    def nearest(block):
+    def nearest(block, flat_atlas, atlas_norms):  # the atlas as arguments: no large constants in the program
         flat = block.reshape(block.shape[0], -1)
         squared = atlas_norms[None] - 2.0 * flat @ flat_atlas.T + jnp.sum(jnp.square(flat), axis=-1)[:, None]
         index = jnp.argmin(squared, axis=-1)
         return index, jnp.sqrt(jnp.maximum(jnp.min(squared, axis=-1), 0.0) / flat.shape[-1])
 
-    parts = [jax.device_get(nearest(queries[i:i + chunk])) for i in range(0, queries.shape[0], chunk)]
+    parts = [jax.device_get(nearest(queries[i:i + chunk], flat_atlas, atlas_norms))
+             for i in range(0, queries.shape[0], chunk)]
     return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
 
 
@@ -123,7 +125,7 @@ def train(vae, images: jax.Array, key: jax.Array, alpha: float, num_epochs: int,
     valid = jnp.ones((num_images,), bool)
 
     @jax.jit
-    def epoch(params, opt_state, cdf, epoch_key):
+    def epoch(params, opt_state, cdf, epoch_key, images):  # images an argument: not a constant of the program
         def one(carry, batch_key):
             params, opt_state = carry
             index_key, loss_key = jax.random.split(batch_key)
@@ -136,7 +138,7 @@ def train(vae, images: jax.Array, key: jax.Array, alpha: float, num_epochs: int,
         return params, opt_state, jnp.mean(losses)
 
     @jax.jit
-    def skew_weights(params, density_key):
+    def skew_weights(params, density_key, images):
         log_density = vae.image_log_density(params, images, density_key, num_latent_samples=num_latent_samples)
         return skew.skew_log_weights(log_density, jnp.float32(alpha), valid)
 
@@ -148,9 +150,9 @@ def train(vae, images: jax.Array, key: jax.Array, alpha: float, num_epochs: int,
     for index in range(num_epochs):
         epoch_key, density_key, key = jax.random.split(key, 3)
         if alpha != 0.0 and index > 0:
-            log_weights = skew_weights(params, density_key)
+            log_weights = skew_weights(params, density_key, images)
         weights = jnp.exp(log_weights)
-        params, opt_state, loss = epoch(params, opt_state, skew.skew_cdf(log_weights), epoch_key)
+        params, opt_state, loss = epoch(params, opt_state, skew.skew_cdf(log_weights), epoch_key, images)
         history.append({"epoch": index, "vae_loss": float(loss),
                         "effective_sample_fraction": float(1.0 / (num_images * jnp.sum(jnp.square(weights))))})
         if progress is not None:
@@ -317,13 +319,11 @@ def main(argv=None) -> dict:
     parser.add_argument("--seed", type=int, default=0, help="seed of the data and the atlas")
     parser.add_argument("--matmul-precision", default="highest", choices=list(runtime.MATMUL_PRECISIONS))
     args = parser.parse_args(argv)
-    for name, low in (("envs", 1), ("steps", 1), ("epochs", 2), ("batches_per_epoch", 1), ("batch_size", 1),
-                      ("seeds", 1), ("samples", 1), ("atlas_size", 1)):
-        if getattr(args, name) < low:
-            parser.error(f"--{name.replace('_', '-')}={getattr(args, name)} must be >= {low}")
+    cli.require_at_least(parser, args, {"envs": 1, "steps": 1, "epochs": 2, "batches_per_epoch": 1, "batch_size": 1,
+                                        "seeds": 1, "samples": 1, "atlas_size": 1})
     if not -1.0 <= args.alpha < 0.0:
         parser.error(f"--alpha={args.alpha} must be in [-1, 0): 0 is MLE, which always runs beside it")
-    args.argv = list(argv) if argv is not None else __import__("sys").argv[1:]
+    args.argv = list(argv) if argv is not None else sys.argv[1:]
     args.runtime = runtime.configure_jax(args.matmul_precision)
     os.makedirs(args.out, exist_ok=True)
     return run(args)

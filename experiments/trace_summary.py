@@ -1,4 +1,4 @@
-"""Where a compiled program's device time goes: one call traced with `jax.profiler`, summed per kernel.
+"""A compiled program's kernels: one call traced with `jax.profiler`, their time summed per kernel.
 
     summary = trace_call(lambda: run_chunk(carry), out_dir)
 
