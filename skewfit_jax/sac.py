@@ -196,22 +196,35 @@ class TanhGaussianPolicy(nn.Module):
         return mean, jnp.clip(log_std, self.log_std_min, self.log_std_max)
 
 
-class TwinQNetwork(nn.Module):
-    """(obs [..., O], goal [..., G], action [..., A]) -> Q values [..., 2]."""
+class QNetwork(nn.Module):
+    """(obs [..., O], goal [..., G], action [..., A]) -> one Q value [...]."""
 
     hidden_sizes: tuple[int, ...]
 
     @nn.compact
     def __call__(self, obs: jax.Array, goal: jax.Array, action: jax.Array) -> jax.Array:
-        inputs = jnp.concatenate([obs, goal, action], axis=-1)
-        q_values = []
-        for twin in range(2):
-            hidden = inputs
-            for layer, width in enumerate(self.hidden_sizes):
-                dense = _hidden_dense(width, name=f"q{twin}_hidden{layer}")
-                hidden = nn.relu(dense(hidden))
-            q_values.append(_output_dense(1, 3e-3, f"q{twin}_out")(hidden)[..., 0])
-        return jnp.stack(q_values, axis=-1)
+        hidden = jnp.concatenate([obs, goal, action], axis=-1)
+        for layer, width in enumerate(self.hidden_sizes):
+            hidden = nn.relu(_hidden_dense(width, name=f"hidden{layer}")(hidden))
+        return _output_dense(1, 3e-3, "out")(hidden)[..., 0]
+
+
+class TwinQNetwork(nn.Module):
+    """(obs [..., O], goal [..., G], action [..., A]) -> Q values [..., 2].
+
+    The twins are one `QNetwork` vmapped over a leading twin axis of its parameters
+    (params["twins"][layer]["kernel"] is [2, fan_in, width]): each layer of both twins
+    is one matrix product (the first a single product with the twins' kernels side by
+    side, the others batched over the twin axis), not two.
+    """
+
+    hidden_sizes: tuple[int, ...]
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, goal: jax.Array, action: jax.Array) -> jax.Array:
+        twins = nn.vmap(QNetwork, variable_axes={"params": 0}, split_rngs={"params": True},
+                        in_axes=None, out_axes=-1, axis_size=2)
+        return twins(self.hidden_sizes, name="twins")(obs, goal, action)
 
 
 def make_policy_network(config: SACConfig, action_dim: int) -> TanhGaussianPolicy:

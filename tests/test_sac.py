@@ -17,6 +17,7 @@ from skewfit_jax.sac import (
     SACConfig,
     init_sac,
     make_policy_network,
+    make_q_network,
     policy_action,
     sac_update,
     sac_update_block,
@@ -97,10 +98,51 @@ def test_shapes_and_default_architecture():
     assert policy["mean"]["kernel"].shape == (300, ACTION_DIM)
     assert policy["log_std"]["kernel"].shape == (300, ACTION_DIM)
     q = state.q_params["params"]
-    for twin in (0, 1):
-        assert q[f"q{twin}_hidden0"]["kernel"].shape == (OBS_DIM + GOAL_DIM + ACTION_DIM, 400)
-        assert q[f"q{twin}_out"]["kernel"].shape == (300, 1)
+    assert q["twins"]["hidden0"]["kernel"].shape == (2, OBS_DIM + GOAL_DIM + ACTION_DIM, 400)
+    assert q["twins"]["hidden1"]["kernel"].shape == (2, 400, 300)
+    assert q["twins"]["out"]["kernel"].shape == (2, 300, 1)
+    # The twins are initialised independently.
+    assert not np.allclose(q["twins"]["hidden0"]["kernel"][0], q["twins"]["hidden0"]["kernel"][1])
     assert state.log_alpha.shape == () and state.num_updates.dtype == jnp.int32
+
+
+def _twin_q_one_by_one(q_params, obs, goal, action):
+    """Reference for the fused twins: each twin's MLP evaluated on its own, layer by layer."""
+    twins = q_params["params"]["twins"]
+    layers = sorted((name for name in twins if name.startswith("hidden")), key=lambda n: int(n[6:]))
+    inputs = jnp.concatenate([obs, goal, action], axis=-1)
+    values = []
+    for twin in (0, 1):
+        hidden = inputs
+        for name in layers:
+            hidden = jax.nn.relu(hidden @ twins[name]["kernel"][twin] + twins[name]["bias"][twin])
+        values.append((hidden @ twins["out"]["kernel"][twin] + twins["out"]["bias"][twin])[..., 0])
+    return jnp.stack(values, axis=-1)
+
+
+def test_fused_twins_equal_two_separate_networks_values_and_gradients():
+    config = SACConfig(q_hidden_sizes=(64, 48))
+    state = init_sac(jax.random.key(3), OBS_DIM, GOAL_DIM, ACTION_DIM, config)
+    batch = random_batch(jax.random.key(4))
+    fused = make_q_network(config).apply
+
+    def loss(function, params, action):
+        return jnp.sum(jnp.sin(function(params, batch.obs, batch.goal, action)) * jnp.arange(1.0, 3.0))
+
+    values = fused(state.q_params, batch.obs, batch.goal, batch.action)
+    reference = _twin_q_one_by_one(state.q_params, batch.obs, batch.goal, batch.action)
+    assert values.shape == (BATCH, 2)
+    np.testing.assert_allclose(values, reference, rtol=1e-6, atol=1e-7)
+    fused_grads = jax.grad(lambda p, a: loss(fused, p, a), argnums=(0, 1))(state.q_params, batch.action)
+    reference_grads = jax.grad(lambda p, a: loss(_twin_q_one_by_one, p, a), argnums=(0, 1))(
+        state.q_params, batch.action)
+    leaves_close(fused_grads, reference_grads, rtol=1e-5, atol=1e-7)
+    # A change to twin 1's parameters moves twin 1 only.
+    twins = dict(state.q_params["params"]["twins"])
+    twins["hidden0"] = dict(twins["hidden0"], bias=twins["hidden0"]["bias"].at[1].add(1.0))
+    moved = fused({"params": {"twins": twins}}, batch.obs, batch.goal, batch.action)
+    np.testing.assert_array_equal(moved[:, 0], values[:, 0])
+    assert np.all(np.abs(moved[:, 1] - values[:, 1]) > 0)
 
 
 def test_update_shapes_and_counter():
@@ -230,12 +272,9 @@ def test_update_wires_discount_mask_and_entropy_flag():
 
 def _shift_twin_outputs(q_params, shifts):
     """Add shifts[i] to the output bias of twin i, so Q_i moves by exactly shifts[i]."""
-    inner = dict(q_params["params"])
-    for twin, shift in enumerate(shifts):
-        layer = dict(inner[f"q{twin}_out"])
-        layer["bias"] = layer["bias"] + shift
-        inner[f"q{twin}_out"] = layer
-    return {"params": inner}
+    twins = dict(q_params["params"]["twins"])
+    twins["out"] = dict(twins["out"], bias=twins["out"]["bias"] + jnp.asarray(shifts)[:, None])
+    return {"params": {"twins": twins}}
 
 
 def test_td_target_and_policy_loss_use_the_min_of_the_twins():
