@@ -89,6 +89,13 @@ class EnvConfig:
     control_period_s: simulated seconds per env step.
     physics_timestep_s: MuJoCo timestep; control_period_s / physics_timestep_s must be an
       integer, the number of physics substeps per env step.
+    solver_iterations: the Newton constraint solver's iteration limit per substep (MuJoCo's
+      opt.iterations; it stops earlier once converged).
+    line_search_iterations: the line search's iteration limit per solver iteration
+      (opt.ls_iterations). Under vmap every one of them runs (MJX's line search is a scan
+      whose finished iterations still compute both branches), so this limit is work done
+      on every substep; 4 and 8 give the same states to 7e-6 on these scenes
+      (docs/scenes.md, "Solver settings").
     action_scale_m: metres the hand target moves per step at |action| = 1.
     observation: "image" (uint8 frame) or "state" (sim_state ++ goal sim_state, float32).
     render_images: False skips rendering (images and goal images are all-zero uint8 of the
@@ -99,6 +106,8 @@ class EnvConfig:
     episode_length: int = 50
     control_period_s: float = 0.1
     physics_timestep_s: float = 0.02
+    solver_iterations: int = 4
+    line_search_iterations: int = 4
     action_scale_m: float = 0.02
     observation: str = "image"
     render_images: bool = True
@@ -116,6 +125,10 @@ class EnvConfig:
             raise ValueError(
                 f"control_period_s={self.control_period_s!r} / physics_timestep_s={self.physics_timestep_s!r} "
                 f"= {ratio:.6g}: must be an integer >= 1 (the number of physics substeps)")
+        for name in ("solver_iterations", "line_search_iterations"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not 1 <= value <= 100:
+                raise ValueError(f"{name}={value!r}: need an int in [1, 100]")
         if not 0.0 < self.action_scale_m <= 0.1:
             raise ValueError(f"action_scale_m={self.action_scale_m!r}: allowed range (0, 0.1]")
         if self.observation not in OBSERVATION_MODES:
@@ -160,6 +173,8 @@ class GoalEnv(abc.ABC):
         self.config = config
         self.mj_model = mujoco.MjModel.from_xml_string(self.scene_xml())
         self.mj_model.opt.timestep = config.physics_timestep_s
+        self.mj_model.opt.iterations = config.solver_iterations
+        self.mj_model.opt.ls_iterations = config.line_search_iterations
         self.mjx_model = mjx.put_model(self.mj_model)
         self.renderer = render_lib.make_renderer(self.mj_model, config.camera)
         qpos, ctrl = self.initial_qpos_ctrl()

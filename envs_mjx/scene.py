@@ -19,15 +19,15 @@ MARKER_RGBA = "0.05 0.1 0.35 1"
 ARM_RGBA = "0.7 0.15 0.15 1"  # a Sawyer-red forearm (Door's draw_arm)
 
 
-def option_xml(timestep: float, gravity: bool, iterations: int = 4, ls_iterations: int = 8,
-               impratio: float = 1.0) -> str:
+def option_xml(timestep: float, gravity: bool, impratio: float = 1.0) -> str:
     """MJCF <compiler> (angles in radians) and <option> blocks: implicitfast integrator
-    (implicit damping, stable stiff servos), few Newton iterations (small scenes converge fast).
+    (implicit damping, stable stiff servos), the Newton solver (its iteration limits come from
+    EnvConfig.solver_iterations and line_search_iterations, set on the model).
     impratio > 1 stiffens friction relative to normal contact (less creep of gripped objects)."""
     flag = "" if gravity else '<flag gravity="disable"/>'
     return ('<compiler angle="radian"/>'
             f'<option timestep="{timestep}" integrator="implicitfast" solver="Newton" '
-            f'iterations="{iterations}" ls_iterations="{ls_iterations}" impratio="{impratio}">{flag}</option>')
+            f'impratio="{impratio}">{flag}</option>')
 
 
 def proportional_action(position: jax.Array, target: jax.Array, action_scale: float) -> jax.Array:

@@ -2,6 +2,7 @@
 
     python -m experiments.bench_envs --out DIR [--tasks pusher door pickup]
         [--batch-sizes 1 64 1024 4096] [--steps 50] [--repeats 3] [--matmul-precision highest]
+        [--line-search-iterations 8 4]
 
 For each task and batch size E, times a jitted lax.scan of `steps` vmapped env.step calls
 (uniform random actions drawn inside the scan) on E envs, twice: with rendering (48x48
@@ -10,6 +11,8 @@ physics only). Reports compile time (trace + XLA compile of that scan), the medi
 `repeats` timed runs after one warm-up run, env steps/s = E * steps / time, and the share of
 step time spent rendering. No auto-reset is included (the learner begins episodes itself,
 once per episode). Default batch sizes: 1 64 1024 4096 on an accelerator, 1 8 64 on CPU.
+`--line-search-iterations` times each given limit of the solver's line search (EnvConfig's
+line_search_iterations; default: the task's own) as rows of their own, in one run.
 Writes DIR/bench_envs.json; prints progress. The persistent compilation cache is off unless
 --cache-dir is given (a cache hit would hide the compile time being measured).
 """
@@ -18,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import itertools
 import json
 import os
 import platform
@@ -74,6 +78,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--matmul-precision", default="highest", choices=runtime.MATMUL_PRECISIONS)
     parser.add_argument("--cache-dir", default=None, help="persistent compilation cache (off by default)")
+    parser.add_argument("--line-search-iterations", nargs="+", type=int, default=None, metavar="N",
+                        help="time each of these line-search limits (default: the task's own)")
     args = parser.parse_args(argv)
     for name in ("steps", "repeats"):
         if getattr(args, name) < 1:
@@ -98,17 +104,22 @@ def main(argv=None) -> dict:
         runtime=dict(matmul_precision=args.matmul_precision, compilation_cache_dir=args.cache_dir, **environment),
         results=[])
     path = os.path.join(args.out, "bench_envs.json")
-    for name in args.tasks:
-        env = TASKS[name]()
-        physics_env = TASKS[name](dataclasses.replace(env.config, render_images=False))
+    for name, line_search_iterations in itertools.product(args.tasks, args.line_search_iterations or [None]):
+        config = TASKS[name]().config
+        if line_search_iterations is not None:
+            config = dataclasses.replace(config, line_search_iterations=line_search_iterations)
+        env = TASKS[name](config)
+        physics_env = TASKS[name](dataclasses.replace(config, render_images=False))
         for batch_size in batch_sizes:
-            row = dict(task=name, batch_size=batch_size, n_substeps=env.config.n_substeps,
-                       physics_timestep_s=env.config.physics_timestep_s,
+            row = dict(task=name, batch_size=batch_size, n_substeps=config.n_substeps,
+                       physics_timestep_s=config.physics_timestep_s, solver_iterations=config.solver_iterations,
+                       line_search_iterations=config.line_search_iterations,
                        drawn_geoms=len(env.renderer.geom_ids))
+            tag = f"{name} E={batch_size} ls={config.line_search_iterations}"
             for label, which in (("physics", physics_env), ("physics_render", env)):
-                print(f"[bench_envs] {name} E={batch_size} {label}: compiling...", flush=True)
+                print(f"[bench_envs] {tag} {label}: compiling...", flush=True)
                 row[label] = time_configuration(which, batch_size, args.steps, args.repeats)
-                print(f"[bench_envs] {name} E={batch_size} {label}: compile {row[label]['compile_s']:.1f}s, "
+                print(f"[bench_envs] {tag} {label}: compile {row[label]['compile_s']:.1f}s, "
                       f"{row[label]['steps_per_s']:,.0f} env steps/s", flush=True)
             physics_time, total_time = row["physics"]["median_run_s"], row["physics_render"]["median_run_s"]
             row["render_share_of_step_time"] = max(total_time - physics_time, 0.0) / total_time

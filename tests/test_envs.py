@@ -104,10 +104,20 @@ def boundary_index(task: Task) -> int:
     ("physics_timestep_s", 0.03, "must be an integer"),
     ("observation", "pixels", "observation='pixels'"),
     ("action_scale_m", -0.02, "action_scale_m=-0.02"),
+    ("solver_iterations", 0, r"solver_iterations=0: need an int in \[1, 100\]"),
+    ("line_search_iterations", 4.0, r"line_search_iterations=4.0: need an int"),
 ])
 def test_config_validation_names_field_and_value(field, value, message):
     with pytest.raises(ValueError, match=message):
         pusher.PusherConfig(**{field: value})
+
+
+def test_solver_limits_reach_the_model():
+    env = pusher.PusherEnv(pusher.PusherConfig(solver_iterations=7, line_search_iterations=3))
+    assert (env.mj_model.opt.iterations, env.mj_model.opt.ls_iterations) == (7, 3)
+    assert (env.mjx_model.opt.iterations, env.mjx_model.opt.ls_iterations) == (7, 3)
+    default = pusher.PusherEnv()
+    assert (default.mj_model.opt.iterations, default.mj_model.opt.ls_iterations) == (4, 4)
 
 
 # ----- shapes, dtypes, determinism ---------------------------------------------------------
@@ -411,3 +421,28 @@ def test_door_arm_changes_the_images_and_not_the_physics():
             difference = np.abs(np.asarray(frames(jnp.asarray(moved)), int) - np.asarray(frames(jnp.asarray(qpos)), int))
             changed[name] = (difference.sum(-1) > 30).sum(axis=(1, 2)).mean()
         assert changed["arm"] > 1.3 * changed["plain"], (axis, changed)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["door", "pusher"])
+def test_line_search_limit_4_gives_the_states_of_8(name):
+    """The default line-search limit (4) against MuJoCo's usual 8 on random-action
+    rollouts: the same states to float rounding; a limit of 2 visibly differs, so the
+    comparison can fail."""
+    task = TASKS[name]
+    config = task.make_env().config
+    actions = jax.random.uniform(jax.random.PRNGKey(5), (4, 40, task.make_env().action_size), minval=-1.0, maxval=1.0)
+
+    def states(limit):
+        env = type(task.make_env())(dataclasses.replace(config, line_search_iterations=limit))
+
+        def roll(key, episode_actions):
+            def step(state, action):
+                state = env.step(state, action)
+                return state, state.sim_state
+            return jax.lax.scan(step, env.reset(key), episode_actions)[1]
+        return np.asarray(jax.jit(jax.vmap(roll))(jax.random.split(jax.random.PRNGKey(0), 4), actions))
+
+    reference = states(8)
+    np.testing.assert_allclose(states(4), reference, atol=1e-4)
+    assert np.abs(states(2) - reference).max() > 1e-3
