@@ -72,6 +72,7 @@ which have no density pass).
 
 from __future__ import annotations
 
+import functools
 from typing import Any, Callable, NamedTuple
 
 import jax
@@ -251,9 +252,29 @@ def advance_clock(spec: LearnerSpec, clock: Clock) -> Clock:
     )
 
 
-def _zeros_like_output(fn, *args):
-    """Zeros with the structure, shapes and dtypes of fn(*args) (traced abstractly only)."""
-    return jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(fn, *args))
+@functools.lru_cache(maxsize=64)
+def traced_once(fn: Callable) -> Callable:
+    """`jax.jit(fn)`, memoised on fn (two bound methods of one object are equal): every use
+    of an env's step or episode start in the chunk, exploration and evaluation alike, shares
+    one trace of it (a vmapped use batches that trace instead of tracing MJX again)."""
+    return jax.jit(fn)
+
+
+def _zeros_of(shapes):
+    return jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+
+
+def _phase_if(pred, phase, state, *args):
+    """`lax.cond(pred, phase, skip, state, *args)` for phase(state, *args) -> (state, metrics),
+    where skip keeps the state and gives zero metrics of phase's structure.
+
+    The phase is traced once: it is wrapped in `jax.jit`, whose trace cache serves both the
+    shape query for skip's zeros and the branch itself (a plain `jax.eval_shape` would trace
+    the whole phase a second time, which made up about half of the chunk's tracing).
+    """
+    phase = jax.jit(phase)
+    metric_shapes = jax.eval_shape(phase, state, *args)[1]
+    return jax.lax.cond(pred, phase, lambda s, *_: (s, _zeros_of(metric_shapes)), state, *args)
 
 
 # ----------------------------------------------------------------------------- 1. rollout
@@ -267,7 +288,7 @@ def run_episode(spec: LearnerSpec, run: RunState, clock: Clock, rng) -> tuple[Ru
     goal_key, step_key = jax.random.split(rng)
     goal_latents, goal_observations = exploration_goals(spec, run, clock, run.replay, goal_key, num_envs)
     # The env's own goal is irrelevant to the learner (it acts on latent goals): keep it.
-    env_state = jax.vmap(env.begin_episode)(run.env_state, run.env_state.goal)
+    env_state = jax.vmap(traced_once(env.begin_episode))(run.env_state, run.env_state.goal)
 
     def env_step(carry, inputs):
         env_state, buffer = carry
@@ -277,7 +298,7 @@ def run_episode(spec: LearnerSpec, run: RunState, clock: Clock, rng) -> tuple[Ru
         actions = policy_action(run.sac.policy_params, z_obs, goal_latents, key, False, spec.sac_config)
         buffer = replay_lib.add_step(buffer, observations, actions, z_obs, goal_latents, goal_observations,
                                      jnp.full((num_envs,), t == 0))
-        return (jax.vmap(env.step)(env_state, actions), buffer), None
+        return (jax.vmap(traced_once(env.step))(env_state, actions), buffer), None
 
     (env_state, buffer), _ = jax.lax.scan(
         env_step, (env_state, run.replay), (jnp.arange(config.episode_length),
@@ -345,11 +366,11 @@ def train_vae(spec: LearnerSpec, run: RunState, clock: Clock, rng, num_batches) 
 
     def train_batch(i, carry):
         model_state, sums = carry
-        model_state, metrics = model.train_step(model_state, observations[batch_indices[i]], batch_keys[i, 1])
+        model_state, metrics = train_step(model_state, observations[batch_indices[i]], batch_keys[i, 1])
         return model_state, jax.tree.map(jnp.add, sums, metrics)
 
-    metric_sums = _zeros_like_output(lambda m, b, k: model.train_step(m, b, k)[1], model_state,
-                                     observations[:config.vae_batch_size], rng)
+    train_step = jax.jit(model.train_step)  # one trace for the shape query and the loop body
+    metric_sums = _zeros_of(jax.eval_shape(train_step, model_state, observations[:config.vae_batch_size], rng)[1])
     model_state, metric_sums = jax.lax.fori_loop(0, num_batches, train_batch, (model_state, metric_sums))
     metrics = {name if name.startswith("vae_") else f"vae_{name}": value / jnp.maximum(num_batches, 1)
                for name, value in metric_sums.items()}
@@ -377,20 +398,9 @@ def iterate_run(spec: LearnerSpec, run: RunState, clock: Clock) -> tuple[RunStat
     run, rollout_metrics = rollout(spec, run.replace(rng=rng), clock, rollout_key)
     flags = phase_flags(spec, clock)
 
-    def skip_sac(r, c, k):
-        return r, _zeros_like_output(lambda r_, c_, k_: sac_phase(spec, r_, c_, k_)[1], r, c, k)
-
-    run, sac_metrics = jax.lax.cond(flags["sac"], lambda r, c, k: sac_phase(spec, r, c, k), skip_sac,
-                                    run, clock, sac_key)
-    num_batches = batches_due(spec, clock)
-
-    def vae(r, c, k, n):
-        return train_vae(spec, r, c, k, n)
-
-    def skip_vae(r, c, k, n):
-        return r, _zeros_like_output(lambda *a: train_vae(spec, *a)[1], r, c, k, n)
-
-    run, vae_metrics = jax.lax.cond(flags["vae"], vae, skip_vae, run, clock, vae_key, num_batches)
+    run, sac_metrics = _phase_if(flags["sac"], lambda r, c, k: sac_phase(spec, r, c, k), run, clock, sac_key)
+    run, vae_metrics = _phase_if(flags["vae"], lambda r, c, k, n: train_vae(spec, r, c, k, n),
+                                 run, clock, vae_key, batches_due(spec, clock))
     return run, {**rollout_metrics, **sac_metrics, **vae_metrics}
 
 
@@ -399,10 +409,7 @@ def iterate_all(spec: LearnerSpec, carry: LearnerCarry) -> tuple[LearnerCarry, t
     runs, metrics = over_runs(lambda run, clock: iterate_run(spec, run, clock))(carry.runs, carry.clock)
     flags = phase_flags(spec, carry.clock)
 
-    def skip_skew(runs):
-        return runs, _zeros_like_output(lambda r: skew_refresh(spec, r)[1], runs)
-
-    runs, skew_metrics = jax.lax.cond(flags["skew"], lambda r: skew_refresh(spec, r), skip_skew, runs)
+    runs, skew_metrics = _phase_if(flags["skew"], lambda r: skew_refresh(spec, r), runs)
     # After a VAE phase the cached weights are p̂^alpha exactly when that phase's refresh skewed.
     ready = jnp.where(flags["vae"], flags["skew"], runs.skew.ready)
     runs = runs.replace(skew=runs.skew.replace(ready=ready))
@@ -464,12 +471,12 @@ def evaluation_episode(spec: LearnerSpec, model_state, policy_params, env_state,
     from the episode's start to its end when `record`, else None)."""
     model, env = spec.model, spec.env
     z_goal = model.encode(model_state, goals.image)
-    env_state = jax.vmap(env.begin_episode)(env_state, goals)
+    env_state = jax.vmap(traced_once(env.begin_episode))(env_state, goals)
 
     def env_step(env_state, _):
         z_obs = model.encode(model_state, env_state.obs)
         actions = policy_action(policy_params, z_obs, z_goal, None, True, spec.sac_config)
-        next_state = jax.vmap(env.step)(env_state, actions)
+        next_state = jax.vmap(traced_once(env.step))(env_state, actions)
         return next_state, (next_state.obs if record else None)
 
     first_obs = env_state.obs
@@ -553,10 +560,7 @@ def run_chunk(spec: LearnerSpec, carry: LearnerCarry) -> tuple[LearnerCarry, Chu
     evaluated = carry.clock.env_steps >= spec.config.pre_collection_env_steps
     snapshot = over_runs(lambda run, _: policy_snapshot(spec, run))(carry.runs, carry.clock)
 
-    def skip(c):
-        return c, _zeros_like_output(lambda c_: evaluate_all(spec, c_)[1], c)
-
-    carry, evaluation = jax.lax.cond(evaluated, lambda c: evaluate_all(spec, c), skip, carry)
+    carry, evaluation = _phase_if(evaluated, lambda c: evaluate_all(spec, c), carry)
     return carry, ChunkOutputs(iteration_metrics=metrics, phase_flags=flags, evaluation=evaluation,
                                evaluated=evaluated, clock=carry.clock, snapshot=snapshot)
 
