@@ -129,6 +129,31 @@ def test_fused_step_runs_under_jit_vmap_over_alphas_and_seeds(trainer, one_chunk
     np.testing.assert_array_equal(np.asarray(carry.runs.sac.num_updates), np.full(grid, 400))
 
 
+def test_the_chunk_traces_each_phase_and_the_env_step_once(monkeypatch):
+    """Skipped phases take their zero metrics from the phase's own trace, and exploration
+    and evaluation share one trace of the env's step: tracing is most of a warm start."""
+    from skewfit_jax import sac
+
+    counts = {"step": 0, "begin_episode": 0, "sac_update": 0}
+    env = PointMassEnv()
+
+    def counting(name, function):
+        def wrapper(*args, **kwargs):
+            counts[name] += 1
+            return function(*args, **kwargs)
+        return wrapper
+
+    env.step, env.begin_episode = counting("step", env.step), counting("begin_episode", env.begin_episode)
+    monkeypatch.setattr(sac, "sac_update", counting("sac_update", sac.sac_update))
+    trainer = learner.make_train(pointmass_config(), env, observation_models.make_state_observation_model(),
+                                 SACConfig(policy_hidden_sizes=(8,), q_hidden_sizes=(8,)),
+                                 env.eval_goal_set(jax.random.PRNGKey(7), 64), ALPHAS)
+    carry = trainer.init(jax.random.PRNGKey(0), 1)
+    counts.update(step=0, begin_episode=0, sac_update=0)  # init traces reset, not step
+    jax.make_jaxpr(trainer.run_chunk)(carry)
+    assert counts == {"step": 1, "begin_episode": 1, "sac_update": 1}, counts
+
+
 def test_alpha_is_the_only_difference_until_skewing_starts(one_chunk):
     _, outputs = one_chunk
     metrics = outputs.iteration_metrics
