@@ -15,7 +15,8 @@ steady state of a long run: SAC updates from the first step (min_env_steps_befor
 batches, latent refresh of all 100K slots and a density pass over them every epoch: the
 buffer starts with every slot counted as written, `--empty-buffer` turns that off).
 One chunk = one iteration + one evaluation (10 deterministic episodes), as in training.
-Reports compile time (lower + compile of the chunk), the median of `--chunks` timed chunks
+Reports compile time (lower + compile of the chunk; `trace_and_lower_s` is its first part, the
+Python tracing and lowering to StableHLO, which a warm compilation cache does not save), the median of `--chunks` timed chunks
 after one warm-up chunk, env steps/s = 500 · A · S / t and SAC updates/s = 1000 · A · S / t
 (summed over the A · S runs; the density pass runs for the alpha != 0 runs only). `--phases` then times each phase alone (`Trainer.phases`:
 rollout, sac, vae, refresh, density, evaluate; refresh and density are parts of vae),
@@ -68,7 +69,9 @@ def bench_one(task_name: str, num_seeds: int, num_chunks: int, num_envs: int | N
         carry = carry.replace(runs=carry.runs.replace(replay=replay.replace(
             steps_written=jnp.full_like(replay.steps_written, trainer.replay_config.capacity_per_env))))
     start = time.perf_counter()
-    run_chunk = trainer.run_chunk.lower(carry).compile()
+    lowered = trainer.run_chunk.lower(carry)
+    lower_s = time.perf_counter() - start
+    run_chunk = lowered.compile()
     compile_s = time.perf_counter() - start
     carry, outputs = run_chunk(carry)  # warm-up
     jax.block_until_ready(outputs.evaluation)
@@ -100,7 +103,7 @@ def bench_one(task_name: str, num_seeds: int, num_chunks: int, num_envs: int | N
             "vae_conv_implementation": conv_implementation,
             "env_steps_per_chunk_per_run": steps, "sac_updates_per_chunk_per_run": updates,
             "sac_batch_size": config.sac_batch_size, "vae_batches_per_chunk": config.vae_schedule.skew_batches,
-            "replay_capacity": config.replay_capacity, "full_buffer": full_buffer, "compile_s": compile_s, "chunk_s": times,
+            "replay_capacity": config.replay_capacity, "full_buffer": full_buffer, "compile_s": compile_s, "trace_and_lower_s": lower_s, "chunk_s": times,
             "median_chunk_s": median, "env_steps_per_s": steps * num_runs / median,
             "sac_updates_per_s": updates * num_runs / median, "phases": phase_times, "trace": trace}
 
@@ -164,7 +167,7 @@ def main(argv=None) -> dict:
                            os.path.join(args.out, f"trace_{conv_implementation}_S{num_seeds}") if args.trace else None)
         results.append(result)
         print(f"[bench_learner] {args.task} convs={conv_implementation} alphas={args.alpha} S={num_seeds} "
-              f"E={result['num_envs']}: compile {result['compile_s']:.1f}s, chunk "
+              f"E={result['num_envs']}: compile {result['compile_s']:.1f}s (trace + lower {result['trace_and_lower_s']:.1f}s), chunk "
               f"{result['median_chunk_s']:.2f}s (median of {args.chunks}) -> {result['env_steps_per_s']:,.0f} env "
               f"steps/s, {result['sac_updates_per_s']:,.0f} SAC updates/s (batch {result['sac_batch_size']})",
               flush=True)
