@@ -253,11 +253,21 @@ def advance_clock(spec: LearnerSpec, clock: Clock) -> Clock:
 
 
 @functools.lru_cache(maxsize=64)
+def _jit_memoised(fn: Callable) -> Callable:
+    return jax.jit(fn)
+
+
 def traced_once(fn: Callable) -> Callable:
     """`jax.jit(fn)`, memoised on fn (two bound methods of one object are equal): every use
     of an env's step or episode start in the chunk, exploration and evaluation alike, shares
-    one trace of it (a vmapped use batches that trace instead of tracing MJX again)."""
-    return jax.jit(fn)
+    one trace of it (a vmapped use batches that trace instead of tracing MJX again). An env
+    that is not hashable (a dataclass with eq and no hash) gets a fresh jit per use: the
+    same program, traced once per use as before."""
+    try:
+        hash(fn)
+    except TypeError:
+        return jax.jit(fn)
+    return _jit_memoised(fn)
 
 
 def _zeros_of(shapes):

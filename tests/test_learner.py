@@ -154,6 +154,23 @@ def test_the_chunk_traces_each_phase_and_the_env_step_once(monkeypatch):
     assert counts == {"step": 1, "begin_episode": 1, "sac_update": 1}, counts
 
 
+def test_traced_once_shares_one_jit_per_method_and_accepts_unhashable_owners():
+    class Hashable:
+        def double(self, x):
+            return 2 * x
+
+    class Unhashable(Hashable):
+        __hash__ = None
+
+        def __eq__(self, other):
+            return isinstance(other, Unhashable)
+
+    owner = Hashable()
+    assert learner.traced_once(owner.double) is learner.traced_once(owner.double)
+    assert learner.traced_once(owner.double) is not learner.traced_once(Hashable().double)
+    np.testing.assert_array_equal(learner.traced_once(Unhashable().double)(jnp.arange(3)), [0, 2, 4])
+
+
 def test_alpha_is_the_only_difference_until_skewing_starts(one_chunk):
     _, outputs = one_chunk
     metrics = outputs.iteration_metrics
