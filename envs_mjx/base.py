@@ -81,6 +81,9 @@ class GoalEnvState:
     rng: jax.Array
 
 
+SOLVER_LIMIT_RANGE: tuple[int, int] = (1, 100)  # allowed solver_iterations / line_search_iterations
+
+
 @dataclasses.dataclass(frozen=True)
 class EnvConfig:
     """Static settings shared by the tasks; each task subclasses it with the paper's defaults.
@@ -127,8 +130,9 @@ class EnvConfig:
                 f"= {ratio:.6g}: must be an integer >= 1 (the number of physics substeps)")
         for name in ("solver_iterations", "line_search_iterations"):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not 1 <= value <= 100:
-                raise ValueError(f"{name}={value!r}: need an int in [1, 100]")
+            low, high = SOLVER_LIMIT_RANGE
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not low <= value <= high:
+                raise ValueError(f"{name}={value!r}: need an int in [{low}, {high}]")
         if not 0.0 < self.action_scale_m <= 0.1:
             raise ValueError(f"action_scale_m={self.action_scale_m!r}: allowed range (0, 0.1]")
         if self.observation not in OBSERVATION_MODES:

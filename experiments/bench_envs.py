@@ -33,7 +33,8 @@ import jax
 from envs_mjx import door, pickup, pusher
 from skewfit_jax import runtime
 
-TASKS = {"pusher": pusher.PusherEnv, "door": door.DoorEnv, "pickup": pickup.PickupEnv}
+TASKS = {"pusher": (pusher.PusherEnv, pusher.PusherConfig), "door": (door.DoorEnv, door.DoorConfig),
+         "pickup": (pickup.PickupEnv, pickup.PickupConfig)}
 
 
 def make_stepper(env, batch_size: int, num_steps: int):
@@ -105,11 +106,11 @@ def main(argv=None) -> dict:
         results=[])
     path = os.path.join(args.out, "bench_envs.json")
     for name, line_search_iterations in itertools.product(args.tasks, args.line_search_iterations or [None]):
-        config = TASKS[name]().config
-        if line_search_iterations is not None:
-            config = dataclasses.replace(config, line_search_iterations=line_search_iterations)
-        env = TASKS[name](config)
-        physics_env = TASKS[name](dataclasses.replace(config, render_images=False))
+        env_class, config_class = TASKS[name]
+        config = config_class() if line_search_iterations is None else config_class(
+            line_search_iterations=line_search_iterations)
+        env = env_class(config)
+        physics_env = env_class(dataclasses.replace(config, render_images=False))
         for batch_size in batch_sizes:
             row = dict(task=name, batch_size=batch_size, n_substeps=config.n_substeps,
                        physics_timestep_s=config.physics_timestep_s, solver_iterations=config.solver_iterations,

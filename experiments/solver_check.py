@@ -19,13 +19,13 @@ DIR/solver_check.json and prints one line per setting.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 
 import jax
 import numpy as np
 
+from envs_mjx.base import SOLVER_LIMIT_RANGE
 from experiments import cli
 from skewfit_jax import runtime
 
@@ -83,9 +83,9 @@ def check_task(task: str, reference: tuple[int, int], settings: list[tuple[int, 
         print(f"[solver_check] {task} {setting[0]},{setting[1]} against {reference[0]},{reference[1]}: one-step error "
               f"max {max(row['one_step_error']):.2g}, divergence max {max(row['divergence']):.2g} "
               f"(per dim {', '.join(f'{v:.2g}' for v in row['divergence'])})", flush=True)
-    config = dataclasses.asdict(reference_env.config)
-    return {"task": task, "n_substeps": reference_env.config.n_substeps,
-            "physics_timestep_s": config["physics_timestep_s"], "sim_state_size": int(reference_next.shape[-1]),
+    config = reference_env.config
+    return {"task": task, "n_substeps": config.n_substeps,
+            "physics_timestep_s": config.physics_timestep_s, "sim_state_size": int(reference_next.shape[-1]),
             "reference": {"solver_iterations": reference[0], "line_search_iterations": reference[1]}, "rows": rows}
 
 
@@ -108,10 +108,11 @@ def main(argv=None) -> dict:
     parser = build_parser()
     args = parser.parse_args(argv)
     cli.require_at_least(parser, args, {"envs": 1, "steps": 1})
+    low, high = SOLVER_LIMIT_RANGE
     for setting in [args.reference, *args.settings]:
         for name, value in zip(("solver_iterations", "line_search_iterations"), setting):
-            if not 1 <= value <= 100:
-                parser.error(f"{name}={value} (in --reference / --settings): allowed range [1, 100]")
+            if not low <= value <= high:
+                parser.error(f"{name}={value} (in --reference / --settings): allowed range [{low}, {high}]")
     settings = runtime.configure_jax(args.matmul_precision)
     os.makedirs(args.out, exist_ok=True)
     report = {"envs": args.envs, "steps": args.steps, "seed": args.seed, "runtime": settings, "tasks": []}

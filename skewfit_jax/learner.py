@@ -374,12 +374,13 @@ def train_vae(spec: LearnerSpec, run: RunState, clock: Clock, rng, num_batches) 
     batch_keys = jax.vmap(lambda i: jax.random.split(jax.random.fold_in(rng, i)))(jnp.arange(max_batches))
     batch_indices = skew.sample_index_blocks(batch_keys[:, 0], cdf, config.vae_batch_size)  # [max, B]
 
+    train_step = jax.jit(model.train_step)  # one trace for the shape query and the loop body
+
     def train_batch(i, carry):
         model_state, sums = carry
         model_state, metrics = train_step(model_state, observations[batch_indices[i]], batch_keys[i, 1])
         return model_state, jax.tree.map(jnp.add, sums, metrics)
 
-    train_step = jax.jit(model.train_step)  # one trace for the shape query and the loop body
     metric_sums = _zeros_of(jax.eval_shape(train_step, model_state, observations[:config.vae_batch_size], rng)[1])
     model_state, metric_sums = jax.lax.fori_loop(0, num_batches, train_batch, (model_state, metric_sums))
     metrics = {name if name.startswith("vae_") else f"vae_{name}": value / jnp.maximum(num_batches, 1)
