@@ -102,6 +102,17 @@ def valid_cell_mask(cells: int = ENTROPY_GRID_CELLS) -> np.ndarray:
     return ~(in_block_1d[:, None] & in_block_1d[None, :]).reshape(-1)
 
 
+def valid_cell_centres(cells: int) -> tuple[np.ndarray, np.ndarray]:
+    """The centres of the valid cells of a cells x cells grid over [-1, 1]^2 (cells divisible
+    by 4) and their ids (`grid_cell_ids`, row-major x, y): ([n, 2] float32, [n] int32)."""
+    if not isinstance(cells, (int, np.integer)) or isinstance(cells, bool) or cells < 4 or cells % 4:
+        raise ValueError(f"cells={cells!r} must be an int >= 4 divisible by 4 (the block edges fall on cell borders)")
+    ids = np.flatnonzero(valid_cell_mask(cells)).astype(np.int32)
+    width = 2.0 * OUTER_HALF_WIDTH / cells
+    centres = np.stack([ids // cells, ids % cells], axis=-1) * width - OUTER_HALF_WIDTH + width / 2
+    return centres.astype(np.float32), ids
+
+
 def max_grid_entropy(cells: int = ENTROPY_GRID_CELLS) -> float:
     """ln(number of valid cells): the entropy of the uniform distribution on the grid (ln 2700 for 60)."""
     return math.log(int(valid_cell_mask(cells).sum()))

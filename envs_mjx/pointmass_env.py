@@ -38,6 +38,7 @@ import math
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from envs_mjx import pointmass
 from envs_mjx.base import Goal, GoalEnvState, GoalSource
@@ -130,6 +131,13 @@ class PointMassEnv:
         if not isinstance(num_goals, int) or num_goals < 1:
             raise ValueError(f"num_goals={num_goals!r} must be an int >= 1")
         return self.goal_at(pointmass.sample_uniform_valid(rng, num_goals))
+
+    def goal_grid(self, cells: int) -> tuple[Goal, np.ndarray]:
+        """A goal at the centre of every valid cell of a cells x cells grid over the arena
+        (leaves [n, 2]) and the cells' ids ([n], `pointmass.grid_cell_ids`): the goals of a
+        per-location heat map of the final distance (paper Fig. 9b)."""
+        centres, ids = pointmass.valid_cell_centres(cells)
+        return self.goal_at(centres), ids
 
     # ----- episodes ------------------------------------------------------------------------
     def _metrics(self, position: jax.Array, goal: Goal) -> dict[str, jax.Array]:

@@ -1,7 +1,7 @@
 """Evaluate the policies of a run folder from its exports, on any machine.
 
     python -m experiments.evaluate RUN_DIR [--checkpoint CHUNK] [--episodes N]
-                                   [--goals eval|uniform] [--video] [--out DIR]
+                                   [--goals eval|uniform|grid] [--grid-cells 20] [--video] [--out DIR]
 
 Loads every run's policy and VAE from RUN_DIR/exports (written before each evaluation; a run
 trained on a GPU evaluates on a CPU) and the task's settings from RUN_DIR/args.json.
@@ -16,6 +16,10 @@ trained on a GPU evaluates on a CPU) and the task's settings from RUN_DIR/args.j
 - With --episodes N: N episodes per run from fresh envs, towards the first N goals of
   the task's evaluation set (cycled) or, with --goals uniform, goals drawn from the
   task's goal space.
+- With --goals grid (tasks whose env has a `goal_grid`: the point-mass): one episode per
+  valid cell of a --grid-cells x --grid-cells grid over the arena, towards the cell's
+  centre, from fresh envs; heatmap.npz holds the final distance per run and cell (NaN
+  outside the valid set) and heatmap.png draws its mean over seeds per alpha (paper Fig. 9b).
 
 Writes metrics.json (means and per-episode values per run) and, with --video, one video
 per run (`experiments.videos`) to --out (default RUN_DIR/evaluations/<chunk>_<goals>_<N>).
@@ -29,7 +33,7 @@ import json
 import os
 import sys
 
-GOAL_CHOICES = ("eval", "uniform")
+GOAL_CHOICES = ("eval", "uniform", "grid")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -41,7 +45,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=None, metavar="N",
                    help="N episodes per run from fresh envs (default: repeat the run's own evaluation)")
     p.add_argument("--goals", choices=GOAL_CHOICES, default="eval",
-                   help="eval: the task's evaluation goals; uniform: goals drawn from the task's goal space")
+                   help="eval: the task's evaluation goals; uniform: goals drawn from the task's goal space; "
+                        "grid: a goal at the centre of every valid cell of a grid (point-mass: Fig. 9b)")
+    p.add_argument("--grid-cells", type=int, default=20, metavar="N",
+                   help="cells per side of the --goals grid grid (divisible by 4, 4..100; default 20)")
     p.add_argument("--video", action="store_true", help="also write one video per run")
     p.add_argument("--video-episodes", type=int, default=2, metavar="K", help="episodes per video (2)")
     p.add_argument("--seed", type=int, default=0, help="PRNG seed of the fresh envs and uniform goals")
@@ -64,6 +71,10 @@ def parse_args(argv=None) -> tuple[argparse.Namespace, argparse.Namespace]:
         parser.error(f"--episodes={args.episodes} must be >= 1")
     if args.episodes is None and args.goals == "uniform":
         parser.error("--goals uniform needs --episodes N (the run's own evaluation uses its evaluation goals)")
+    if args.goals == "grid" and args.episodes is not None:
+        parser.error(f"--episodes={args.episodes} with --goals grid: the grid sets the episodes (one per valid cell)")
+    if not (4 <= args.grid_cells <= 100 and args.grid_cells % 4 == 0):
+        parser.error(f"--grid-cells={args.grid_cells} must be divisible by 4 and in [4, 100]")
     if args.video_episodes < 1:
         parser.error(f"--video-episodes={args.video_episodes} must be >= 1")
     if not os.path.isdir(os.path.join(args.run_dir, "exports")):
@@ -96,25 +107,36 @@ def main(argv=None) -> dict:
     import jax
     import numpy as np
 
-    from experiments import host_loop, policy_export, videos
+    from experiments import host_loop, plots, policy_export, videos
     from experiments.run_folder import read_rows
     from envs_mjx.base import index_goal
     from skewfit_jax import runtime
 
     runtime.configure_jax(saved.matmul_precision)
     task = importlib.import_module(f"experiments.{saved.task}").build_task(saved)
+    if args.goals == "grid" and not hasattr(task.env, "goal_grid"):
+        raise SystemExit(f"--goals grid: the {saved.task} env has no goal grid (only the point-mass has one)")
     alphas = [float(a) for a in saved.alpha]
     trainer = host_loop.make_trainer(task, alphas)
     snapshots, metadata, chunk = policy_export.load_export(args.run_dir, trainer, saved.seeds, args.checkpoint)
     tag = f"[evaluate {saved.task}]"
     mode = "run" if args.episodes is None else str(args.episodes)
-    out = args.out or os.path.join(args.run_dir, "evaluations", f"{chunk:06d}_{args.goals}_{mode}")
-    if os.path.isdir(out) and os.listdir(out):
-        raise SystemExit(f"{out} already holds an evaluation: pass --out")
     print(f"{tag} export after chunk {chunk} ({metadata['env_steps']} env steps per run), "
           f"{len(alphas)} alphas x {saved.seeds} seeds, backend {jax.default_backend()}", flush=True)
 
-    if args.episodes is None:
+    mode = f"{args.grid_cells}x{args.grid_cells}" if args.goals == "grid" else mode
+    out = args.out or os.path.join(args.run_dir, "evaluations", f"{chunk:06d}_{args.goals}_{mode}")
+    if os.path.isdir(out) and os.listdir(out):
+        raise SystemExit(f"{out} already holds an evaluation: pass --out")
+    cell_ids = None
+    if args.goals == "grid":
+        goals, cell_ids = task.env.goal_grid(args.grid_cells)
+        env_keys = jax.random.split(jax.random.PRNGKey(args.seed), len(cell_ids))
+        per_episode, frames = trainer.run_policy(snapshots, env_keys, goals, args.video)
+        goal_images = np.broadcast_to(np.asarray(goals.image), (len(alphas), saved.seeds) + goals.image.shape)
+        means = {k: np.asarray(v).mean(axis=-1) for k, v in per_episode.items()}
+        comparison = None
+    elif args.episodes is None:
         means, per_episode, frames, goal_images = trainer.evaluate_snapshots(
             snapshots, np.int32(metadata["evaluation_index"]), args.video)
         means = {k: np.asarray(v) for k, v in means.items()}
@@ -143,7 +165,8 @@ def main(argv=None) -> dict:
     headline = task.headline_metric
     result = {
         "run_dir": args.run_dir, "task": saved.task, "chunk": chunk, "env_steps": metadata["env_steps"],
-        "goals": args.goals, "episodes": args.episodes, "alphas": alphas, "seeds": saved.seeds,
+        "goals": args.goals, "episodes": args.episodes,
+        "grid_cells": args.grid_cells if cell_ids is not None else None, "alphas": alphas, "seeds": saved.seeds,
         "backend": jax.default_backend(), "headline_metric": headline, "comparison": comparison,
         "means": {name: {f"{alpha:g}": np.asarray(values)[a].tolist() for a, alpha in enumerate(alphas)}
                   for name, values in means.items()},
@@ -155,6 +178,12 @@ def main(argv=None) -> dict:
     for a, alpha in enumerate(alphas):
         values = np.asarray(means[headline])[a]
         print(f"{tag} α={alpha:g}: {headline} {values.mean():.4f}±{values.std():.4f} over {saved.seeds} seeds", flush=True)
+    if cell_ids is not None:
+        path = os.path.join(out, "heatmap.npz")
+        plots.save_goal_heatmap(path, np.asarray(per_episode[headline]), cell_ids, args.grid_cells, headline, alphas,
+                                metadata["env_steps"])
+        print(f"{tag} heat map of {headline} over {len(cell_ids)} goal cells -> "
+              f"{plots.plot_goal_heatmap_file(path, os.path.join(out, 'heatmap.png'))}", flush=True)
     if args.video:
         if not host_loop.observations_are_images(task.model):
             raise SystemExit(f"--video: the observations of {saved.task} are states, not images")

@@ -13,8 +13,9 @@ chunks the host only logs, plots and checkpoints. Writes to --out DIR:
                        chunk's mean training and exploration metrics (train/...)
     summary.json       final metrics per alpha and seed, wall and compile time, configs,
                        the protocol's settings, the runtime (precision, devices, versions)
-    learning_curve.png, eval_metrics.png, goal_samples.png (+ .npy), exploration_pickups.png
-                       (`experiments.plots`)
+    learning_curve.png, eval_metrics.png, goal_samples.png (+ .npy), exploration_pickups.png,
+                       reached_goals.png (+ .npz: image tasks, the final evaluation's goals and
+                       the frames its episodes ended in) (`experiments.plots`)
     videos/            image tasks: `<chunk>/alpha=<a>_seed=<s>.mp4`, the first --video-episodes
                        episodes of that evaluation (goal | observation), every --video-every
                        evaluations, and `final/` (`experiments.videos`)
@@ -154,18 +155,19 @@ def goal_grid(samples: np.ndarray, columns: int = 4) -> np.ndarray:
 
 
 def write_evaluation_videos(trainer, snapshots, evaluation_index: int, folder: str, episodes: int,
-                            metric: str, writers, env_steps: int) -> list[str]:
+                            metric: str, writers, env_steps: int) -> tuple[list[str], dict]:
     """Repeat evaluation `evaluation_index` from the snapshots with its frames recorded, write
     one video per run of its first `episodes` episodes, and an image of each run's first
-    episode to TensorBoard; returns the video paths."""
-    _, per_episode, frames, goals = trainer.evaluate_snapshots(snapshots, np.int32(evaluation_index), True)
-    frames, goals = np.asarray(frames)[:, :, :episodes], np.asarray(goals)[:, :, :episodes]
-    final = np.asarray(per_episode[metric])[:, :, :episodes]
+    episode to TensorBoard. Returns the video paths and, for every episode of the evaluation,
+    {"goals", "final_frames": [A, S, n, *O] uint8, "final_metric": [A, S, n]}."""
+    _, per_episode, all_frames, all_goals = trainer.evaluate_snapshots(snapshots, np.int32(evaluation_index), True)
+    all_frames, all_goals, all_final = np.asarray(all_frames), np.asarray(all_goals), np.asarray(per_episode[metric])
+    frames, goals, final = all_frames[:, :, :episodes], all_goals[:, :, :episodes], all_final[:, :, :episodes]
     paths = videos.write_run_videos(folder, frames, goals, final, metric, trainer.alphas)
     for a in range(frames.shape[0]):
         for s in range(frames.shape[1]):
             writers.image(a, s, "evaluation_episode", videos.frame_strip(frames[a, s, 0], goals[a, s, 0]), env_steps)
-    return paths
+    return paths, {"goals": all_goals, "final_frames": all_frames[:, :, :, -1], "final_metric": all_final}
 
 
 def signal_name(signum: int) -> str:
@@ -433,8 +435,12 @@ def _run(task: Task, args, settings: dict, stop: StopSignals) -> dict:
     final_env_steps = rows[-1]["env_steps"] if rows else 0
     if make_videos:
         if last_snapshot is not None:
-            write_evaluation_videos(trainer, last_snapshot[0], last_snapshot[1], os.path.join(out, "videos", "final"),
-                                    video_episodes, task.headline_metric, writers, last_snapshot[2])
+            _, reached = write_evaluation_videos(trainer, last_snapshot[0], last_snapshot[1],
+                                                 os.path.join(out, "videos", "final"), video_episodes,
+                                                 task.headline_metric, writers, last_snapshot[2])
+            plots.save_reached_goals(os.path.join(out, "reached_goals.npz"), **reached,
+                                     metric_name=task.headline_metric, alphas=alphas, env_steps=last_snapshot[2])
+            plots.plot_reached_goals_file(os.path.join(out, "reached_goals.npz"), os.path.join(out, "reached_goals.png"))
         for a in range(len(alphas)):
             for s in range(num_seeds):
                 writers.image(a, s, "goal_samples", goal_grid(np.asarray(samples)[a, s]), final_env_steps)

@@ -12,6 +12,11 @@ trailing mean over the evaluations of the last 25 epochs) and says so in the tit
 
 The task is read from the metric names, so partial runs without a summary.json draw too;
 a `run.json` beside the metrics (card, date, commit, command, protocol) goes into the title.
+A run folder with goal_samples.npz / reached_goals.npz (`compact_run` keeps them) also
+gets `<folder>_goal_samples.png` and `<folder>_reached_goals.png` (Figs. 11-13: the goals
+each method proposes at the end, and goals over the frames the final evaluation reached);
+one with heatmap.npz (the newest `experiments.evaluate --goals grid` of the run) gets
+`<folder>_heatmap.png` (Fig. 9b).
 A sub-folder written by `experiments.offline_vae` (offline_vae.json and prior_samples.npz:
 Fig. 8) is drawn again by that module's `redraw`.
 """
@@ -19,8 +24,10 @@ Fig. 8) is drawn again by that module's `redraw`.
 from __future__ import annotations
 
 import argparse
+import glob
 import json
 import os
+import shutil
 
 import numpy as np
 
@@ -121,6 +128,28 @@ def plot_run(folder: str, out_path: str, smooth_epochs: int = 0) -> dict:
     return {"task": task, "metric": metric, "figure": out_path}
 
 
+def plot_goal_images(folder: str, out: str, name: str) -> list[str]:
+    """The image figures of a run folder that holds them: `<name>_goal_samples.png` from
+    goal_samples.npz (the goals each method proposes at the end; Figs. 11-13),
+    `<name>_reached_goals.png` from reached_goals.npz (goal over the last frame; Figs.
+    11-13) and `<name>_heatmap.png` from heatmap.npz (`experiments.evaluate --goals grid`;
+    Fig. 9b)."""
+    from experiments import plots
+
+    figures = []
+    if os.path.isfile(os.path.join(folder, "goal_samples.npz")):
+        with np.load(os.path.join(folder, "goal_samples.npz")) as data:
+            figures.append(os.path.join(out, f"{name}_goal_samples.png"))
+            plots.plot_image_goal_samples(figures[-1], data["samples"], data["alphas"].tolist())
+    if os.path.isfile(os.path.join(folder, "reached_goals.npz")):
+        figures.append(plots.plot_reached_goals_file(os.path.join(folder, "reached_goals.npz"),
+                                                     os.path.join(out, f"{name}_reached_goals.png")))
+    if os.path.isfile(os.path.join(folder, "heatmap.npz")):
+        figures.append(plots.plot_goal_heatmap_file(os.path.join(folder, "heatmap.npz"),
+                                                    os.path.join(out, f"{name}_heatmap.png")))
+    return figures
+
+
 def compact_run(run_dir: str, dest: str, info: dict) -> None:
     """Copy a run folder's metrics into `dest` without the per-chunk training diagnostics
     (evaluation and exploration metrics stay), plus summary.json if present and `info` as
@@ -136,6 +165,18 @@ def compact_run(run_dir: str, dest: str, info: dict) -> None:
         if os.path.isfile(os.path.join(run_dir, name)):
             with open(os.path.join(run_dir, name)) as f, open(os.path.join(dest, name), "w") as g:
                 g.write(f.read())
+    heatmaps = sorted(glob.glob(os.path.join(run_dir, "evaluations", "*_grid_*", "heatmap.npz")))
+    if heatmaps:  # the newest grid evaluation (Fig. 9b)
+        shutil.copyfile(heatmaps[-1], os.path.join(dest, "heatmap.npz"))
+    if os.path.isfile(os.path.join(run_dir, "reached_goals.npz")):
+        shutil.copyfile(os.path.join(run_dir, "reached_goals.npz"), os.path.join(dest, "reached_goals.npz"))
+    if os.path.isfile(os.path.join(run_dir, "goal_samples.npy")) and os.path.isfile(os.path.join(run_dir, "summary.json")):
+        samples = np.load(os.path.join(run_dir, "goal_samples.npy"))
+        if samples.ndim == 6 and samples.dtype == np.uint8:  # decoded image goals [A, S, n, H, W, 3]
+            with open(os.path.join(run_dir, "summary.json")) as f:
+                alphas = json.load(f)["alphas"]
+            np.savez_compressed(os.path.join(dest, "goal_samples.npz"), samples=samples,
+                                alphas=np.asarray(alphas, np.float32))
     with open(os.path.join(dest, "run.json"), "w") as f:
         json.dump(info, f, indent=2)
 
@@ -160,6 +201,10 @@ def main(argv=None) -> list[dict]:
             suffix = f"_smoothed{args.smooth_epochs}" if args.smooth_epochs else ""
             drawn.append(plot_run(folder, os.path.join(out, f"{name}{suffix}.png"), args.smooth_epochs))
             print(f"[plot_results] {name}: {drawn[-1]['task']} -> {drawn[-1]['figure']}", flush=True)
+            task = drawn[-1]["task"]
+            for figure in plot_goal_images(folder, out, name):
+                print(f"[plot_results] {name}: {figure}", flush=True)
+                drawn.append({"task": task, "metric": "goal_images", "figure": figure})
         elif os.path.isfile(os.path.join(folder, "offline_vae.json")):  # a run of experiments.offline_vae (Fig. 8)
             from experiments import offline_vae
 

@@ -3,6 +3,9 @@
     learning_curve.png       the headline metric vs env steps, mean ± std over seeds, a line per alpha
     eval_metrics.png         every evaluation metric, same layout
     goal_samples.png         goals sampled from each alpha's final p_phi (paper Figs. 11-13)
+    reached_goals.png (+ .npz)  the final evaluation's goals over the frames its episodes ended
+                             in (paper Figs. 11-13)
+    heatmap.png (+ .npz)     a metric per goal location (`experiments.evaluate --goals grid`; Fig. 9b)
     exploration_pickups.png  cumulative pickups during exploration (Pickup; paper Fig. 5)
 """
 
@@ -10,6 +13,7 @@ from __future__ import annotations
 
 import math
 import os
+import warnings
 
 import numpy as np
 
@@ -107,3 +111,102 @@ def plot_image_goal_samples(path: str, samples: np.ndarray, alphas) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def save_reached_goals(path_npz: str, goals: np.ndarray, final_frames: np.ndarray, final_metric: np.ndarray,
+                       metric_name: str, alphas, env_steps: int) -> None:
+    """goals, final_frames [A, S, n, H, W, 3] uint8, final_metric [A, S, n] -> a compressed
+    .npz that `plot_reached_goals_file` draws (and `experiments.plot_results` redraws)."""
+    goals, final_frames, final_metric = np.asarray(goals), np.asarray(final_frames), np.asarray(final_metric)
+    if goals.ndim != 6 or goals.dtype != np.uint8 or goals.shape != final_frames.shape:
+        raise ValueError(f"goals {goals.shape} {goals.dtype} and final_frames {final_frames.shape} must be the same "
+                         "[A, S, n, H, W, 3] uint8 images")
+    if final_metric.shape != goals.shape[:3]:
+        raise ValueError(f"final_metric {final_metric.shape} must be [A, S, n] = {goals.shape[:3]}")
+    if len(alphas) != goals.shape[0]:
+        raise ValueError(f"{len(alphas)} alphas for {goals.shape[0]} alpha rows")
+    np.savez_compressed(path_npz, goals=goals, final_frames=final_frames, final_metric=final_metric.astype(np.float32),
+                        alphas=np.asarray(alphas, np.float32), metric_name=np.asarray(metric_name),
+                        env_steps=np.asarray(env_steps, np.int64))
+
+
+def plot_reached_goals_file(path_npz: str, path_png: str, seed: int = 0, max_episodes: int = 8) -> str:
+    """Draw a `save_reached_goals` file: per alpha, the goals of seed `seed`'s first
+    `max_episodes` final evaluation episodes (top row) over the frame each episode ended in
+    (bottom row), titled with the episode's final metric."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    with np.load(path_npz) as data:
+        goals, frames, metric = data["goals"], data["final_frames"], data["final_metric"]
+        alphas, metric_name, env_steps = data["alphas"].tolist(), str(data["metric_name"]), int(data["env_steps"])
+    if not 0 <= seed < goals.shape[1]:
+        raise ValueError(f"seed={seed} is not in [0, {goals.shape[1]}) (the file holds {goals.shape[1]} seeds)")
+    num = min(goals.shape[2], max_episodes)
+    fig, axes = plt.subplots(2 * len(alphas), num, figsize=(1.0 * num + 0.4, 2.1 * len(alphas) + 0.5), squeeze=False)
+    for a, alpha in enumerate(alphas):
+        for j in range(num):
+            for k, (image, what) in enumerate(((goals[a, seed, j], "goal"), (frames[a, seed, j], "reached"))):
+                ax = axes[2 * a + k, j]
+                ax.imshow(image)
+                ax.set_xticks([])
+                ax.set_yticks([])
+                if j == 0:
+                    ax.set_ylabel(f"{alpha_label(alpha)}\n{what}" if k == 0 else what, fontsize=7)
+            axes[2 * a, j].set_title(f"{metric[a, seed, j]:.3f}", fontsize=7)
+    fig.suptitle(f"final evaluation at {env_steps:,} env steps, seed {seed}: goal over the last frame\n"
+                 f"(number: {metric_name} of the episode)", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path_png, dpi=110)
+    plt.close(fig)
+    return path_png
+
+
+def save_goal_heatmap(path_npz: str, final_metric: np.ndarray, cell_ids: np.ndarray, cells: int, metric_name: str,
+                      alphas, env_steps: int) -> None:
+    """final_metric [A, S, n] of the episodes towards the goal cells `cell_ids` [n] (row-major
+    x, y ids on a cells x cells grid) -> a .npz with `grid` [A, S, cells, cells] (NaN in the
+    cells without a goal), which `plot_goal_heatmap_file` draws."""
+    final_metric, cell_ids = np.asarray(final_metric, np.float32), np.asarray(cell_ids)
+    if final_metric.ndim != 3 or final_metric.shape[2] != cell_ids.shape[0] or cell_ids.ndim != 1:
+        raise ValueError(f"final_metric {final_metric.shape} must be [A, S, n] with n = {cell_ids.shape} cell ids")
+    if len(alphas) != final_metric.shape[0]:
+        raise ValueError(f"{len(alphas)} alphas for {final_metric.shape[0]} alpha rows")
+    if cell_ids.size and (cell_ids.min() < 0 or cell_ids.max() >= cells * cells or len(set(cell_ids.tolist())) != cell_ids.size):
+        raise ValueError(f"cell_ids must be distinct ids in [0, {cells * cells})")
+    grid = np.full(final_metric.shape[:2] + (cells * cells,), np.nan, np.float32)
+    grid[:, :, cell_ids] = final_metric
+    np.savez_compressed(path_npz, grid=grid.reshape(final_metric.shape[:2] + (cells, cells)),
+                        alphas=np.asarray(alphas, np.float32), metric_name=np.asarray(metric_name),
+                        env_steps=np.asarray(env_steps, np.int64))
+
+
+def plot_goal_heatmap_file(path_npz: str, path_png: str) -> str:
+    """Draw a `save_goal_heatmap` file: per alpha, the metric per goal location averaged over
+    seeds (x to the right, y up, over [-1, 1]^2), one colour scale for every panel."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    with np.load(path_npz) as data:
+        grid, alphas = data["grid"], data["alphas"].tolist()
+        metric_name, env_steps = str(data["metric_name"]), int(data["env_steps"])
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # the block's cells are NaN in every seed
+        per_alpha = np.nanmean(grid, axis=1)  # [A, cells, cells]: x index, y index
+    top = float(np.nanmax(per_alpha))
+    fig, axes = plt.subplots(1, len(alphas), figsize=(3.3 * len(alphas) + 0.8, 3.2), squeeze=False)
+    for a, alpha in enumerate(alphas):
+        ax = axes[0, a]
+        image = ax.imshow(per_alpha[a].T, origin="lower", extent=(-1, 1, -1, 1), vmin=0.0, vmax=top, cmap="viridis")
+        ax.set_title(f"{alpha_label(alpha)}\nmean {np.nanmean(per_alpha[a]):.3f} over goals, {grid.shape[1]} seeds",
+                     fontsize=8)
+        ax.plot([-1], [-1], "r*", ms=9, clip_on=False)  # the start
+        ax.set_xticks([-1, 0, 1])
+        ax.set_yticks([-1, 0, 1])
+    fig.colorbar(image, ax=axes[0].tolist(), shrink=0.85, label=metric_name)
+    fig.suptitle(f"{metric_name} per goal location at {env_steps:,} env steps (star: the start)", fontsize=9)
+    fig.savefig(path_png, dpi=120)
+    plt.close(fig)
+    return path_png

@@ -63,3 +63,15 @@ def test_walls_stop_one_coordinate_and_let_the_other_slide():
     # Outer wall.
     np.testing.assert_allclose(np.asarray(move_with_walls(jnp.array([0.95, 0.9]), jnp.array([0.1, 0.2]))),
                                [1.0, 1.0], atol=1e-6)
+
+
+def test_the_goal_grid_is_the_centre_of_every_valid_cell():
+    env = PointMassEnv()
+    goals, ids = env.goal_grid(20)
+    assert goals.sim_state.shape == (300, 2) and ids.shape == (300,)  # 400 cells, 100 in the block
+    assert bool(jnp.all(pointmass.is_valid(goals.sim_state)))
+    np.testing.assert_array_equal(np.asarray(pointmass.grid_cell_ids(goals.sim_state, 20)), ids)
+    np.testing.assert_allclose(np.asarray(goals.sim_state[0]), [-0.95, -0.95])  # cell (0, 0)
+    for bad in (6, 0, 2.0):
+        with pytest.raises(ValueError, match="divisible by 4"):
+            env.goal_grid(bad)

@@ -80,6 +80,8 @@ def test_goal_grid_tiles_samples_row_by_row():
 @pytest.mark.parametrize("flags, message", [
     (["--episodes", "0"], "--episodes=0 must be >= 1"),
     (["--goals", "uniform"], "--goals uniform needs --episodes N"),
+    (["--goals", "grid", "--episodes", "3"], "the grid sets the episodes"),
+    (["--goals", "grid", "--grid-cells", "10"], "--grid-cells=10 must be divisible by 4"),
 ])
 def test_evaluate_refuses_bad_options_before_any_work(tmp_path, flags, message, capsys):
     (tmp_path / "exports").mkdir()
@@ -112,6 +114,18 @@ def test_evaluate_repeats_the_last_evaluation_exactly_and_fresh_episodes_run(tmp
     assert np.asarray(fresh["per_episode"]["final_distance"]["0"]).shape == (2, 6)
     with pytest.raises(SystemExit, match="no export after chunk 7"):
         evaluate.main([out, "--checkpoint", "7", "--out", str(tmp_path / "x")])
+    grid = evaluate.main([out, "--goals", "grid", "--grid-cells", "8"])  # Fig. 9b: 64 cells, 16 in the block
+    per_cell = np.asarray(grid["per_episode"]["final_distance"]["-0.5"])
+    assert per_cell.shape == (2, 48) and grid["grid_cells"] == 8
+    folder = os.path.join(out, "evaluations", "000002_grid_8x8")
+    with np.load(os.path.join(folder, "heatmap.npz")) as heatmap:
+        cells = heatmap["grid"][0].reshape(2, 64)
+    from envs_mjx import pointmass as pointmass_arena
+
+    valid = pointmass_arena.valid_cell_mask(8)
+    np.testing.assert_array_equal(cells[:, valid], per_cell)
+    assert np.isnan(cells[:, ~valid]).all()
+    assert os.path.getsize(os.path.join(folder, "heatmap.png")) > 0
 
 
 def test_an_export_loads_back_bit_identical_and_acts_identically(tmp_path):
@@ -161,6 +175,14 @@ def test_an_image_task_writes_videos_and_tensorboard_and_evaluates_with_video(tm
             f"alpha=-1_seed=0{suffix}", f"alpha=0_seed=0{suffix}"], folder
     clip = imageio.mimread(os.path.join(out, "videos", "final", f"alpha=-1_seed=0{suffix}"), memtest=False)
     assert len(clip) == 2 * 51  # 2 episodes of 50 steps + the first frame
+    with np.load(os.path.join(out, "reached_goals.npz")) as reached:  # Figs. 11-13: every final episode
+        assert reached["goals"].shape == reached["final_frames"].shape and reached["goals"].shape[:2] == (2, 1)
+        assert reached["alphas"].tolist() == [-1.0, 0.0] and int(reached["env_steps"]) == 1000
+        with open(os.path.join(out, "summary.json")) as f:
+            final = json.load(f)["final_headline"]
+        for a, alpha in enumerate(("-1", "0")):
+            np.testing.assert_allclose(reached["final_metric"][a, 0].mean(), final[alpha]["mean"], rtol=1e-5)
+    assert os.path.getsize(os.path.join(out, "reached_goals.png")) > 0
     scalars = tensorboard_log.read_scalars(os.path.join(out, "tensorboard", "alpha=-1_seed=0"))
     assert [step for step, _ in scalars["final_puck_distance"]] == [0, 500, 1000]
     result = evaluate.main([out, "--video"])
