@@ -120,11 +120,11 @@ def main(argv=None) -> dict:
     trainer = host_loop.make_trainer(task, alphas)
     snapshots, metadata, chunk = policy_export.load_export(args.run_dir, trainer, saved.seeds, args.checkpoint)
     tag = f"[evaluate {saved.task}]"
-    mode = "run" if args.episodes is None else str(args.episodes)
     print(f"{tag} export after chunk {chunk} ({metadata['env_steps']} env steps per run), "
           f"{len(alphas)} alphas x {saved.seeds} seeds, backend {jax.default_backend()}", flush=True)
 
-    mode = f"{args.grid_cells}x{args.grid_cells}" if args.goals == "grid" else mode
+    mode = (f"{args.grid_cells}x{args.grid_cells}" if args.goals == "grid" else
+            "run" if args.episodes is None else str(args.episodes))
     out = args.out or os.path.join(args.run_dir, "evaluations", f"{chunk:06d}_{args.goals}_{mode}")
     if os.path.isdir(out) and os.listdir(out):
         raise SystemExit(f"{out} already holds an evaluation: pass --out")
