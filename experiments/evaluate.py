@@ -129,14 +129,7 @@ def main(argv=None) -> dict:
     if os.path.isdir(out) and os.listdir(out):
         raise SystemExit(f"{out} already holds an evaluation: pass --out")
     cell_ids = None
-    if args.goals == "grid":
-        goals, cell_ids = task.env.goal_grid(args.grid_cells)
-        env_keys = jax.random.split(jax.random.PRNGKey(args.seed), len(cell_ids))
-        per_episode, frames = trainer.run_policy(snapshots, env_keys, goals, args.video)
-        goal_images = np.broadcast_to(np.asarray(goals.image), (len(alphas), saved.seeds) + goals.image.shape)
-        means = {k: np.asarray(v).mean(axis=-1) for k, v in per_episode.items()}
-        comparison = None
-    elif args.episodes is None:
+    if args.episodes is None and args.goals != "grid":
         means, per_episode, frames, goal_images = trainer.evaluate_snapshots(
             snapshots, np.int32(metadata["evaluation_index"]), args.video)
         means = {k: np.asarray(v) for k, v in means.items()}
@@ -149,13 +142,14 @@ def main(argv=None) -> dict:
               flush=True)
         comparison = {"identical_to_the_run": matches, "largest_abs_difference": differences}
     else:
-        key = jax.random.PRNGKey(args.seed)
-        env_key, goal_key = jax.random.split(key)
-        env_keys = jax.random.split(env_key, args.episodes)
-        if args.goals == "uniform":
+        env_key, goal_key = jax.random.split(jax.random.PRNGKey(args.seed))
+        if args.goals == "grid":
+            goals, cell_ids = task.env.goal_grid(args.grid_cells)
+        elif args.goals == "uniform":
             goals = jax.vmap(task.env.sample_goal)(jax.random.split(goal_key, args.episodes))
         else:
             goals = index_goal(task.eval_goals, np.arange(args.episodes) % task.eval_goals.image.shape[0])
+        env_keys = jax.random.split(env_key, goals.image.shape[0])
         per_episode, frames = trainer.run_policy(snapshots, env_keys, goals, args.video)
         goal_images = np.broadcast_to(np.asarray(goals.image), (len(alphas), saved.seeds) + goals.image.shape)
         means = {k: np.asarray(v).mean(axis=-1) for k, v in per_episode.items()}
