@@ -33,7 +33,8 @@ import numpy as np
 
 HEADLINES = {"final_angle_difference": "door", "final_puck_distance": "pusher",
              "final_object_distance": "pickup", "final_distance": "pointmass"}
-UNITS = {"door": "rad", "pusher": "m", "pickup": "m", "pointmass": "(corridor units)"}
+UNITS = {"door": "rad", "pusher": "m", "pickup": "m", "pointmass": "arena units"}
+BASELINE_NAMES = {"pointmass": "MLE"}  # alpha = 0: the paper calls it RIG on the image tasks, MLE on the point mass
 RELEASE_PRE_COLLECTION = 10_000
 
 
@@ -103,7 +104,8 @@ def plot_run(folder: str, out_path: str, smooth_epochs: int = 0) -> dict:
     fig, ax = plt.subplots(figsize=(6.2, 4.2))
     for alpha, (steps, values) in curves(rows, metric, smooth_epochs).items():
         mean, std = np.nanmean(values, axis=0), np.nanstd(values, axis=0)
-        label = ("RIG (α=0)" if alpha == 0.0 else f"Skew-Fit (α={alpha:g})") + f", {values.shape[0]} seeds"
+        baseline = BASELINE_NAMES.get(task, "RIG")
+        label = (f"{baseline} (α=0)" if alpha == 0.0 else f"Skew-Fit (α={alpha:g})") + f", {values.shape[0]} seeds"
         ax.plot(steps, mean, label=label)
         ax.fill_between(steps, mean - std, mean + std, alpha=0.25)
     reference = REFERENCES.get(task)
