@@ -15,7 +15,7 @@ steady state of a long run: SAC updates from the first step (min_env_steps_befor
 batches, latent refresh of all 100K slots and a density pass over them every epoch: the
 buffer starts with every slot counted as written, `--empty-buffer` turns that off).
 One chunk = one iteration + one evaluation (10 deterministic episodes), as in training.
-Reports compile time (lower + compile of the chunk; `trace_and_lower_s` is its first part, the
+Reports the compiled chunk's size by phase (`experiments.program_census`), its compile time (lower + compile of the chunk; `trace_and_lower_s` is its first part, the
 Python tracing and lowering to StableHLO, which a warm compilation cache does not save), the median of `--chunks` timed chunks
 after one warm-up chunk, env steps/s = 500 · A · S / t and SAC updates/s = 1000 · A · S / t
 (summed over the A · S runs; the density pass runs for the alpha != 0 runs only). `--phases` then times each phase alone (`Trainer.phases`:
@@ -38,7 +38,7 @@ import time
 import jax
 import jax.numpy as jnp
 
-from experiments import trace_summary
+from experiments import program_census, trace_summary
 from skewfit_jax import learner, runtime, vae_conv
 
 TASKS = ("door", "pusher", "pickup")
@@ -50,14 +50,18 @@ def task_module(name: str):
     return importlib.import_module(f"experiments.{name}")
 
 
-def bench_one(task_name: str, num_seeds: int, num_chunks: int, num_envs: int | None, alphas: list[float],
-              full_buffer: bool = True, replay_capacity: int | None = None, phases: bool = False,
-              conv_implementation: str = "matmul", trace_dir: str | None = None) -> dict:
-    module = task_module(task_name)
+def paper_task(task_name: str, num_envs: int | None, conv_implementation: str = "matmul"):
+    """The task's `--preset paper --protocol paper` Task, as its command line builds it."""
     args = argparse.Namespace(preset="paper", num_envs=num_envs, iterations_per_eval=None, seed=0, env_steps=None,
                               vae_loss="release_as_run", beta=None, vae_conv_implementation=conv_implementation,
                               protocol="paper")
-    task = module.build_task(args)
+    return task_module(task_name).build_task(args)
+
+
+def bench_one(task_name: str, num_seeds: int, num_chunks: int, num_envs: int | None, alphas: list[float],
+              full_buffer: bool = True, replay_capacity: int | None = None, phases: bool = False,
+              conv_implementation: str = "matmul", trace_dir: str | None = None) -> dict:
+    task = paper_task(task_name, num_envs, conv_implementation)
     config = dataclasses.replace(task.learner_config, min_env_steps_before_training=0,
                                  vae_schedule=dataclasses.replace(task.learner_config.vae_schedule, mle_epochs=0))
     if replay_capacity is not None:
@@ -73,6 +77,7 @@ def bench_one(task_name: str, num_seeds: int, num_chunks: int, num_envs: int | N
     lower_s = time.perf_counter() - start
     run_chunk = lowered.compile()
     compile_s = time.perf_counter() - start
+    program = program_census.optimized_hlo_census(run_chunk.as_text())  # what this backend compiled, by phase
     carry, outputs = run_chunk(carry)  # warm-up
     jax.block_until_ready(outputs.evaluation)
     times = []
@@ -103,7 +108,7 @@ def bench_one(task_name: str, num_seeds: int, num_chunks: int, num_envs: int | N
             "vae_conv_implementation": conv_implementation,
             "env_steps_per_chunk_per_run": steps, "sac_updates_per_chunk_per_run": updates,
             "sac_batch_size": config.sac_batch_size, "vae_batches_per_chunk": config.vae_schedule.skew_batches,
-            "replay_capacity": config.replay_capacity, "full_buffer": full_buffer, "compile_s": compile_s, "trace_and_lower_s": lower_s, "chunk_s": times,
+            "replay_capacity": config.replay_capacity, "full_buffer": full_buffer, "compile_s": compile_s, "trace_and_lower_s": lower_s, "chunk_s": times, "program": program,
             "median_chunk_s": median, "env_steps_per_s": steps * num_runs / median,
             "sac_updates_per_s": updates * num_runs / median, "phases": phase_times, "trace": trace}
 

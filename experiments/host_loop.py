@@ -11,7 +11,8 @@ chunks the host only logs, plots and checkpoints. Writes to --out DIR:
     metrics.jsonl      one line per chunk and run: chunk, env_steps, seed, alpha, evaluated,
                        every evaluation metric (chunks after the pre-collection) and the
                        chunk's mean training and exploration metrics (train/...)
-    summary.json       final metrics per alpha and seed, wall and compile time, configs,
+    summary.json       final metrics per alpha and seed, wall and compile time (compilations:
+                       every program this process traced, lowered and compiled), configs,
                        the protocol's settings, the runtime (precision, devices, versions)
     learning_curve.png, eval_metrics.png, goal_samples.png (+ .npy), exploration_pickups.png,
                        reached_goals.png (+ .npz: image tasks, the final evaluation's goals and
@@ -222,9 +223,9 @@ def run(task: Task, args, settings: dict) -> dict:
     created = not os.path.exists(out)
     lock = RunLock.acquire(out, report=lambda message: print(f"[{task.name}] {message}", flush=True))
     try:
-        with StopSignals() as stop:
+        with StopSignals() as stop, runtime.CompileLog() as compile_log:
             try:
-                return _run(task, args, settings, stop)
+                return _run(task, args, settings, stop, compile_log)
             except Stopped as stopped:
                 raise SystemExit(stopped.exit_status) from None
     finally:
@@ -233,7 +234,7 @@ def run(task: Task, args, settings: dict) -> dict:
             os.rmdir(out)  # a run refused before it wrote anything leaves nothing behind
 
 
-def _run(task: Task, args, settings: dict, stop: StopSignals) -> dict:
+def _run(task: Task, args, settings: dict, stop: StopSignals, compile_log: runtime.CompileLog) -> dict:
     out = args.out
     resuming = bool(args.resume)
     config = task.learner_config
@@ -426,7 +427,9 @@ def _run(task: Task, args, settings: dict, stop: StopSignals) -> dict:
     rows = read_rows(metrics_path, report=say)
     summary = make_summary(task, args, rows, alphas, num_seeds, wall_seconds, compile_seconds, settings,
                            buffer_bytes, trainer)
-    with open(os.path.join(out, "summary.json"), "w") as f:  # before the plots: results survive a plot error
+    summary_path = os.path.join(out, "summary.json")
+    summary["compilations"] = compile_log.summary()
+    with open(summary_path, "w") as f:  # before the plots: results survive a plot error
         json.dump(summary, f, indent=2)
     samples = trainer.sample_goal_observations(carry, jax.random.PRNGKey(args.seed + 1), task.num_goal_samples)
     np.save(os.path.join(out, "goal_samples.npy"), np.asarray(samples))
@@ -448,6 +451,12 @@ def _run(task: Task, args, settings: dict, stop: StopSignals) -> dict:
     if any("train/exploration_final_episode_pickup" in row for row in rows):
         plots.plot_exploration_pickups(os.path.join(out, "exploration_pickups.png"), rows, alphas,
                                  config.iterations_per_evaluation)
+    summary["compilations"] = compilations = compile_log.summary()  # the final videos' programs too
+    with open(summary_path, "w") as f:
+        json.dump(summary, f, indent=2)
+    print(f"{tag} compiled {compilations['programs']} programs in this process: tracing "
+          f"{compilations['trace_s']:.1f}s, lowering {compilations['lower_s']:.1f}s, compiling "
+          f"{compilations['compile_s']:.1f}s (summary.json: compilations)", flush=True)
     print(f"{tag} done: {task.headline_metric} at the last evaluation "
           + ", ".join(f"α={k} {v['mean']:.4f}±{v['std']:.4f}" for k, v in summary["final_headline"].items())
           + f" | wall {wall_seconds:.1f}s + compile {compile_seconds:.1f}s | wrote {out}", flush=True)

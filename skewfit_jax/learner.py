@@ -173,14 +173,21 @@ def run_mesh_of(spec: LearnerSpec, carry: LearnerCarry):
     return sharding.run_mesh(num_alphas, num_seeds, spec.devices)
 
 
-def keeping_layout(spec: LearnerSpec, step: Callable) -> Callable:
+def named(name: str, fn: Callable) -> Callable:
+    """fn under `name`: the name jit gives its program (compile logs, profiles, HLO dumps)."""
+    fn.__name__ = fn.__qualname__ = name
+    return fn
+
+
+def keeping_layout(spec: LearnerSpec, step: Callable, name: str) -> Callable:
     """step (carry -> (carry, outputs)) whose returned carry keeps the runs' device layout
-    (`sharding.constrain_carry`; nothing on one device): applied once, at the jit boundary."""
+    (`sharding.constrain_carry`; nothing on one device): applied once, at the jit boundary.
+    `name`: the jitted program's name."""
     def constrained(carry):
         carry, outputs = step(carry)
         return sharding.constrain_carry(carry, run_mesh_of(spec, carry)), outputs
 
-    return constrained
+    return named(name, constrained)
 
 
 class Trainer(NamedTuple):
@@ -274,15 +281,17 @@ def _zeros_of(shapes):
     return jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
 
 
-def _phase_if(pred, phase, state, *args):
+def _phase_if(name: str, pred, phase, state, *args):
     """`lax.cond(pred, phase, skip, state, *args)` for phase(state, *args) -> (state, metrics),
-    where skip keeps the state and gives zero metrics of phase's structure.
+    where skip keeps the state and gives zero metrics of phase's structure. `name` names the
+    phase's program (`jit(name)` in the HLO's op names, so profiles and
+    `experiments.program_census` attribute its operations).
 
     The phase is traced once: it is wrapped in `jax.jit`, whose trace cache serves both the
     shape query for skip's zeros and the branch itself (a plain `jax.eval_shape` would trace
     the whole phase a second time, which made up about half of the chunk's tracing).
     """
-    phase = jax.jit(phase)
+    phase = jax.jit(named(name, phase))
     metric_shapes = jax.eval_shape(phase, state, *args)[1]
     return jax.lax.cond(pred, phase, lambda s, *_: (s, _zeros_of(metric_shapes)), state, *args)
 
@@ -406,11 +415,12 @@ def over_runs(fn):
 def iterate_run(spec: LearnerSpec, run: RunState, clock: Clock) -> tuple[RunState, Metrics]:
     """Rollout, SAC (if due) and VAE + latent refresh (if due) of one run."""
     rng, rollout_key, sac_key, vae_key = jax.random.split(run.rng, 4)
-    run, rollout_metrics = rollout(spec, run.replace(rng=rng), clock, rollout_key)
+    with jax.named_scope("rollout"):
+        run, rollout_metrics = rollout(spec, run.replace(rng=rng), clock, rollout_key)
     flags = phase_flags(spec, clock)
 
-    run, sac_metrics = _phase_if(flags["sac"], lambda r, c, k: sac_phase(spec, r, c, k), run, clock, sac_key)
-    run, vae_metrics = _phase_if(flags["vae"], lambda r, c, k, n: train_vae(spec, r, c, k, n),
+    run, sac_metrics = _phase_if("sac", flags["sac"], lambda r, c, k: sac_phase(spec, r, c, k), run, clock, sac_key)
+    run, vae_metrics = _phase_if("vae", flags["vae"], lambda r, c, k, n: train_vae(spec, r, c, k, n),
                                  run, clock, vae_key, batches_due(spec, clock))
     return run, {**rollout_metrics, **sac_metrics, **vae_metrics}
 
@@ -420,7 +430,7 @@ def iterate_all(spec: LearnerSpec, carry: LearnerCarry) -> tuple[LearnerCarry, t
     runs, metrics = over_runs(lambda run, clock: iterate_run(spec, run, clock))(carry.runs, carry.clock)
     flags = phase_flags(spec, carry.clock)
 
-    runs, skew_metrics = _phase_if(flags["skew"], lambda r: skew_refresh(spec, r), runs)
+    runs, skew_metrics = _phase_if("skew_refresh", flags["skew"], lambda r: skew_refresh(spec, r), runs)
     # After a VAE phase the cached weights are p̂^alpha exactly when that phase's refresh skewed.
     ready = jnp.where(flags["vae"], flags["skew"], runs.skew.ready)
     runs = runs.replace(skew=runs.skew.replace(ready=ready))
@@ -571,7 +581,7 @@ def run_chunk(spec: LearnerSpec, carry: LearnerCarry) -> tuple[LearnerCarry, Chu
     evaluated = carry.clock.env_steps >= spec.config.pre_collection_env_steps
     snapshot = over_runs(lambda run, _: policy_snapshot(spec, run))(carry.runs, carry.clock)
 
-    carry, evaluation = _phase_if(evaluated, lambda c: evaluate_all(spec, c), carry)
+    carry, evaluation = _phase_if("evaluate", evaluated, lambda c: evaluate_all(spec, c), carry)
     return carry, ChunkOutputs(iteration_metrics=metrics, phase_flags=flags, evaluation=evaluation,
                                evaluated=evaluated, clock=carry.clock, snapshot=snapshot)
 
@@ -670,7 +680,8 @@ def make_train(
         skewed_rows=tuple(int(i) for i in np.flatnonzero(alpha_values != 0.0)),
         buffer_metrics=buffer_metrics, devices=None if devices is None else tuple(devices))
 
-    init_grid_jit = jax.jit(lambda rng, alphas, num_seeds: init_grid(spec, rng, alphas, num_seeds), static_argnums=2)
+    init_grid_jit = jax.jit(named("init", lambda rng, alphas, num_seeds: init_grid(spec, rng, alphas, num_seeds)),
+                            static_argnums=2)
 
     def init(rng, num_seeds: int) -> LearnerCarry:
         if not isinstance(num_seeds, int) or isinstance(num_seeds, bool) or num_seeds < 1:
@@ -690,17 +701,17 @@ def make_train(
     return Trainer(
         spec=spec, config=config, model=model, sac_config=sac_config, replay_config=spec.replay_config,
         alphas=tuple(float(a) for a in alpha_values), init=init, place=place,
-        run_chunk=jax.jit(keeping_layout(spec, lambda carry: run_chunk(spec, carry)), donate_argnums=0),
-        evaluate=jax.jit(keeping_layout(spec, lambda carry: evaluate_all(spec, carry)), donate_argnums=0),
+        run_chunk=jax.jit(keeping_layout(spec, lambda carry: run_chunk(spec, carry), "run_chunk"), donate_argnums=0),
+        evaluate=jax.jit(keeping_layout(spec, lambda carry: evaluate_all(spec, carry), "evaluate"), donate_argnums=0),
         sample_goal_observations=jax.jit(sample_goal_observations, static_argnums=2),
         phases={name: phase_alone(spec, name) for name in PHASES},
         snapshot_like=lambda num_seeds: jax.eval_shape(
             lambda rng: over_runs(lambda run, _: policy_snapshot(spec, run))(
                 init_grid(spec, rng, jnp.asarray(alpha_values), num_seeds).runs, None), jax.random.PRNGKey(0)),
-        evaluate_snapshots=jax.jit(lambda snapshots, index, record: evaluate_snapshots(spec, snapshots, index, record),
-                                   static_argnums=2),
-        run_policy=jax.jit(lambda snapshots, keys, goals, record: run_policy(spec, snapshots, keys, goals, record),
-                           static_argnums=3),
+        evaluate_snapshots=jax.jit(named("evaluate_snapshots", lambda snapshots, index, record: evaluate_snapshots(
+            spec, snapshots, index, record)), static_argnums=2),
+        run_policy=jax.jit(named("run_policy", lambda snapshots, keys, goals, record: run_policy(
+            spec, snapshots, keys, goals, record)), static_argnums=3),
     )
 
 
@@ -734,7 +745,7 @@ def phase_alone(spec: LearnerSpec, name: str):
             metrics = {**metrics, **skew_metrics}
         return carry.replace(runs=runs), metrics
 
-    return jax.jit(apply, donate_argnums=0)
+    return jax.jit(named(f"phase_{name}", apply), donate_argnums=0)
 
 
 def summarise_chunk(outputs: ChunkOutputs) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray] | None]:

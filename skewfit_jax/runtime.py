@@ -66,3 +66,52 @@ def package_versions(names: tuple[str, ...] = RECORDED_PACKAGES) -> dict[str, st
         except importlib.metadata.PackageNotFoundError:
             versions[name] = None
     return versions
+
+
+# jax.monitoring's duration events of one program's way to an executable: Python tracing to a
+# jaxpr, lowering to StableHLO, and the backend compile (a read of the persistent cache on a hit).
+COMPILE_EVENTS = {"/jax/core/compile/jaxpr_trace_duration": "trace_s",
+                  "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower_s",
+                  "/jax/core/compile/backend_compile_duration": "compile_s"}
+
+
+class CompileLog:
+    """Every program JAX traces, lowers and compiles in this process while the log is open.
+
+        with runtime.CompileLog() as log:
+            ...
+        log.summary()  # {"programs", "trace_s", "lower_s", "compile_s", "by_function": [...]}
+
+    `programs` counts backend compiles (persistent-cache hits included: their `compile_s` is
+    the read); JAX's own small programs (array creation, dtype conversion) count too.
+    """
+
+    def __init__(self):
+        self.events: list[tuple[str, str, float]] = []  # (stage, function name, seconds)
+
+    def _listen(self, event: str, duration: float, **kwargs) -> None:
+        if event in COMPILE_EVENTS:
+            name = str(kwargs.get("fun_name", "?"))
+            self.events.append((COMPILE_EVENTS[event], name.removeprefix("jit(").removesuffix(")"), duration))
+
+    def __enter__(self) -> "CompileLog":
+        jax.monitoring.register_event_duration_secs_listener(self._listen)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        jax.monitoring.unregister_event_duration_listener(self._listen)
+
+    def summary(self, top: int = 10) -> dict:
+        """Totals per stage, and the `top` functions by compile time: [{"name", "compiles", "compile_s"}]."""
+        totals = {stage: 0.0 for stage in COMPILE_EVENTS.values()}
+        per_function: dict[str, list] = {}
+        for stage, name, seconds in self.events:
+            totals[stage] += seconds
+            if stage == "compile_s":
+                entry = per_function.setdefault(name, [0, 0.0])
+                entry[0] += 1
+                entry[1] += seconds
+        ranked = sorted(per_function.items(), key=lambda item: -item[1][1])[:top]
+        return {"programs": sum(count for count, _ in per_function.values()), **totals,
+                "by_function": [{"name": name, "compiles": count, "compile_s": seconds}
+                                for name, (count, seconds) in ranked]}

@@ -107,6 +107,12 @@ def test_evaluate_repeats_the_last_evaluation_exactly_and_fresh_episodes_run(tmp
     pointmass.main(["--preset", "quick", "--seeds", "2", "--alpha", "-0.5", "0", "--env-steps", "2000", "--out", out])
     assert sorted(os.listdir(os.path.join(out, "exports")))[-1] == "2"
     assert os.path.isdir(os.path.join(out, "tensorboard", "alpha=-0.5_seed=1"))
+    with open(os.path.join(out, "summary.json")) as f:
+        compilations = json.load(f)["compilations"]
+    compiles = {entry["name"]: entry["compiles"] for entry in compilations["by_function"]}
+    # each program once over the run's 2 chunks: no retrace of the chunk between chunks
+    assert compiles["run_chunk"] == compiles["init"] == compiles["evaluate"] == 1, compilations
+    assert compilations["compile_s"] > 0 and compilations["programs"] >= 4
     result = evaluate.main([out])
     assert result["comparison"]["identical_to_the_run"], result["comparison"]
     assert result["chunk"] == 2 and set(result["means"]["final_distance"]) == {"-0.5", "0"}

@@ -69,3 +69,26 @@ def test_bench_envs_json_carries_the_runtime_record(tmp_path):
     assert written["runtime"]["compilation_cache_dir"] is None
     assert written["runtime"]["package_versions"] == runtime.package_versions()
     assert [row["task"] for row in written["results"]] == ["pusher"]
+
+
+def test_compile_log_counts_each_program_and_stops_listening_on_exit():
+    import jax
+    import jax.numpy as jnp
+
+    def scaled(x):
+        return jnp.sin(x) * 3.0
+
+    with runtime.CompileLog() as log:
+        x3, x4 = jnp.ones(3), jnp.ones(4)  # created inside: JAX's own small programs may count too
+        jitted = jax.jit(scaled)
+        jitted(x3).block_until_ready()
+        jitted(x3).block_until_ready()  # the same shape: no new program
+        jitted(x4).block_until_ready()  # a new shape: a second program
+    jax.jit(lambda x: x - 1.0)(x3).block_until_ready()  # after exit: not logged
+    summary = log.summary(top=100)
+    by_name = {entry["name"]: entry for entry in summary["by_function"]}
+    assert by_name["scaled"]["compiles"] == 2
+    assert "<lambda>" not in by_name
+    assert summary["programs"] == sum(entry["compiles"] for entry in summary["by_function"])
+    assert summary["compile_s"] >= by_name["scaled"]["compile_s"] > 0
+    assert summary["trace_s"] > 0 and summary["lower_s"] > 0
