@@ -28,6 +28,7 @@ import os
 import re
 import time
 
+import jax
 from jax.extend import core as jax_core
 
 LOOP_PRIMITIVES = ("scan", "while")
@@ -37,7 +38,7 @@ def jaxpr_census(closed_jaxpr) -> dict:
     """Counts over `closed_jaxpr` and every jaxpr nested in it, each occurrence counted (a
     function called twice counts twice, as it is traced and lowered twice)."""
     primitives = collections.Counter()
-    scans, whiles, conds = [], [], []
+    scans, while_depths, conds = [], [], []
     calls = collections.Counter()
     distinct_calls = set()
 
@@ -49,7 +50,7 @@ def jaxpr_census(closed_jaxpr) -> dict:
                 scans.append({"length": int(eqn.params["length"]), "unroll": int(eqn.params["unroll"]),
                               "depth": depth, "equations": len(eqn.params["jaxpr"].jaxpr.eqns)})
             elif name == "while":
-                whiles.append({"depth": depth, "equations": len(eqn.params["body_jaxpr"].jaxpr.eqns)})
+                while_depths.append(depth)
             elif name == "cond":
                 conds.append({"branches": len(eqn.params["branches"]), "depth": depth})
             elif name in ("pjit", "jit"):
@@ -65,8 +66,8 @@ def jaxpr_census(closed_jaxpr) -> dict:
         "equations": sum(primitives.values()),
         "dot_generals": primitives["dot_general"],
         "convolutions": primitives["conv_general_dilated"],
-        "scans": len(scans), "whiles": len(whiles), "loops_max_depth": max(
-            [loop["depth"] + 1 for loop in scans + whiles], default=0),
+        "scans": len(scans), "whiles": len(while_depths), "loops_max_depth": max(
+            [scan["depth"] + 1 for scan in scans] + [depth + 1 for depth in while_depths], default=0),
         "unrolled_scans": unrolled,
         "conds": len(conds), "cond_branches": sum(cond["branches"] for cond in conds),
         "calls": sum(calls.values()), "distinct_called_jaxprs": len(distinct_calls),
@@ -109,11 +110,16 @@ def scope_names(op_name: str) -> list[str]:
     return names
 
 
-def instructions_by_scope(text: str) -> dict:
-    """Optimized-HLO instructions per phase (the outermost of `PHASE_SCOPES` on the op name,
-    "other" outside them, "no op name" for instructions XLA made without one) and, within the
-    phases, those of the MJX step, the encoder and the decoder (the outermost of `PART_SCOPES`)."""
-    op_names = re.findall(r"^\s*(?:ROOT\s+)?%[\w.\-]+ = .+? [a-z][\w\-]*\((?:.*?op_name=\"([^\"]*)\")?", text, flags=re.M)
+# `%name = SHAPE opcode(operands), ..., metadata={op_name="..." ...}`; a tuple SHAPE holds
+# spaces: "(s32[], f32[3]{0})". Groups: the opcode, the op name ("" where XLA gave none).
+INSTRUCTION = re.compile(r"^\s*(?:ROOT\s+)?%[\w.\-]+ = .+? ([a-z][\w\-]*)\((?:.*?op_name=\"([^\"]*)\")?", re.M)
+
+
+def instructions_by_scope(op_names: list[str]) -> dict:
+    """Optimized-HLO instructions (given by their op names) per phase (the outermost of
+    `PHASE_SCOPES` on the op name, "other" outside them, "no op name" for instructions XLA made
+    without one) and, within the phases, those of the MJX step, the encoder and the decoder
+    (the outermost of `PART_SCOPES`)."""
     phases, parts = collections.Counter(), collections.Counter()
     for op_name in op_names:
         if not op_name:
@@ -130,20 +136,17 @@ def instructions_by_scope(text: str) -> dict:
 
 def optimized_hlo_census(text: str) -> dict:
     """Counts in an optimized HLO module's text (`Compiled.as_text()`), after XLA's passes."""
-    # `%name = SHAPE opcode(operands), ...`; a tuple SHAPE holds spaces: "(s32[], f32[3]{0})"
-    instructions = re.findall(r"^\s*(?:ROOT\s+)?%[\w.\-]+ = .+? ([a-z][\w\-]*)\(", text, flags=re.M)
-    kinds = collections.Counter(instructions)
+    instructions = INSTRUCTION.findall(text)  # [(opcode, op name)]
+    kinds = collections.Counter(opcode for opcode, _ in instructions)
     return {"bytes": len(text.encode()), "computations": len(re.findall(r"^\S.*\{\s*$", text, flags=re.M)),
             "instructions": len(instructions), "fusions": kinds["fusion"], "whiles": kinds["while"],
             "conditionals": kinds["conditional"], "custom_calls": kinds["custom-call"],
-            "by_scope": instructions_by_scope(text)}
+            "by_scope": instructions_by_scope([op_name for _, op_name in instructions])}
 
 
 def census_of_chunk(task_name: str, num_seeds: int, alphas: list[float], num_envs: int | None,
                     compile_program: bool) -> dict:
-    import jax
-
-    from experiments import bench_learner
+    from experiments import bench_learner  # imports this module
     from skewfit_jax import learner
 
     task = bench_learner.paper_task(task_name, num_envs)
@@ -203,8 +206,6 @@ def main(argv=None) -> dict:
         parser.error(f"--alpha={args.alpha} must be distinct values in [-1, 0]")
     settings = runtime.configure_jax("highest")
     if args.compile:  # a compile time, not a cache read
-        import jax
-
         jax.config.update("jax_enable_compilation_cache", False)
     result = census_of_chunk(args.task, args.seeds, args.alpha, args.num_envs, args.compile)
     print(f"[program_census] {summary_line(result)}", flush=True)
