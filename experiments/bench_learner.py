@@ -15,7 +15,7 @@ steady state of a long run: SAC updates from the first step (min_env_steps_befor
 batches, latent refresh of all 100K slots and a density pass over them every epoch: the
 buffer starts with every slot counted as written, `--empty-buffer` turns that off).
 One chunk = one iteration + one evaluation (10 deterministic episodes), as in training.
-Reports the compiled chunk's size by phase (`experiments.program_census`), its compile time (lower + compile of the chunk; `trace_and_lower_s` is its first part, the
+Reports the compiled programs' size by phase (`experiments.program_census`: `train_chunk` and `evaluate`), their compile time (lower + compile of both, the two compiles side by side; `trace_and_lower_s` is its first part, the
 Python tracing and lowering to StableHLO, which a warm compilation cache does not save), the median of `--chunks` timed chunks
 after one warm-up chunk, env steps/s = 500 · A · S / t and SAC updates/s = 1000 · A · S / t
 (summed over the A · S runs; the density pass runs for the alpha != 0 runs only). `--phases` then times each phase alone (`Trainer.phases`:
@@ -73,19 +73,23 @@ def bench_one(task_name: str, num_seeds: int, num_chunks: int, num_envs: int | N
         carry = carry.replace(runs=carry.runs.replace(replay=replay.replace(
             steps_written=jnp.full_like(replay.steps_written, trainer.replay_config.capacity_per_env))))
     start = time.perf_counter()
-    lowered = trainer.run_chunk.lower(carry)
+    lowered = {name: getattr(trainer, name).lower(carry) for name in program_census.CHUNK_PROGRAMS}
     lower_s = time.perf_counter() - start
-    run_chunk = lowered.compile()
+    compiled = runtime.compile_lowered(lowered)
     compile_s = time.perf_counter() - start
-    program = program_census.optimized_hlo_census(run_chunk.as_text())  # what this backend compiled, by phase
+    # what this backend compiled, by phase
+    program = {name: program_census.optimized_hlo_census(executable.as_text()) for name, executable in compiled.items()}
+    run_chunk = learner.chunk_runner(trainer.spec, compiled["train_chunk"], compiled["evaluate"])
     carry, outputs = run_chunk(carry)  # warm-up
-    jax.block_until_ready(outputs.evaluation)
+    jax.block_until_ready((carry, outputs.evaluation))
     times = []
     for _ in range(num_chunks):
         start = time.perf_counter()
         carry, outputs = run_chunk(carry)
-        jax.block_until_ready(outputs.evaluation)
+        jax.block_until_ready((carry, outputs.evaluation))
         times.append(time.perf_counter() - start)
+    if not outputs.evaluated:
+        raise RuntimeError("a timed chunk was not evaluated")
     flags = jax.device_get(outputs.phase_flags)
     if not (bool(flags["sac"].all()) and bool(flags["vae"].all()) and bool(flags["skew"].all())):
         raise RuntimeError(f"a timed chunk skipped a phase: {flags}")
@@ -97,9 +101,10 @@ def bench_one(task_name: str, num_seeds: int, num_chunks: int, num_envs: int | N
         def traced_chunk():
             nonlocal carry
             carry, traced_outputs = run_chunk(carry)
-            jax.block_until_ready(traced_outputs.evaluation)
+            jax.block_until_ready((carry, traced_outputs.evaluation))
         trace = trace_summary.trace_call(traced_chunk, trace_dir)
-        trace["optimized_hlo"] = trace_summary.write_hlo(run_chunk, os.path.join(trace_dir, "run_chunk.hlo.txt.gz"))
+        trace["optimized_hlo"] = {name: trace_summary.write_hlo(executable, os.path.join(trace_dir, f"{name}.hlo.txt.gz"))
+                                  for name, executable in compiled.items()}
         print(f"[bench_learner]   traced chunk: {trace['traced_wall_s']:.2f}s wall, {trace['kernels']:,} kernels "
               f"({trace['distinct_kernels']:,} distinct), device busy {trace['device_time_s']:.2f}s", flush=True)
     phase_times = time_phases(trainer, carry, num_chunks) if phases else None

@@ -294,11 +294,12 @@ def _run(task: Task, args, settings: dict, stop: StopSignals, compile_log: runti
             os.remove(metrics_path)
 
     t_compile = time.perf_counter()
-    run_chunk = trainer.run_chunk.lower(carry).compile()
+    programs = runtime.compile_programs({"train_chunk": trainer.train_chunk, "evaluate": trainer.evaluate}, carry)
+    evaluate = programs["evaluate"]
+    run_chunk = learner.chunk_runner(trainer.spec, programs["train_chunk"], evaluate)
     # The untrained policy is evaluated at env step 0 (chunk 0), unless a pre-collection comes
     # first: its last chunk's evaluation (nothing trained yet) is the untrained one then.
     evaluate_untrained = not resuming and config.pre_collection_env_steps == 0
-    evaluate = trainer.evaluate.lower(carry).compile() if evaluate_untrained else None
     compile_seconds = time.perf_counter() - t_compile
     print(f"{tag} compiled in {compile_seconds:.1f}s", flush=True)
 

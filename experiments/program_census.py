@@ -1,11 +1,11 @@
-"""What the fused learner's chunk program is made of: loops, branches, calls and its size.
+"""What the fused learner's chunk programs are made of: loops, branches, calls and their size.
 
     python -m experiments.program_census --out DIR [--task door|pusher|pickup]
         [--seeds 3] [--alpha -0.5 0] [--num-envs 5] [--compile]
 
-Traces and lowers `Trainer.run_chunk` of the task's paper program (the shapes of the
-experiment's own program; nothing runs) and counts, in its jaxpr (what JAX traced, the same
-on every backend):
+Traces and lowers the two programs a chunk of training runs, `Trainer.train_chunk` and
+`Trainer.evaluate`, of the task's paper program (the shapes of the experiment's own program;
+nothing runs) and counts, in each one's jaxpr (what JAX traced, the same on every backend):
   - every loop: each `scan` with its length and `unroll` (a scan with unroll > 1 is code
     XLA compiles once per unrolled step), each `while`;
   - every `cond` with its number of branches (each branch is compiled);
@@ -14,8 +14,9 @@ on every backend):
   - equations in all, and the matrix products and convolutions among them;
 and, in the StableHLO text handed to XLA: its size, functions, while and case ops (more
 while ops than the jaxpr's loops: the lowering of random bits and of `searchsorted` adds its own).
-`--compile` also compiles it on this machine's backend: the compile time and the
-optimized HLO's instructions, fusions, while loops and conditionals (backend-specific).
+`--compile` also compiles each on this machine's backend, one after the other: the compile
+time and the optimized HLO's instructions, fusions, while loops and conditionals
+(backend-specific).
 Writes DIR/program_census.json and prints a summary.
 """
 
@@ -90,8 +91,8 @@ def stablehlo_census(text: str) -> dict:
     }
 
 
-# The learner's phases as they appear in op names: `jit(name)` of `learner._phase_if`, the
-# rollout's `jax.named_scope`; and inside them the env's step (jitted once per env,
+# The learner's phases as they appear in op names: `jit(name)` of `learner._phase_if` and of
+# the evaluation program, the rollout's `jax.named_scope`; and inside them the env's step (jitted once per env,
 # `learner.traced_once`) and the VAE's encoder and decoder (flax module scopes).
 PHASE_SCOPES = {"rollout": "rollout", "jit(sac)": "sac", "jit(vae)": "vae", "jit(skew_refresh)": "skew_refresh",
                 "jit(evaluate)": "evaluate"}
@@ -101,7 +102,7 @@ TRANSFORM_PREFIXES = ("vmap(", "jvp(", "transpose(", "checkpoint(", "remat(")
 
 def scope_names(op_name: str) -> list[str]:
     """The names along an HLO op name without JAX's transformations around them:
-    "jit(run_chunk)/vmap(jit(sac))/while/body/add" -> ["jit(run_chunk)", "jit(sac)", "while", "body", "add"]."""
+    "jit(train_chunk)/vmap(jit(sac))/while/body/add" -> ["jit(train_chunk)", "jit(sac)", "while", "body", "add"]."""
     names = []
     for part in op_name.split("/"):
         while part.startswith(TRANSFORM_PREFIXES) and part.endswith(")"):
@@ -144,34 +145,50 @@ def optimized_hlo_census(text: str) -> dict:
             "by_scope": instructions_by_scope([op_name for _, op_name in instructions])}
 
 
+CHUNK_PROGRAMS = ("train_chunk", "evaluate")  # what a chunk of training runs: `learner.chunk_runner`
+
+
+def census_of_program(program, carry, compile_program: bool) -> dict:
+    """The census of one jitted program of the carry: trace and lower times, jaxpr and
+    StableHLO counts and, when `compile_program`, its compile time and optimized HLO."""
+    start = time.perf_counter()
+    traced = program.trace(carry)
+    trace_s = time.perf_counter() - start
+    lowered = traced.lower()
+    result = {"trace_s": trace_s, "lower_s": time.perf_counter() - start - trace_s,
+              "jaxpr": jaxpr_census(traced.jaxpr), "stablehlo": stablehlo_census(lowered.as_text())}
+    if compile_program:
+        start = time.perf_counter()
+        compiled = lowered.compile()
+        result["compile_s"] = time.perf_counter() - start
+        result["optimized_hlo"] = optimized_hlo_census(compiled.as_text())
+    return result
+
+
 def census_of_chunk(task_name: str, num_seeds: int, alphas: list[float], num_envs: int | None,
                     compile_program: bool) -> dict:
+    """The census of each of the chunk's programs (`CHUNK_PROGRAMS`), traced in that order
+    (the evaluation reuses the traces of the env step the chunk made)."""
     from experiments import bench_learner  # imports this module
     from skewfit_jax import learner
 
     task = bench_learner.paper_task(task_name, num_envs)
     trainer = learner.make_train(task.learner_config, task.env, task.model, task.sac_config, task.eval_goals, alphas)
     carry = jax.eval_shape(lambda key: trainer.init(key, num_seeds), jax.random.PRNGKey(0))
-    start = time.perf_counter()
-    traced = trainer.run_chunk.trace(carry)
-    trace_s = time.perf_counter() - start
-    lowered = traced.lower()
-    lower_s = time.perf_counter() - start - trace_s
+    programs = {name: census_of_program(getattr(trainer, name), carry, compile_program) for name in CHUNK_PROGRAMS}
     result = {"task": task_name, "seeds": num_seeds, "alphas": alphas, "runs": num_seeds * len(alphas),
-              "num_envs": task.learner_config.num_envs, "trace_s": trace_s, "lower_s": lower_s,
-              "jaxpr": jaxpr_census(traced.jaxpr), "stablehlo": stablehlo_census(lowered.as_text())}
+              "num_envs": task.learner_config.num_envs, "programs": programs}
     if compile_program:
-        start = time.perf_counter()
-        compiled = lowered.compile()
-        result["compile_s"] = time.perf_counter() - start
         result["backend"] = jax.default_backend()
-        result["optimized_hlo"] = optimized_hlo_census(compiled.as_text())
+        result["compile_s"] = sum(program["compile_s"] for program in programs.values())
+        result["instructions"] = sum(program["optimized_hlo"]["instructions"] for program in programs.values())
     return result
 
 
-def summary_line(result: dict) -> str:
+def summary_line(name: str, result: dict, backend: str | None = None) -> str:
+    """One program's census (`census_of_program`) in a line."""
     jaxpr, hlo = result["jaxpr"], result["stablehlo"]
-    line = (f"{result['task']} {result['runs']} runs x {result['num_envs']} envs: traced in {result['trace_s']:.1f}s, "
+    line = (f"{name}: traced in {result['trace_s']:.1f}s, "
             f"lowered in {result['lower_s']:.1f}s; {jaxpr['equations']:,} equations, {jaxpr['scans']} scans + "
             f"{jaxpr['whiles']} whiles (nested {jaxpr['loops_max_depth']} deep, {len(jaxpr['unrolled_scans'])} "
             f"unrolled), {jaxpr['conds']} conds ({jaxpr['cond_branches']} branches), {jaxpr['calls']:,} calls of "
@@ -180,7 +197,7 @@ def summary_line(result: dict) -> str:
             f"functions, {hlo['while_ops']} while, {hlo['case_ops']} case")
     if "compile_s" in result:
         optimized = result["optimized_hlo"]
-        line += (f"; compiled ({result['backend']}) in {result['compile_s']:.1f}s: {optimized['instructions']:,} "
+        line += (f"; compiled ({backend}) in {result['compile_s']:.1f}s: {optimized['instructions']:,} "
                  f"instructions, {optimized['fusions']:,} fusions, {optimized['whiles']} while, "
                  f"{optimized['conditionals']} conditional")
     return line
@@ -208,7 +225,12 @@ def main(argv=None) -> dict:
     if args.compile:  # a compile time, not a cache read
         jax.config.update("jax_enable_compilation_cache", False)
     result = census_of_chunk(args.task, args.seeds, args.alpha, args.num_envs, args.compile)
-    print(f"[program_census] {summary_line(result)}", flush=True)
+    print(f"[program_census] {args.task}, {result['runs']} runs x {result['num_envs']} envs", flush=True)
+    for name, program in result["programs"].items():
+        print(f"[program_census]   {summary_line(name, program, result.get('backend'))}", flush=True)
+    if args.compile:
+        print(f"[program_census]   both: {result['instructions']:,} instructions compiled in {result['compile_s']:.1f}s",
+              flush=True)
     os.makedirs(args.out, exist_ok=True)
     summary = {"runtime": settings, "args": vars(args), "result": result}
     with open(os.path.join(args.out, "program_census.json"), "w") as f:

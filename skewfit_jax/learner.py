@@ -4,9 +4,15 @@
 and returns pure functions of ONE carry pytree (`LearnerCarry`):
 
     carry = trainer.init(rng, num_seeds S)                     leaves [A, S, ...] + a shared Clock
-    carry, out = trainer.run_chunk(carry)                      (jitted, carry donated)
-        lax.scan over `iterations_per_evaluation` iterations of every run, then one evaluation
+    carry, out = trainer.train_chunk(carry)                    (jitted, carry donated)
+        lax.scan over `iterations_per_evaluation` iterations of every run
     carry, evaluation = trainer.evaluate(carry)                (jitted, carry donated)
+    carry, out = trainer.run_chunk(carry)                      the two: a chunk, then its
+        evaluation unless still pre-collecting (`evaluation_due`)
+
+Training and evaluation are two programs, not one: the evaluation is compiled once for the
+untrained policy's evaluation and every later one, instead of a second time inside the
+chunk (`experiments.program_census` counts both).
 
 The phases below are module-level pure functions of a `LearnerSpec` (the static settings)
 and one run's state; `iterate_all` is one iteration of every run. Where goals come from and
@@ -124,24 +130,37 @@ class LearnerCarry:
     clock: Clock
 
 
-class ChunkOutputs(NamedTuple):
-    """What one `run_chunk` returns besides the carry.
+class TrainOutputs(NamedTuple):
+    """What `train_chunk` returns besides the carry.
 
     iteration_metrics: dict name -> [T, A, S] float32, one value per iteration and run.
     phase_flags: dict group -> [T] bool ("sac", "vae", "skew"): whether the metrics named
       `<group>_*` were measured in that iteration (other groups are always measured).
-    evaluation: dict name -> [A, S] float32, the evaluation at the end of the chunk
-      (zeros when `evaluated` is False).
-    evaluated: [] bool, False during the pre-collection (no evaluation ran).
     clock: the Clock after the chunk.
-    snapshot: PolicySnapshot [A, S] taken before the evaluation (that evaluation is number
-      clock.evaluations - 1 when `evaluated`).
+    snapshot: PolicySnapshot [A, S] of the runs at the end of the chunk (what its
+      evaluation, number clock.evaluations, evaluates).
     """
 
     iteration_metrics: Metrics
     phase_flags: dict[str, jax.Array]
-    evaluation: Metrics
-    evaluated: jax.Array
+    clock: Clock
+    snapshot: Any
+
+
+class ChunkOutputs(NamedTuple):
+    """What one `run_chunk` (a chunk and its evaluation) returns besides the carry: the
+    fields of `TrainOutputs`, and
+
+    evaluation: dict name -> [A, S] float32, the evaluation at the end of the chunk, or
+      None when `evaluated` is False.
+    evaluated: bool, False during the pre-collection (no evaluation ran); the snapshot's
+      evaluation is number clock.evaluations - 1 when True.
+    """
+
+    iteration_metrics: Metrics
+    phase_flags: dict[str, jax.Array]
+    evaluation: Metrics | None
+    evaluated: bool
     clock: Clock
     snapshot: Any
 
@@ -199,8 +218,9 @@ class Trainer(NamedTuple):
     alphas: tuple[float, ...]
     init: Callable  # (rng, num_seeds) -> LearnerCarry   (jitted; num_seeds static), placed
     place: Callable  # carry -> carry on the trainer's devices (a restored checkpoint)
-    run_chunk: Callable  # carry -> (carry, ChunkOutputs)        (jitted, donates carry)
+    train_chunk: Callable  # carry -> (carry, TrainOutputs)      (jitted, donates carry)
     evaluate: Callable  # carry -> (carry, evaluation [A, S])    (jitted, donates carry)
+    run_chunk: Callable  # carry -> (carry, ChunkOutputs): train_chunk, then evaluate when due
     sample_goal_observations: Callable  # (carry, rng, n) -> [A, S, n, *O]  (jitted; n static)
     phases: dict  # name -> carry -> (carry, metrics [A, S]); one phase alone (jitted, for profiling)
     snapshot_like: Callable  # num_seeds -> PolicySnapshot of shape structs [A, S] (a restore target)
@@ -574,16 +594,35 @@ def evaluate_all(spec: LearnerSpec, carry: LearnerCarry) -> tuple[LearnerCarry, 
     return LearnerCarry(runs=runs, clock=carry.clock.replace(evaluations=carry.clock.evaluations + 1)), metrics
 
 
-def run_chunk(spec: LearnerSpec, carry: LearnerCarry) -> tuple[LearnerCarry, ChunkOutputs]:
-    """`iterations_per_evaluation` iterations, then an evaluation unless still pre-collecting."""
+def train_chunk(spec: LearnerSpec, carry: LearnerCarry) -> tuple[LearnerCarry, TrainOutputs]:
+    """`iterations_per_evaluation` iterations of every run (`lax.scan`)."""
     carry, (metrics, flags) = jax.lax.scan(lambda c, _: iterate_all(spec, c), carry, None,
                                            length=spec.config.iterations_per_evaluation)
-    evaluated = carry.clock.env_steps >= spec.config.pre_collection_env_steps
     snapshot = over_runs(lambda run, _: policy_snapshot(spec, run))(carry.runs, carry.clock)
+    return carry, TrainOutputs(iteration_metrics=metrics, phase_flags=flags, clock=carry.clock, snapshot=snapshot)
 
-    carry, evaluation = _phase_if("evaluate", evaluated, lambda c: evaluate_all(spec, c), carry)
-    return carry, ChunkOutputs(iteration_metrics=metrics, phase_flags=flags, evaluation=evaluation,
-                               evaluated=evaluated, clock=carry.clock, snapshot=snapshot)
+
+def evaluation_due(config: LearnerConfig, env_steps: int) -> bool:
+    """Whether a chunk that ends at `env_steps` is evaluated: not during the pre-collection."""
+    return env_steps >= config.pre_collection_env_steps
+
+
+def chunk_runner(spec: LearnerSpec, train: Callable, evaluate: Callable) -> Callable:
+    """carry -> (carry, ChunkOutputs): `train` (a chunk: carry -> (carry, TrainOutputs)), then
+    `evaluate` (carry -> (carry, evaluation)) when `evaluation_due`. train and evaluate are
+    the trainer's jitted programs or their compiled forms; the due check reads the chunk's
+    clock (it waits for the chunk to finish)."""
+    def run(carry: LearnerCarry) -> tuple[LearnerCarry, ChunkOutputs]:
+        carry, out = train(carry)
+        evaluated = evaluation_due(spec.config, int(out.clock.env_steps))
+        evaluation = None
+        if evaluated:
+            carry, evaluation = evaluate(carry)
+        return carry, ChunkOutputs(iteration_metrics=out.iteration_metrics, phase_flags=out.phase_flags,
+                                   evaluation=evaluation, evaluated=evaluated, clock=out.clock,
+                                   snapshot=out.snapshot)
+
+    return run
 
 
 # ----------------------------------------------------------------------------- init
@@ -698,11 +737,12 @@ def make_train(
     def sample_goal_observations(carry: LearnerCarry, rng, n: int):
         return over_runs(lambda run, _: model.sample_goal_observations(run.model, rng, n))(carry.runs, carry.clock)
 
+    train_jit = jax.jit(keeping_layout(spec, lambda carry: train_chunk(spec, carry), "train_chunk"), donate_argnums=0)
+    evaluate_jit = jax.jit(keeping_layout(spec, lambda carry: evaluate_all(spec, carry), "evaluate"), donate_argnums=0)
     return Trainer(
         spec=spec, config=config, model=model, sac_config=sac_config, replay_config=spec.replay_config,
         alphas=tuple(float(a) for a in alpha_values), init=init, place=place,
-        run_chunk=jax.jit(keeping_layout(spec, lambda carry: run_chunk(spec, carry), "run_chunk"), donate_argnums=0),
-        evaluate=jax.jit(keeping_layout(spec, lambda carry: evaluate_all(spec, carry), "evaluate"), donate_argnums=0),
+        train_chunk=train_jit, evaluate=evaluate_jit, run_chunk=chunk_runner(spec, train_jit, evaluate_jit),
         sample_goal_observations=jax.jit(sample_goal_observations, static_argnums=2),
         phases={name: phase_alone(spec, name) for name in PHASES},
         snapshot_like=lambda num_seeds: jax.eval_shape(
@@ -758,6 +798,6 @@ def summarise_chunk(outputs: ChunkOutputs) -> tuple[dict[str, np.ndarray], dict[
         group = name.split("_", 1)[0]
         mask = np.asarray(flags[group], bool) if group in flags else np.ones(values.shape[0], bool)
         train[name] = values[mask].mean(axis=0) if mask.any() else np.full(values.shape[1:], np.nan, np.float32)
-    if not bool(jax.device_get(outputs.evaluated)):
+    if not outputs.evaluated:
         return train, None
     return train, {name: np.asarray(value) for name, value in jax.device_get(outputs.evaluation).items()}

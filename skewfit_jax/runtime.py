@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import concurrent.futures
 import importlib.metadata
 import os
 import platform
@@ -66,6 +67,20 @@ def package_versions(names: tuple[str, ...] = RECORDED_PACKAGES) -> dict[str, st
         except importlib.metadata.PackageNotFoundError:
             versions[name] = None
     return versions
+
+
+def compile_programs(programs: dict, *args) -> dict:
+    """{name: jitted function} -> {name: its compiled executable for `args`}: each is traced
+    and lowered in turn (Python), then `compile_lowered`."""
+    return compile_lowered({name: program.lower(*args) for name, program in programs.items()})
+
+
+def compile_lowered(lowered: dict) -> dict:
+    """{name: jax Lowered} -> {name: Compiled}, the backend compiles side by side in threads
+    (XLA releases the GIL while it compiles)."""
+    with concurrent.futures.ThreadPoolExecutor(max_workers=max(1, len(lowered))) as pool:
+        futures = {name: pool.submit(program.compile) for name, program in lowered.items()}
+        return {name: future.result() for name, future in futures.items()}
 
 
 # jax.monitoring's duration events of one program's way to an executable: Python tracing to a

@@ -150,7 +150,7 @@ def test_the_chunk_traces_each_phase_and_the_env_step_once(monkeypatch):
                                  env.eval_goal_set(jax.random.PRNGKey(7), 64), ALPHAS)
     carry = trainer.init(jax.random.PRNGKey(0), 1)
     counts.update(step=0, begin_episode=0, sac_update=0)  # init traces reset, not step
-    jax.make_jaxpr(trainer.run_chunk)(carry)
+    jax.make_jaxpr(lambda c: trainer.evaluate(trainer.train_chunk(c)[0]))(carry)  # a chunk and its evaluation
     assert counts == {"step": 1, "begin_episode": 1, "sac_update": 1}, counts
 
 
@@ -289,6 +289,32 @@ def test_checkpoint_resume_reproduces_the_uninterrupted_run(trainer, tmp_path):
         for (path, a), (_, b) in zip(jax.tree_util.tree_flatten_with_path(expected)[0],
                                      jax.tree_util.tree_flatten_with_path(got)[0]):
             np.testing.assert_array_equal(a, b, err_msg=jax.tree_util.keystr(path))
+
+
+def test_the_chunk_and_its_evaluation_as_two_programs_equal_one_program(trainer):
+    """`run_chunk` compiles the chunk and the evaluation apart; the same two steps fused
+    into one program (as the chunk was compiled before) give bit-identical carries and
+    evaluations, over two chunks."""
+    spec = trainer.spec
+
+    def fused(carry):
+        carry, out = learner.train_chunk(spec, carry)
+        carry, evaluation = learner.evaluate_all(spec, carry)
+        return carry, out, evaluation
+
+    fused = jax.jit(fused)
+    split, one = fresh_carry(trainer), fresh_carry(trainer)
+    for _ in range(2):
+        split, outputs = trainer.run_chunk(split)
+        one, train_outputs, evaluation = fused(one)
+        assert outputs.evaluated
+        got = (split, outputs.evaluation, outputs.iteration_metrics, outputs.snapshot)
+        expected = (one, evaluation, train_outputs.iteration_metrics, train_outputs.snapshot)
+        leaves_a, tree_a = jax.tree_util.tree_flatten_with_path(got)
+        leaves_b, tree_b = jax.tree_util.tree_flatten_with_path(expected)
+        assert tree_a == tree_b
+        for (path, a), (_, b) in zip(leaves_a, leaves_b):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=jax.tree_util.keystr(path))
 
 
 @pytest.mark.slow

@@ -70,9 +70,12 @@ def test_the_door_chunk_census_as_a_user_runs_it(tmp_path):
     result = json.loads((tmp_path / "program_census.json").read_text())["result"]
     assert result == json.loads(json.dumps(summary["result"]))
     assert result["runs"] == 2 and result["num_envs"] == 1
-    jaxpr = result["jaxpr"]
-    assert jaxpr["scans"] > 0 and jaxpr["conds"] > 0 and jaxpr["unrolled_scans"] == []
-    assert result["stablehlo"]["while_ops"] >= jaxpr["scans"]
+    assert list(result["programs"]) == ["train_chunk", "evaluate"]
+    for program in result["programs"].values():
+        jaxpr = program["jaxpr"]
+        assert jaxpr["scans"] > 0 and jaxpr["unrolled_scans"] == []
+        assert program["stablehlo"]["while_ops"] >= jaxpr["scans"]
+    assert result["programs"]["train_chunk"]["jaxpr"]["conds"] > 0  # the schedule's phases
 
 
 def test_instructions_are_attributed_to_the_phase_and_part_they_came_from():

@@ -144,7 +144,7 @@ def test_pre_collection_trains_nothing_evaluates_nothing_and_explores_with_prior
     # min_env_steps_before_training = 100 alone would train in the first iteration.
     assert (evaluated, sac, vae, skewed) == ([False, True, True, True], [False, False, True, True],
                                              [False, False, True, True], [False, False, False, True])
-    assert chunks[0][0].evaluation["final_distance"].shape == (2, 2)
+    assert chunks[0][0].evaluation is None
     assert learner.summarise_chunk(chunks[0][0])[1] is None  # the host writes no evaluation row
     # The episodes of the pre-collection (4 per env) pursued prior goals, the later ones buffer goals.
     run = jax.tree.map(lambda leaf: leaf[0, 0], carry.runs)

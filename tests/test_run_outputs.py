@@ -111,7 +111,7 @@ def test_evaluate_repeats_the_last_evaluation_exactly_and_fresh_episodes_run(tmp
         compilations = json.load(f)["compilations"]
     compiles = {entry["name"]: entry["compiles"] for entry in compilations["by_function"]}
     # each program once over the run's 2 chunks: no retrace of the chunk between chunks
-    assert compiles["run_chunk"] == compiles["init"] == compiles["evaluate"] == 1, compilations
+    assert compiles["train_chunk"] == compiles["init"] == compiles["evaluate"] == 1, compilations
     assert compilations["compile_s"] > 0 and compilations["programs"] >= 4
     result = evaluate.main([out])
     assert result["comparison"]["identical_to_the_run"], result["comparison"]

@@ -92,3 +92,18 @@ def test_compile_log_counts_each_program_and_stops_listening_on_exit():
     assert summary["programs"] == sum(entry["compiles"] for entry in summary["by_function"])
     assert summary["compile_s"] >= by_name["scaled"]["compile_s"] > 0
     assert summary["trace_s"] > 0 and summary["lower_s"] > 0
+
+
+def test_compile_programs_compiles_each_for_the_arguments_side_by_side():
+    import jax.numpy as jnp
+
+    programs = {"double": jax.jit(lambda x: 2.0 * x), "total": jax.jit(lambda x: x.sum())}
+    with runtime.CompileLog() as log:
+        compiled = runtime.compile_programs(programs, jnp.arange(3.0))
+    assert list(compiled) == ["double", "total"]
+    assert compiled["double"](jnp.arange(3.0)).tolist() == [0.0, 2.0, 4.0]
+    assert float(compiled["total"](jnp.arange(3.0))) == 3.0
+    with pytest.raises(TypeError):  # compiled for [3] float32 only
+        compiled["total"](jnp.arange(4.0))
+    compiles = {entry["name"]: entry["compiles"] for entry in log.summary()["by_function"]}
+    assert compiles["<lambda>"] == 2  # both compiled, each once
