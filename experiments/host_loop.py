@@ -417,6 +417,9 @@ def _run(task: Task, args, settings: dict, stop: StopSignals, compile_log: runti
             if _carry_is_alive(carry) and last_saved != completed:
                 save(completed)
                 say(f"saved the carry after {completed} chunks to {checkpoint_dir}; continue with --resume {out}")
+            elif not _carry_is_alive(carry) and last_saved is None:
+                say(f"the carry was consumed by an unfinished call before any checkpoint was written: nothing to "
+                    f"resume; start the run again")
             elif not _carry_is_alive(carry):
                 say(f"the carry was consumed by an unfinished call; the newest checkpoint ({last_saved} chunks) "
                     f"is in {checkpoint_dir}; continue with --resume {out}")

@@ -153,6 +153,7 @@ class ChunkOutputs(NamedTuple):
 
     evaluation: dict name -> [A, S] float32, the evaluation at the end of the chunk, or
       None when `evaluated` is False.
+    clock: the Clock after the chunk and its evaluation (which counts in clock.evaluations).
     evaluated: bool, False during the pre-collection (no evaluation ran); the snapshot's
       evaluation is number clock.evaluations - 1 when True.
     """
@@ -619,7 +620,7 @@ def chunk_runner(spec: LearnerSpec, train: Callable, evaluate: Callable) -> Call
         if evaluated:
             carry, evaluation = evaluate(carry)
         return carry, ChunkOutputs(iteration_metrics=out.iteration_metrics, phase_flags=out.phase_flags,
-                                   evaluation=evaluation, evaluated=evaluated, clock=out.clock,
+                                   evaluation=evaluation, evaluated=evaluated, clock=carry.clock,
                                    snapshot=out.snapshot)
 
     return run

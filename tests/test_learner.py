@@ -308,8 +308,8 @@ def test_the_chunk_and_its_evaluation_as_two_programs_equal_one_program(trainer)
         split, outputs = trainer.run_chunk(split)
         one, train_outputs, evaluation = fused(one)
         assert outputs.evaluated
-        got = (split, outputs.evaluation, outputs.iteration_metrics, outputs.snapshot)
-        expected = (one, evaluation, train_outputs.iteration_metrics, train_outputs.snapshot)
+        got = (split, outputs.evaluation, outputs.iteration_metrics, outputs.snapshot, outputs.clock)
+        expected = (one, evaluation, train_outputs.iteration_metrics, train_outputs.snapshot, one.clock)
         leaves_a, tree_a = jax.tree_util.tree_flatten_with_path(got)
         leaves_b, tree_b = jax.tree_util.tree_flatten_with_path(expected)
         assert tree_a == tree_b

@@ -165,6 +165,29 @@ def test_sigterm_mid_run_saves_and_exits_143(reference, tmp_path):
     assert rows_of(folder) == rows_of(reference)
 
 
+@pytest.mark.slow
+def test_sigterm_inside_the_first_chunk_says_there_is_nothing_to_resume(tmp_path, capsys, monkeypatch):
+    """The signal lands after the first chunk's program took the carry and before it returned:
+    no checkpoint exists yet, and the run says so instead of pointing at one."""
+    from experiments import host_loop
+
+    def stopping_runner(spec, train, evaluate):
+        def run(carry):
+            train(carry)  # donates the carry
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(5)  # the handler raises here
+        return run
+
+    monkeypatch.setattr(host_loop.learner, "chunk_runner", stopping_runner)
+    folder = str(tmp_path / "run")
+    with pytest.raises(SystemExit) as stopped:
+        pointmass.main(ARGS + ["--out", folder])
+    assert stopped.value.code == 128 + signal.SIGTERM
+    output = capsys.readouterr().out
+    assert "before any checkpoint was written: nothing to resume" in output, output[-2000:]
+    assert "(None chunks)" not in output and "continue with --resume" not in output
+
+
 # ----------------------------------------------------------------------------- units (fast)
 
 
