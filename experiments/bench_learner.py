@@ -2,7 +2,7 @@
 
     python -m experiments.bench_learner --out DIR [--task door|pusher|pickup]
         [--seeds 1 8] [--alpha -0.5 [0]] [--chunks 3] [--num-envs 1] [--phases]
-        [--matmul-precision highest] [--vae-conv-implementation matmul lax] [--trace]
+        [--matmul-precision highest] [--vae-conv-implementation matmul lax] [--density-dtype float32 bfloat16] [--trace]
 
 The Door experiment's program (3 Skew-Fit + 3 RIG seeds, 5 envs each) is
 `--seeds 3 --alpha -0.5 0 --num-envs 5`.
@@ -21,7 +21,8 @@ after one warm-up chunk, env steps/s = 500 · A · S / t and SAC updates/s = 100
 (summed over the A · S runs; the density pass runs for the alpha != 0 runs only). `--phases` then times each phase alone (`Trainer.phases`:
 rollout, sac, vae, refresh, density, evaluate; refresh and density are parts of vae),
 `--chunks` repeats each after a warm-up, to show where the chunk's time goes.
-`--vae-conv-implementation matmul lax` repeats everything for each conv implementation.
+`--vae-conv-implementation matmul lax` repeats everything for each conv implementation,
+`--density-dtype float32 bfloat16` for each density-pass dtype.
 `--trace` profiles one more chunk (`experiments.trace_summary`): kernels summed by name.
 Writes DIR/bench_learner.json and prints one line per configuration (and phase).
 """
@@ -50,18 +51,20 @@ def task_module(name: str):
     return importlib.import_module(f"experiments.{name}")
 
 
-def paper_task(task_name: str, num_envs: int | None, conv_implementation: str = "matmul"):
+def paper_task(task_name: str, num_envs: int | None, conv_implementation: str = "matmul",
+               density_dtype: str = "float32"):
     """The task's `--preset paper --protocol paper` Task, as its command line builds it."""
     args = argparse.Namespace(preset="paper", num_envs=num_envs, iterations_per_eval=None, seed=0, env_steps=None,
                               vae_loss="release_as_run", beta=None, vae_conv_implementation=conv_implementation,
-                              protocol="paper")
+                              protocol="paper", density_dtype=density_dtype)
     return task_module(task_name).build_task(args)
 
 
 def bench_one(task_name: str, num_seeds: int, num_chunks: int, num_envs: int | None, alphas: list[float],
               full_buffer: bool = True, replay_capacity: int | None = None, phases: bool = False,
-              conv_implementation: str = "matmul", trace_dir: str | None = None) -> dict:
-    task = paper_task(task_name, num_envs, conv_implementation)
+              conv_implementation: str = "matmul", trace_dir: str | None = None,
+              density_dtype: str = "float32") -> dict:
+    task = paper_task(task_name, num_envs, conv_implementation, density_dtype)
     config = dataclasses.replace(task.learner_config, min_env_steps_before_training=0,
                                  vae_schedule=dataclasses.replace(task.learner_config.vae_schedule, mle_epochs=0))
     if replay_capacity is not None:
@@ -110,7 +113,7 @@ def bench_one(task_name: str, num_seeds: int, num_chunks: int, num_envs: int | N
     phase_times = time_phases(trainer, carry, num_chunks) if phases else None
     num_runs = num_seeds * len(alphas)
     return {"task": task_name, "seeds": num_seeds, "alphas": alphas, "runs": num_runs, "num_envs": config.num_envs,
-            "vae_conv_implementation": conv_implementation,
+            "vae_conv_implementation": conv_implementation, "density_dtype": density_dtype,
             "env_steps_per_chunk_per_run": steps, "sac_updates_per_chunk_per_run": updates,
             "sac_batch_size": config.sac_batch_size, "vae_batches_per_chunk": config.vae_schedule.skew_batches,
             "replay_capacity": config.replay_capacity, "full_buffer": full_buffer, "compile_s": compile_s, "trace_and_lower_s": lower_s, "chunk_s": times, "program": program,
@@ -160,6 +163,9 @@ def main(argv=None) -> dict:
     parser.add_argument("--vae-conv-implementation", nargs="+", default=["matmul"],
                         choices=list(vae_conv.CONV_IMPLEMENTATIONS),
                         help="time each (in this order, same call): matmul (default) and/or lax (cuDNN convs)")
+    parser.add_argument("--density-dtype", nargs="+", default=["float32"], choices=list(vae_conv.DENSITY_DTYPES),
+                        help="time each (same call): the density pass's encoder and decoder in float32 (default) "
+                             "and/or bfloat16")
     parser.add_argument("--trace", action="store_true",
                         help="also trace one more chunk with jax.profiler (DIR/trace_*/trace: Perfetto / TensorBoard) "
                              "and report its kernels' time summed by name")
@@ -171,12 +177,14 @@ def main(argv=None) -> dict:
     settings = runtime.configure_jax(args.matmul_precision)  # every S is a new shape: no cache hit
     os.makedirs(args.out, exist_ok=True)
     results = []
-    for conv_implementation, num_seeds in [(c, s) for c in args.vae_conv_implementation for s in args.seeds]:
+    configurations = [(c, d, s) for c in args.vae_conv_implementation for d in args.density_dtype for s in args.seeds]
+    for conv_implementation, density_dtype, num_seeds in configurations:
+        trace_dir = os.path.join(args.out, f"trace_{conv_implementation}_{density_dtype}_S{num_seeds}")
         result = bench_one(args.task, num_seeds, args.chunks, args.num_envs, args.alpha,
                            not args.empty_buffer, args.replay_capacity, args.phases, conv_implementation,
-                           os.path.join(args.out, f"trace_{conv_implementation}_S{num_seeds}") if args.trace else None)
+                           trace_dir if args.trace else None, density_dtype)
         results.append(result)
-        print(f"[bench_learner] {args.task} convs={conv_implementation} alphas={args.alpha} S={num_seeds} "
+        print(f"[bench_learner] {args.task} convs={conv_implementation} density={density_dtype} alphas={args.alpha} S={num_seeds} "
               f"E={result['num_envs']}: compile {result['compile_s']:.1f}s (trace + lower {result['trace_and_lower_s']:.1f}s), chunk "
               f"{result['median_chunk_s']:.2f}s (median of {args.chunks}) -> {result['env_steps_per_s']:,.0f} env "
               f"steps/s, {result['sac_updates_per_s']:,.0f} SAC updates/s (batch {result['sac_batch_size']})",

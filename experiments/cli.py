@@ -15,6 +15,7 @@ PRESET_SEEDS = {"paper": 3, "quick": 2}
 MATMUL_PRECISIONS = ("highest", "high", "default", "float32", "tensorfloat32", "bfloat16")  # skewfit_jax.runtime
 VAE_LOSSES = ("release_as_run", "per_pixel_mean", "gaussian_sum")  # skewfit_jax.vae_conv.LOSS_CONVENTIONS
 CONV_IMPLEMENTATIONS = ("matmul", "lax")  # skewfit_jax.vae_conv.CONV_IMPLEMENTATIONS
+DENSITY_DTYPES = ("float32", "bfloat16")  # skewfit_jax.vae_conv.DENSITY_DTYPES
 
 
 def build_parser(task_name: str, description: str, default_alphas: list[float]) -> argparse.ArgumentParser:
@@ -66,6 +67,10 @@ def add_image_task_arguments(parser: argparse.ArgumentParser) -> argparse.Argume
                         help="matmul (default: strided slices + matrix products, skewfit_jax/conv_layers.py) or "
                              "lax (flax nn.Conv / nn.ConvTranspose: cuDNN grouped convs under the runs' vmap); "
                              "the same function and parameters")
+    parser.add_argument("--density-dtype", default="float32", choices=DENSITY_DTYPES,
+                        help="the density pass's encoder and decoder arithmetic: float32 (default) or bfloat16 "
+                             "(GPU tensor cores; log p̂ stays float32; `python -m experiments.density_precision` "
+                             "measures what it changes)")
     return parser
 
 

@@ -159,6 +159,21 @@ def image_task_configs(settings: ImageTaskSettings, preset: str, num_envs: int |
     return config, sac_config, density, total
 
 
+def image_model(settings: ImageTaskSettings, args, protocol_settings, density: dict):
+    """The conv-VAE observation model of an image task for the parsed arguments (`--beta`,
+    `--vae-loss`, `--vae-conv-implementation`, `--density-dtype`) and the protocol's decoder
+    output; `density`: the preset's density options (`image_task_configs`)."""
+    from skewfit_jax import observation_models, vae_conv
+
+    beta = settings.beta if getattr(args, "beta", None) is None else args.beta
+    loss_convention = getattr(args, "vae_loss", "release_as_run")
+    vae_config = vae_conv.ConvVAEConfig(latent_dim=settings.latent_dim, beta=beta, loss_convention=loss_convention,
+                                        decoder_output=protocol_settings.vae_decoder_output,
+                                        conv_implementation=getattr(args, "vae_conv_implementation", "matmul"))
+    return observation_models.make_conv_observation_model(vae_config, **density,
+                                                          density_dtype=getattr(args, "density_dtype", "float32"))
+
+
 def build_image_task(name: str, args):
     """The `host_loop.Task` of image task `name` for the parsed arguments."""
     import jax
@@ -166,7 +181,6 @@ def build_image_task(name: str, args):
     from experiments import protocol as protocol_lib
     from experiments.host_loop import Task, override_learner_config, jsonable
     from experiments.plots import plot_image_goal_samples
-    from skewfit_jax import observation_models, vae_conv
     from skewfit_jax.eval_goals import make_eval_goal_set
 
     settings = IMAGE_TASKS[name]
@@ -178,12 +192,7 @@ def build_image_task(name: str, args):
         config = dataclasses.replace(config, pre_collection_env_steps=args.pre_collection_steps)
     config = override_learner_config(config, args)
     env = _make_env(name, config.episode_length, args)
-    beta = settings.beta if getattr(args, "beta", None) is None else args.beta
-    loss_convention = getattr(args, "vae_loss", "release_as_run")
-    vae_config = vae_conv.ConvVAEConfig(latent_dim=settings.latent_dim, beta=beta, loss_convention=loss_convention,
-                                        decoder_output=protocol_settings.vae_decoder_output,
-                                        conv_implementation=getattr(args, "vae_conv_implementation", "matmul"))
-    model = observation_models.make_conv_observation_model(vae_config, **density)
+    model = image_model(settings, args, protocol_settings, density)
     eval_goal_sampler = None
     if config.eval_goal_order == "fresh":
         eval_goal_sampler = env.sample_goal

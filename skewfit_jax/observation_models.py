@@ -77,12 +77,15 @@ def make_conv_observation_model(
     density_estimator: str = "logmeanexp",
     density_decoder_log_var: float = vae_conv.RELEASE_DENSITY_DECODER_LOG_VAR,
     density_chunk_size: int = 1024,
+    density_dtype: str = "float32",
 ) -> ObservationModel:
-    """The conv VAE on [48, 48, 3] uint8 images. Density options as in SPEC §1.1."""
+    """The conv VAE on [48, 48, 3] uint8 images. Density options as in SPEC §1.1;
+    density_dtype: the density pass's encoder and decoder arithmetic (`vae_conv.DENSITY_DTYPES`)."""
     owner = "make_conv_observation_model"
     check_int(owner, "num_latent_samples", num_latent_samples)
     check_int(owner, "density_chunk_size", density_chunk_size)
     check_choice(owner, "density_estimator", density_estimator, skew.DENSITY_ESTIMATORS)
+    check_choice(owner, "density_dtype", density_dtype, vae_conv.DENSITY_DTYPES)
     vae = vae_conv.make_conv_vae(config)
 
     def init(rng):
@@ -101,7 +104,7 @@ def make_conv_observation_model(
 
     def log_density(state: ConvModelState, images, rng):
         return vae.image_log_density(state.params, images, rng, num_latent_samples, density_estimator,
-                                     density_decoder_log_var, density_chunk_size)
+                                     density_decoder_log_var, density_chunk_size, density_dtype)
 
     def sample_prior_goals(state, rng, n):
         return jax.random.normal(rng, (n, config.latent_dim), jnp.float32)

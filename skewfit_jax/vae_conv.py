@@ -111,6 +111,10 @@ DecoderOutput = Literal["clamp", "sigmoid"]
 DECODER_OUTPUTS: tuple[str, ...] = ("clamp", "sigmoid")
 ConvImplementation = Literal["matmul", "lax"]
 CONV_IMPLEMENTATIONS: tuple[str, ...] = ("matmul", "lax")
+# The encoder and decoder arithmetic of the density pass (`image_log_density`): float32, or
+# bfloat16 parameters and activations (GPU tensor cores; the log-densities and importance
+# weights stay float32). `experiments.density_precision` measures what bfloat16 changes.
+DENSITY_DTYPES: tuple[str, ...] = ("float32", "bfloat16")
 
 Params = Any  # flax parameter pytree: {"params": {...}}
 
@@ -284,7 +288,8 @@ class ConvVAEFunctions(NamedTuple):
     optimizer: optax.GradientTransformation (Adam, config.learning_rate)
     vae_train_step(params, opt_state, images, rng, beta=config.beta) -> (params, opt_state, metrics)
     image_log_density(params, images [N, ...], rng, num_latent_samples=10,
-                      estimator="logmeanexp", decoder_log_var=1.0, chunk_size=1024) -> [N]
+                      estimator="logmeanexp", decoder_log_var=1.0, chunk_size=1024,
+                      compute_dtype="float32") -> [N]
     """
 
     config: ConvVAEConfig
@@ -380,13 +385,18 @@ def make_conv_vae(config: ConvVAEConfig) -> ConvVAEFunctions:
         estimator: DensityEstimator = "logmeanexp",
         decoder_log_var=RELEASE_DENSITY_DECODER_LOG_VAR,
         chunk_size: int | None = 1024,
+        compute_dtype: str = "float32",
     ) -> jax.Array:
         """Importance-sampled log p̂(x) of every image. [N, 48, 48, 3] uint8 -> [N] float32.
 
-        num_latent_samples (K), estimator and chunk_size are static. chunk_size=None
-        evaluates all N images at once (one vmap); otherwise `lax.map` runs N // chunk_size
-        full chunks in a scan and one vmapped remainder chunk of N % chunk_size images
-        (no divisibility requirement, no padding). Image n uses the key fold_in(rng, n).
+        num_latent_samples (K), estimator, chunk_size and compute_dtype are static.
+        chunk_size=None evaluates all N images at once (one vmap); otherwise `lax.map` runs
+        N // chunk_size full chunks in a scan and one vmapped remainder chunk of
+        N % chunk_size images (no divisibility requirement, no padding). Image n uses the
+        key fold_in(rng, n). compute_dtype (`DENSITY_DTYPES`): the encoder and decoder run
+        on parameters and inputs of that dtype; their outputs (the posterior's mean and
+        log-variance, the reconstructions) are cast to float32 before the latents are
+        sampled and the log-probabilities taken.
         """
         _check_image_shape(images)
         if images.ndim != 4:
@@ -399,14 +409,20 @@ def make_conv_vae(config: ConvVAEConfig) -> ConvVAEFunctions:
             raise ValueError(f"estimator={estimator!r} is not one of {DENSITY_ESTIMATORS}")
         if chunk_size is not None and (not isinstance(chunk_size, int) or chunk_size < 1):
             raise ValueError(f"chunk_size={chunk_size!r} must be None or a Python int >= 1")
+        if compute_dtype not in DENSITY_DTYPES:
+            raise ValueError(f"compute_dtype={compute_dtype!r} is not one of {DENSITY_DTYPES}")
+        dtype = jnp.dtype(compute_dtype)
+        compute_params = jax.tree.map(lambda leaf: leaf.astype(dtype), params)
 
         def one_image_log_density(image_and_index):
             image, index = image_and_index  # [48, 48, 3] uint8, [] int32
             key = jax.random.fold_in(rng, index)
             target = uint8_to_unit_float(image)
-            mean, log_var = module.apply(params, target[None], method=ConvVAE.encode)  # [1, Z]
+            mean, log_var = module.apply(compute_params, target[None].astype(dtype), method=ConvVAE.encode)  # [1, Z]
+            mean, log_var = mean.astype(jnp.float32), log_var.astype(jnp.float32)
             latents = reparameterised_sample(key, mean[0], log_var[0], num_latent_samples)  # [K, Z]
-            reconstructions = module.apply(params, latents, method=ConvVAE.decode)  # [K, 48, 48, 3]
+            reconstructions = module.apply(compute_params, latents.astype(dtype),
+                                           method=ConvVAE.decode).astype(jnp.float32)  # [K, 48, 48, 3]
             flat_target = target.reshape(1, NUM_PIXEL_VALUES)
             flat_reconstructions = reconstructions.reshape(num_latent_samples, NUM_PIXEL_VALUES)
             log_likelihood = diag_gaussian_log_prob(

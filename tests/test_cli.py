@@ -15,6 +15,7 @@ def test_choice_lists_agree_with_the_library():
     assert cli.MATMUL_PRECISIONS == runtime.MATMUL_PRECISIONS
     assert cli.VAE_LOSSES == vae_conv.LOSS_CONVENTIONS
     assert cli.CONV_IMPLEMENTATIONS == vae_conv.CONV_IMPLEMENTATIONS
+    assert cli.DENSITY_DTYPES == vae_conv.DENSITY_DTYPES
     assert protocol.DENSITY_ESTIMATORS == skew.DENSITY_ESTIMATORS
     assert protocol.DECODER_OUTPUTS == vae_conv.DECODER_OUTPUTS
     assert protocol.ROLLOUT_GOAL_IMAGES == learner_config.ROLLOUT_GOAL_IMAGES

@@ -47,6 +47,34 @@ def test_the_switch_sets_every_setting_and_a_flag_overrides_one():
         parse("--pre-collection-steps", "-5")
 
 
+def test_density_dtype_reaches_the_model_density_pass():
+    """`--density-dtype bfloat16` makes the task model's density pass multiply in bfloat16;
+    the default and every other pass of the model stay float32."""
+    def dot_dtypes(fn, *args):
+        found = set()
+
+        def walk(inner):
+            for eqn in inner.eqns:
+                if eqn.primitive.name == "dot_general":
+                    found.add(str(eqn.invars[0].aval.dtype))
+                for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+                    walk(sub)
+
+        walk(jax.make_jaxpr(fn)(*args).jaxpr)
+        return found
+
+    _, _, density, _ = presets.image_task_configs(door.SETTINGS, "quick", None, protocol.PAPER)
+    images = jnp.zeros((3, 48, 48, 3), jnp.uint8)
+    for flags, expected in [((), "float32"), (("--density-dtype", "bfloat16"), "bfloat16")]:
+        args = parse(*flags)
+        model = presets.image_model(door.SETTINGS, args, protocol.resolve(args), density)
+        state = model.init(jax.random.PRNGKey(0))
+        assert dot_dtypes(lambda s, x: model.log_density(s, x, jax.random.PRNGKey(1)), state, images) == {expected}
+        assert dot_dtypes(model.encode, state, images) == {"float32"}
+    with pytest.raises(SystemExit):
+        parse("--density-dtype", "float16")
+
+
 def test_release_settings_reach_the_door_configuration():
     config, sac_config, density, total = presets.image_task_configs(door.SETTINGS, "paper", 5, protocol.RELEASE)
     assert total == 95_000 and config.pre_collection_env_steps == 10_000

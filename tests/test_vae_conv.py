@@ -45,7 +45,8 @@ def params(vae):
 @pytest.fixture(scope="module")
 def log_density(vae):
     """The density estimate, jitted once per (num_latent_samples, estimator, chunk_size)."""
-    return jax.jit(vae.image_log_density, static_argnames=("num_latent_samples", "estimator", "chunk_size"))
+    return jax.jit(vae.image_log_density,
+                   static_argnames=("num_latent_samples", "estimator", "chunk_size", "compute_dtype"))
 
 
 def test_every_stage_has_the_paper_shape(vae, params):
@@ -287,5 +288,42 @@ def test_density_argument_errors(vae, params, log_density, density_images):
         log_density(params, density_images, key, estimator="mean")
     with pytest.raises(ValueError, match="chunk_size=0"):
         log_density(params, density_images, key, chunk_size=0)
+    with pytest.raises(ValueError, match="compute_dtype='float16'"):
+        log_density(params, density_images, key, compute_dtype="float16")
     with pytest.raises(TypeError, match="uint8"):
         log_density(params, density_images.astype(jnp.float32), key)
+
+
+def test_bfloat16_density_pass_runs_its_matmuls_in_bfloat16_and_stays_close(vae, params, log_density,
+                                                                             density_images):
+    """compute_dtype="bfloat16": every matrix product of the pass takes bfloat16 operands; the
+    log-densities stay float32 and move by a small fraction of a nat (the estimate's own
+    noise between two keys is nats), keeping the images' order."""
+    key = jax.random.key(3)
+
+    def dot_operand_dtypes(compute_dtype):
+        jaxpr = jax.make_jaxpr(lambda p, x: vae.image_log_density(p, x, key, NUM_SAMPLES, compute_dtype=compute_dtype,
+                                                                   chunk_size=None))(params, density_images)
+        found = set()
+
+        def walk(inner):
+            for eqn in inner.eqns:
+                if eqn.primitive.name == "dot_general":
+                    found.add(tuple(str(var.aval.dtype) for var in eqn.invars))
+                for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+                    walk(sub)
+
+        walk(jaxpr.jaxpr)
+        return found
+
+    assert dot_operand_dtypes("float32") == {("float32", "float32")}
+    assert dot_operand_dtypes("bfloat16") == {("bfloat16", "bfloat16")}
+    exact = np.asarray(log_density(params, density_images, key, num_latent_samples=NUM_SAMPLES, chunk_size=None))
+    reduced = log_density(params, density_images, key, num_latent_samples=NUM_SAMPLES, chunk_size=None,
+                          compute_dtype="bfloat16")
+    assert reduced.dtype == jnp.float32
+    difference = np.abs(np.asarray(reduced) - exact)
+    assert 0.0 < difference.max() < 0.5, difference
+    noise = np.abs(np.asarray(log_density(params, density_images, jax.random.key(4), num_latent_samples=NUM_SAMPLES,
+                                          chunk_size=None)) - exact)
+    assert difference.mean() < 0.1 * noise.mean(), (difference, noise)
