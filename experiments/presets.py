@@ -160,9 +160,10 @@ def image_task_configs(settings: ImageTaskSettings, preset: str, num_envs: int |
 
 
 def image_model(settings: ImageTaskSettings, args, protocol_settings, density: dict):
-    """The conv-VAE observation model of an image task for the parsed arguments (`--beta`,
-    `--vae-loss`, `--vae-conv-implementation`, `--density-dtype`) and the protocol's decoder
-    output; `density`: the preset's density options (`image_task_configs`)."""
+    """(the conv-VAE observation model of an image task, its `ConvVAEConfig`, its density
+    options) for the parsed arguments (`--beta`, `--vae-loss`, `--vae-conv-implementation`,
+    `--density-dtype`) and the protocol's decoder output; `density`: the preset's density
+    options (`image_task_configs`)."""
     from skewfit_jax import observation_models, vae_conv
 
     beta = settings.beta if getattr(args, "beta", None) is None else args.beta
@@ -170,8 +171,8 @@ def image_model(settings: ImageTaskSettings, args, protocol_settings, density: d
     vae_config = vae_conv.ConvVAEConfig(latent_dim=settings.latent_dim, beta=beta, loss_convention=loss_convention,
                                         decoder_output=protocol_settings.vae_decoder_output,
                                         conv_implementation=getattr(args, "vae_conv_implementation", "matmul"))
-    return observation_models.make_conv_observation_model(vae_config, **density,
-                                                          density_dtype=getattr(args, "density_dtype", "float32"))
+    density = {**density, "density_dtype": getattr(args, "density_dtype", "float32")}
+    return observation_models.make_conv_observation_model(vae_config, **density), vae_config, density
 
 
 def build_image_task(name: str, args):
@@ -192,7 +193,7 @@ def build_image_task(name: str, args):
         config = dataclasses.replace(config, pre_collection_env_steps=args.pre_collection_steps)
     config = override_learner_config(config, args)
     env = _make_env(name, config.episode_length, args)
-    model = image_model(settings, args, protocol_settings, density)
+    model, vae_config, density = image_model(settings, args, protocol_settings, density)
     eval_goal_sampler = None
     if config.eval_goal_order == "fresh":
         eval_goal_sampler = env.sample_goal
@@ -214,7 +215,7 @@ def build_image_task(name: str, args):
         protocol={**protocol_lib.as_record(protocol_settings, args),
                   "pre_collection_steps": config.pre_collection_env_steps},
         notes={"paper_settings": jsonable(settings), "vae_config": jsonable(vae_config), "density": density,
-               "vae_loss_convention": loss_convention, "eval_goals": eval_note},
+               "vae_loss_convention": vae_config.loss_convention, "eval_goals": eval_note},
     )
 
 

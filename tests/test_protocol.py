@@ -67,12 +67,15 @@ def test_density_dtype_reaches_the_model_density_pass():
     images = jnp.zeros((3, 48, 48, 3), jnp.uint8)
     for flags, expected in [((), "float32"), (("--density-dtype", "bfloat16"), "bfloat16")]:
         args = parse(*flags)
-        model = presets.image_model(door.SETTINGS, args, protocol.resolve(args), density)
+        model, _, recorded = presets.image_model(door.SETTINGS, args, protocol.resolve(args), density)
+        assert recorded == {**density, "density_dtype": expected}  # what summary.json's notes record
         state = model.init(jax.random.PRNGKey(0))
         assert dot_dtypes(lambda s, x: model.log_density(s, x, jax.random.PRNGKey(1)), state, images) == {expected}
         assert dot_dtypes(model.encode, state, images) == {"float32"}
     with pytest.raises(SystemExit):
         parse("--density-dtype", "float16")
+    task = presets.build_image_task("door", parse("--preset", "quick", "--density-dtype", "bfloat16"))
+    assert task.notes["density"]["density_dtype"] == "bfloat16" and task.notes["vae_config"]["latent_dim"] == 16
 
 
 def test_release_settings_reach_the_door_configuration():
