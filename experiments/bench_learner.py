@@ -76,7 +76,7 @@ def bench_one(task_name: str, num_seeds: int, num_chunks: int, num_envs: int | N
         carry = carry.replace(runs=carry.runs.replace(replay=replay.replace(
             steps_written=jnp.full_like(replay.steps_written, trainer.replay_config.capacity_per_env))))
     start = time.perf_counter()
-    lowered = {name: getattr(trainer, name).lower(carry) for name in program_census.CHUNK_PROGRAMS}
+    lowered = {name: program.lower(carry) for name, program in learner.chunk_programs(trainer).items()}
     lower_s = time.perf_counter() - start
     compiled = runtime.compile_lowered(lowered)
     compile_s = time.perf_counter() - start

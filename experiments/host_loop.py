@@ -294,7 +294,7 @@ def _run(task: Task, args, settings: dict, stop: StopSignals, compile_log: runti
             os.remove(metrics_path)
 
     t_compile = time.perf_counter()
-    programs = runtime.compile_programs({"train_chunk": trainer.train_chunk, "evaluate": trainer.evaluate}, carry)
+    programs = runtime.compile_programs(learner.chunk_programs(trainer), carry)
     evaluate = programs["evaluate"]
     run_chunk = learner.chunk_runner(trainer.spec, programs["train_chunk"], evaluate)
     # The untrained policy is evaluated at env step 0 (chunk 0), unless a pre-collection comes

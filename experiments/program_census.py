@@ -145,9 +145,6 @@ def optimized_hlo_census(text: str) -> dict:
             "by_scope": instructions_by_scope([op_name for _, op_name in instructions])}
 
 
-CHUNK_PROGRAMS = ("train_chunk", "evaluate")  # what a chunk of training runs: `learner.chunk_runner`
-
-
 def census_of_program(program, carry, compile_program: bool) -> dict:
     """The census of one jitted program of the carry: trace and lower times, jaxpr and
     StableHLO counts and, when `compile_program`, its compile time and optimized HLO."""
@@ -167,7 +164,7 @@ def census_of_program(program, carry, compile_program: bool) -> dict:
 
 def census_of_chunk(task_name: str, num_seeds: int, alphas: list[float], num_envs: int | None,
                     compile_program: bool) -> dict:
-    """The census of each of the chunk's programs (`CHUNK_PROGRAMS`), traced in that order
+    """The census of each of the chunk's programs (`learner.chunk_programs`), traced in that order
     (the evaluation reuses the traces of the env step the chunk made)."""
     from experiments import bench_learner  # imports this module
     from skewfit_jax import learner
@@ -175,7 +172,8 @@ def census_of_chunk(task_name: str, num_seeds: int, alphas: list[float], num_env
     task = bench_learner.paper_task(task_name, num_envs)
     trainer = learner.make_train(task.learner_config, task.env, task.model, task.sac_config, task.eval_goals, alphas)
     carry = jax.eval_shape(lambda key: trainer.init(key, num_seeds), jax.random.PRNGKey(0))
-    programs = {name: census_of_program(getattr(trainer, name), carry, compile_program) for name in CHUNK_PROGRAMS}
+    programs = {name: census_of_program(program, carry, compile_program)
+                for name, program in learner.chunk_programs(trainer).items()}
     result = {"task": task_name, "seeds": num_seeds, "alphas": alphas, "runs": num_seeds * len(alphas),
               "num_envs": task.learner_config.num_envs, "programs": programs}
     if compile_program:

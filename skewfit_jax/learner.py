@@ -608,6 +608,13 @@ def evaluation_due(config: LearnerConfig, env_steps: int) -> bool:
     return env_steps >= config.pre_collection_env_steps
 
 
+def chunk_programs(trainer: "Trainer") -> dict[str, Callable]:
+    """The jitted programs a chunk of training runs, by name, in the order `chunk_runner` runs
+    them: {"train_chunk": ..., "evaluate": ...} (compile them together, e.g.
+    `runtime.compile_programs`)."""
+    return {"train_chunk": trainer.train_chunk, "evaluate": trainer.evaluate}
+
+
 def chunk_runner(spec: LearnerSpec, train: Callable, evaluate: Callable) -> Callable:
     """carry -> (carry, ChunkOutputs): `train` (a chunk: carry -> (carry, TrainOutputs)), then
     `evaluate` (carry -> (carry, evaluation)) when `evaluation_due`. train and evaluate are
