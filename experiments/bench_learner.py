@@ -2,7 +2,8 @@
 
     python -m experiments.bench_learner --out DIR [--task door|pusher|pickup]
         [--seeds 1 8] [--alpha -0.5 [0]] [--chunks 3] [--num-envs 1] [--phases]
-        [--matmul-precision highest] [--vae-conv-implementation matmul lax] [--density-dtype float32 bfloat16] [--trace]
+        [--matmul-precision highest] [--vae-conv-implementation matmul lax] [--density-dtype float32 bfloat16]
+        [--overlap-evaluation on off] [--trace]
 
 The Door experiment's program (3 Skew-Fit + 3 RIG seeds, 5 envs each) is
 `--seeds 3 --alpha -0.5 0 --num-envs 5`.
@@ -14,7 +15,10 @@ steady state of a long run: SAC updates from the first step (min_env_steps_befor
 = 0) and the VAE schedule's skewed phase from the first epoch (mle_epochs = 0: 200 VAE
 batches, latent refresh of all 100K slots and a density pass over them every epoch: the
 buffer starts with every slot counted as written, `--empty-buffer` turns that off).
-One chunk = one iteration + one evaluation (10 deterministic episodes), as in training.
+One chunk = one iteration + one evaluation (10 deterministic episodes), as in training:
+with `--overlap-evaluation on` (what the experiments do where it fits) a chunk is a step of
+`learner.ChunkPipeline`, whose rollout also runs the previous chunk's evaluation; `off`
+runs each evaluation after its chunk (`Trainer.evaluate`).
 Reports the compiled programs' size by phase (`experiments.program_census`: `train_chunk` and `evaluate`), their compile time (lower + compile of both, the two compiles side by side; `trace_and_lower_s` is its first part, the
 Python tracing and lowering to StableHLO, which a warm compilation cache does not save), the median of `--chunks` timed chunks
 after one warm-up chunk, env steps/s = 500 · A · S / t and SAC updates/s = 1000 · A · S / t
@@ -22,7 +26,8 @@ after one warm-up chunk, env steps/s = 500 · A · S / t and SAC updates/s = 100
 rollout, sac, vae, refresh, density, evaluate; refresh and density are parts of vae),
 `--chunks` repeats each after a warm-up, to show where the chunk's time goes.
 `--vae-conv-implementation matmul lax` repeats everything for each conv implementation,
-`--density-dtype float32 bfloat16` for each density-pass dtype.
+`--density-dtype float32 bfloat16` for each density-pass dtype, `--overlap-evaluation on off`
+for each way of running the evaluation.
 `--trace` profiles one more chunk (`experiments.trace_summary`): kernels summed by name.
 Writes DIR/bench_learner.json and prints one line per configuration (and phase).
 """
@@ -63,10 +68,11 @@ def paper_task(task_name: str, num_envs: int | None, conv_implementation: str = 
 def bench_one(task_name: str, num_seeds: int, num_chunks: int, num_envs: int | None, alphas: list[float],
               full_buffer: bool = True, replay_capacity: int | None = None, phases: bool = False,
               conv_implementation: str = "matmul", trace_dir: str | None = None,
-              density_dtype: str = "float32") -> dict:
+              density_dtype: str = "float32", overlap_evaluation: bool = False) -> dict:
     task = paper_task(task_name, num_envs, conv_implementation, density_dtype)
     config = dataclasses.replace(task.learner_config, min_env_steps_before_training=0,
-                                 vae_schedule=dataclasses.replace(task.learner_config.vae_schedule, mle_epochs=0))
+                                 vae_schedule=dataclasses.replace(task.learner_config.vae_schedule, mle_epochs=0),
+                                 overlap_evaluation=overlap_evaluation)
     if replay_capacity is not None:
         config = dataclasses.replace(config, replay_capacity=replay_capacity)
     trainer = learner.make_train(config, task.env, task.model, task.sac_config, task.eval_goals, alphas)
@@ -82,16 +88,24 @@ def bench_one(task_name: str, num_seeds: int, num_chunks: int, num_envs: int | N
     compile_s = time.perf_counter() - start
     # what this backend compiled, by phase
     program = {name: program_census.optimized_hlo_census(executable.as_text()) for name, executable in compiled.items()}
-    run_chunk = learner.chunk_runner(trainer.spec, compiled["train_chunk"], compiled["evaluate"])
-    carry, outputs = run_chunk(carry)  # warm-up
-    jax.block_until_ready((carry, outputs.evaluation))
+    pipeline = learner.ChunkPipeline(trainer.spec, compiled["train_chunk"], compiled["evaluate"])
+
+    def run_chunk():
+        """A step of the pipeline: a chunk and an evaluation (with overlap_evaluation, the
+        previous chunk's, inside it), finished on the device; the chunk it finished."""
+        nonlocal carry
+        carry = pipeline.step(carry)
+        jax.block_until_ready(carry)
+        return pipeline.finished.pop(0) if pipeline.finished else None
+
+    for _ in range(1 + overlap_evaluation):  # warm-up (overlap: until the step that evaluates inside)
+        run_chunk()
     times = []
     for _ in range(num_chunks):
         start = time.perf_counter()
-        carry, outputs = run_chunk(carry)
-        jax.block_until_ready((carry, outputs.evaluation))
+        outputs = run_chunk()
         times.append(time.perf_counter() - start)
-    if not outputs.evaluated:
+    if outputs is None or not outputs.evaluated:
         raise RuntimeError("a timed chunk was not evaluated")
     flags = jax.device_get(outputs.phase_flags)
     if not (bool(flags["sac"].all()) and bool(flags["vae"].all()) and bool(flags["skew"].all())):
@@ -101,11 +115,7 @@ def bench_one(task_name: str, num_seeds: int, num_chunks: int, num_envs: int | N
     updates = config.sac_updates_per_iteration * config.iterations_per_evaluation
     trace = None
     if trace_dir is not None:  # one more chunk under the profiler: its kernels, summed by name
-        def traced_chunk():
-            nonlocal carry
-            carry, traced_outputs = run_chunk(carry)
-            jax.block_until_ready((carry, traced_outputs.evaluation))
-        trace = trace_summary.trace_call(traced_chunk, trace_dir)
+        trace = trace_summary.trace_call(run_chunk, trace_dir)
         trace["optimized_hlo"] = {name: trace_summary.write_hlo(executable, os.path.join(trace_dir, f"{name}.hlo.txt.gz"))
                                   for name, executable in compiled.items()}
         print(f"[bench_learner]   traced chunk: {trace['traced_wall_s']:.2f}s wall, {trace['kernels']:,} kernels "
@@ -114,6 +124,7 @@ def bench_one(task_name: str, num_seeds: int, num_chunks: int, num_envs: int | N
     num_runs = num_seeds * len(alphas)
     return {"task": task_name, "seeds": num_seeds, "alphas": alphas, "runs": num_runs, "num_envs": config.num_envs,
             "vae_conv_implementation": conv_implementation, "density_dtype": density_dtype,
+            "overlap_evaluation": overlap_evaluation,
             "env_steps_per_chunk_per_run": steps, "sac_updates_per_chunk_per_run": updates,
             "sac_batch_size": config.sac_batch_size, "vae_batches_per_chunk": config.vae_schedule.skew_batches,
             "replay_capacity": config.replay_capacity, "full_buffer": full_buffer, "compile_s": compile_s, "trace_and_lower_s": lower_s, "chunk_s": times, "program": program,
@@ -166,6 +177,9 @@ def main(argv=None) -> dict:
     parser.add_argument("--density-dtype", nargs="+", default=["float32"], choices=list(vae_conv.DENSITY_DTYPES),
                         help="time each (same call): the density pass's encoder and decoder in float32 (default) "
                              "and/or bfloat16")
+    parser.add_argument("--overlap-evaluation", nargs="+", default=["on"], choices=("on", "off"),
+                        help="time each (same call): the evaluation inside the next chunk's rollout (on, default, "
+                             "as the experiments run it) and/or after its chunk (off)")
     parser.add_argument("--trace", action="store_true",
                         help="also trace one more chunk with jax.profiler (DIR/trace_*/trace: Perfetto / TensorBoard) "
                              "and report its kernels' time summed by name")
@@ -177,14 +191,19 @@ def main(argv=None) -> dict:
     settings = runtime.configure_jax(args.matmul_precision)  # every S is a new shape: no cache hit
     os.makedirs(args.out, exist_ok=True)
     results = []
-    configurations = [(c, d, s) for c in args.vae_conv_implementation for d in args.density_dtype for s in args.seeds]
-    for conv_implementation, density_dtype, num_seeds in configurations:
-        trace_dir = os.path.join(args.out, f"trace_{conv_implementation}_{density_dtype}_S{num_seeds}")
-        result = bench_one(args.task, num_seeds, args.chunks, args.num_envs, args.alpha,
-                           not args.empty_buffer, args.replay_capacity, args.phases, conv_implementation,
-                           trace_dir if args.trace else None, density_dtype)
+    configurations = [(c, d, o, s) for c in args.vae_conv_implementation for d in args.density_dtype
+                      for o in args.overlap_evaluation for s in args.seeds]
+    for conv_implementation, density_dtype, overlap, num_seeds in configurations:
+        trace_dir = os.path.join(args.out, f"trace_{conv_implementation}_{density_dtype}_overlap_{overlap}_S{num_seeds}")
+        try:
+            result = bench_one(args.task, num_seeds, args.chunks, args.num_envs, args.alpha,
+                               not args.empty_buffer, args.replay_capacity, args.phases, conv_implementation,
+                               trace_dir if args.trace else None, density_dtype, overlap == "on")
+        except ValueError as error:  # e.g. --overlap-evaluation on where the settings do not allow it
+            parser.error(str(error))
         results.append(result)
-        print(f"[bench_learner] {args.task} convs={conv_implementation} density={density_dtype} alphas={args.alpha} S={num_seeds} "
+        print(f"[bench_learner] {args.task} convs={conv_implementation} density={density_dtype} overlap={overlap} "
+              f"alphas={args.alpha} S={num_seeds} "
               f"E={result['num_envs']}: compile {result['compile_s']:.1f}s (trace + lower {result['trace_and_lower_s']:.1f}s), chunk "
               f"{result['median_chunk_s']:.2f}s (median of {args.chunks}) -> {result['env_steps_per_s']:,.0f} env "
               f"steps/s, {result['sac_updates_per_s']:,.0f} SAC updates/s (batch {result['sac_batch_size']})",

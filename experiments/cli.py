@@ -18,6 +18,9 @@ CONV_IMPLEMENTATIONS = ("matmul", "lax")  # skewfit_jax.vae_conv.CONV_IMPLEMENTA
 DENSITY_DTYPES = ("float32", "bfloat16")  # skewfit_jax.vae_conv.DENSITY_DTYPES
 
 
+OVERLAP_EVALUATION = ("auto", "on", "off")
+
+
 def build_parser(task_name: str, description: str, default_alphas: list[float]) -> argparse.ArgumentParser:
     """The options every RL experiment takes."""
     p = argparse.ArgumentParser(prog=f"python -m experiments.{task_name}", description=description,
@@ -33,6 +36,12 @@ def build_parser(task_name: str, description: str, default_alphas: list[float]) 
     p.add_argument("--env-steps", type=int, default=None, help="env steps per run (overrides the preset)")
     p.add_argument("--num-envs", type=int, default=None, help="parallel exploration envs per run (overrides)")
     p.add_argument("--iterations-per-eval", type=int, default=None, help="iterations per evaluation (overrides)")
+    p.add_argument("--overlap-evaluation", choices=OVERLAP_EVALUATION, default="auto",
+                   help="auto (default): run each evaluation inside the next chunk's rollout, batched with its "
+                        "env steps (the same results, fewer sequential steps), wherever the settings allow it "
+                        "(evaluation envs of its own, one iteration per chunk, evaluation episodes a multiple of "
+                        "the episodes per iteration), else after the chunk; on: require it; off: always after "
+                        "the chunk, as a program of its own")
     p.add_argument("--checkpoint-every", type=int, default=None, help="checkpoint every this many chunks "
                    "(default: 1 for quick; paper presets save by time, --checkpoint-minutes)")
     p.add_argument("--checkpoint-minutes", type=float, default=None,

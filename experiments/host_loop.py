@@ -44,7 +44,7 @@ import numpy as np
 
 from experiments import plots, policy_export, videos
 from experiments.run_folder import RunLock, StopSignals, Stopped, append_rows, read_rows, write_rows
-from skewfit_jax import checkpoint, learner, replay, runtime
+from skewfit_jax import checkpoint, learner, learner_config, replay, runtime
 from skewfit_jax.learner_config import LearnerConfig
 from skewfit_jax.observation_models import ObservationModel
 from skewfit_jax.sac import SACConfig
@@ -72,14 +72,21 @@ class Task:
 
 
 def override_learner_config(config: LearnerConfig, args) -> LearnerConfig:
-    """Apply --num-envs / --iterations-per-eval (validated again by LearnerConfig)."""
+    """Apply --num-envs / --iterations-per-eval, then --overlap-evaluation (auto: where
+    `learner_config.overlap_evaluation_misfit` finds nothing against it); validated again by
+    LearnerConfig."""
     changes = {}
     if args.num_envs is not None:
         changes["num_envs"] = args.num_envs
     if args.iterations_per_eval is not None:
         changes["iterations_per_evaluation"] = args.iterations_per_eval
     try:
-        return dataclasses.replace(config, **changes)
+        config = dataclasses.replace(config, **changes)
+        mode = getattr(args, "overlap_evaluation", "auto")
+        misfit = learner_config.overlap_evaluation_misfit(config)
+        if mode == "on" and misfit:
+            raise SystemExit(f"--overlap-evaluation on: {misfit}")
+        return dataclasses.replace(config, overlap_evaluation=mode == "on" or (mode == "auto" and misfit is None))
     except ValueError as error:
         raise SystemExit(f"invalid configuration: {error}") from None
 
@@ -257,6 +264,14 @@ def _run(task: Task, args, settings: dict, stop: StopSignals, compile_log: runti
     checkpoint_dir = os.path.join(out, "checkpoints")
     metrics_path = os.path.join(out, "metrics.jsonl")
     tag = f"[{task.name}]"
+    evaluation_note = ("--overlap-evaluation off" if getattr(args, "overlap_evaluation", "auto") == "off"
+                       else learner_config.overlap_evaluation_misfit(config))
+    if config.overlap_evaluation and checkpoint_every == 1 and getattr(args, "overlap_evaluation", "auto") == "auto":
+        # A checkpoint holds a carry that owes no evaluation: with one after every chunk, no
+        # evaluation would run inside the next chunk.
+        evaluation_note = "a checkpoint after every chunk (--checkpoint-every 1) leaves none to run in the next"
+        config = dataclasses.replace(config, overlap_evaluation=False)
+        task = dataclasses.replace(task, learner_config=config)
 
     devices = select_devices(getattr(args, "devices", None), len(alphas), num_seeds)
     trainer = make_trainer(task, alphas, devices)
@@ -296,7 +311,6 @@ def _run(task: Task, args, settings: dict, stop: StopSignals, compile_log: runti
     t_compile = time.perf_counter()
     programs = runtime.compile_programs(learner.chunk_programs(trainer), carry)
     evaluate = programs["evaluate"]
-    run_chunk = learner.chunk_runner(trainer.spec, programs["train_chunk"], evaluate)
     # The untrained policy is evaluated at env step 0 (chunk 0), unless a pre-collection comes
     # first: its last chunk's evaluation (nothing trained yet) is the untrained one then.
     evaluate_untrained = not resuming and config.pre_collection_env_steps == 0
@@ -313,6 +327,13 @@ def _run(task: Task, args, settings: dict, stop: StopSignals, compile_log: runti
     video_episodes = min(getattr(args, "video_episodes", 2), config.num_eval_envs)
     keep_exports = getattr(args, "keep_exports", 3)
     make_videos = observations_are_images(task.model)
+    if config.overlap_evaluation:
+        say(f"evaluations: {config.num_eval_envs} episodes per run, each inside the next chunk's rollout "
+            f"({config.eval_episodes_per_rollout_episode} beside each exploration episode; a chunk is reported when "
+            f"its evaluation is done; --overlap-evaluation off runs them after their chunks)")
+    else:
+        say(f"evaluations: {config.num_eval_envs} episodes per run after each chunk, a program of their own"
+            + (f" ({evaluation_note})" if evaluation_note else ""))
     if make_videos:
         say(f"videos: {video_episodes} evaluation episodes per run every {video_every} evaluations and at the end "
             f"({'MP4' if videos.mp4_available() else 'GIF: imageio-ffmpeg is not installed'}) in {out}/videos")
@@ -371,49 +392,67 @@ def _run(task: Task, args, settings: dict, stop: StopSignals, compile_log: runti
         writers.scalars(rows)
         return evaluation, int(np.sum(jax.device_get(outputs.phase_flags["sac"]))) * config.sac_updates_per_iteration
 
-    pending = None
-    completed = start_chunk
+    def chunk_of(outputs) -> int:
+        """The 1-based number of the chunk `outputs` (ChunkOutputs) belong to."""
+        return int(outputs.clock.iteration) // config.iterations_per_evaluation
+
+    def report(outputs, chunk_seconds: float) -> None:
+        """Rows, export, videos and progress line of a finished chunk."""
+        nonlocal completed, last_snapshot
+        chunk = chunk_of(outputs)
+        evaluation, sac_updates = record(chunk - 1, outputs)
+        completed = chunk
+        pipeline.finished.pop(0)
+        if evaluation is not None:
+            evaluation_index = int(outputs.clock.evaluations) - 1
+            last_snapshot = (outputs.snapshot, evaluation_index, int(outputs.clock.env_steps))
+            with stop.deferred():
+                policy_export.save_export(out, chunk, outputs.snapshot,
+                                          {"env_steps": last_snapshot[2], "evaluation_index": evaluation_index,
+                                           "alphas": alphas, "seeds": num_seeds}, keep=keep_exports)
+            if make_videos and video_every and evaluation_index % video_every == 0:
+                write_evaluation_videos(trainer, outputs.snapshot, evaluation_index,
+                                        os.path.join(out, "videos", f"{chunk:06d}"), video_episodes,
+                                        task.headline_metric, writers, last_snapshot[2])
+        elapsed = time.perf_counter() - t_start
+        done_here = trained - start_chunk
+        eta = elapsed / done_here * (num_chunks - trained)
+        throughput = steps_per_chunk * num_runs / chunk_seconds
+        headline = ("pre-collection (no training, no evaluation)" if evaluation is None else
+                    f"{task.headline_metric}: {_format_eval(evaluation, task.headline_metric, alphas)}")
+        print(f"{tag} chunk {chunk}/{num_chunks} env steps {chunk * steps_per_chunk}/{task.total_env_steps}"
+              f" | {headline}"
+              f" | {throughput:,.0f} env steps/s ({num_runs} runs), "
+              f"{sac_updates * num_runs / chunk_seconds:,.0f} SAC updates/s"
+              f" | elapsed {elapsed:.0f}s eta {eta:.0f}s", flush=True)
+
+    # With overlap_evaluation a chunk's evaluation runs inside the next chunk, so a chunk is
+    # reported one chunk later (or when the pipeline settles: before a checkpoint, at the end).
+    pipeline = learner.ChunkPipeline(trainer.spec, programs["train_chunk"], evaluate)  # .finished: rows not written yet
+    completed = trained = start_chunk  # chunks whose rows are written / chunks the carry holds
     chunk_start_time = time.perf_counter()
     try:
         for chunk_index in range(start_chunk, num_chunks):
-            carry, outputs = run_chunk(carry)
-            pending = (chunk_index, outputs)
-            evaluation, sac_updates = record(chunk_index, outputs)
-            pending = None
-            completed = chunk_index + 1
-            if evaluation is not None:
-                evaluation_index = int(outputs.clock.evaluations) - 1
-                last_snapshot = (outputs.snapshot, evaluation_index, int(outputs.clock.env_steps))
-                with stop.deferred():
-                    policy_export.save_export(out, completed, outputs.snapshot,
-                                              {"env_steps": last_snapshot[2], "evaluation_index": evaluation_index,
-                                               "alphas": alphas, "seeds": num_seeds}, keep=keep_exports)
-                if make_videos and video_every and evaluation_index % video_every == 0:
-                    write_evaluation_videos(trainer, outputs.snapshot, evaluation_index,
-                                            os.path.join(out, "videos", f"{completed:06d}"), video_episodes,
-                                            task.headline_metric, writers, last_snapshot[2])
+            carry = pipeline.step(carry)
+            trained = chunk_index + 1
+            save_now = save_due(trained)
+            if save_now:  # a checkpoint holds a carry that owes no evaluation
+                carry = pipeline.settle(carry)
             now = time.perf_counter()
             chunk_seconds, chunk_start_time = now - chunk_start_time, now
-            elapsed = now - t_start
-            done_here = completed - start_chunk
-            eta = elapsed / done_here * (num_chunks - completed)
-            throughput = steps_per_chunk * num_runs / chunk_seconds
-            headline = ("pre-collection (no training, no evaluation)" if evaluation is None else
-                        f"{task.headline_metric}: {_format_eval(evaluation, task.headline_metric, alphas)}")
-            print(f"{tag} chunk {completed}/{num_chunks} env steps {completed * steps_per_chunk}/{task.total_env_steps}"
-                  f" | {headline}"
-                  f" | {throughput:,.0f} env steps/s ({num_runs} runs), "
-                  f"{sac_updates * num_runs / chunk_seconds:,.0f} SAC updates/s"
-                  f" | elapsed {elapsed:.0f}s eta {eta:.0f}s", flush=True)
-            if save_due(completed):
+            while pipeline.finished:
+                report(pipeline.finished[0], chunk_seconds)
+            if save_now:
                 save(completed)
     except Stopped as stopped:
         say(f"stopped by {signal_name(stopped.signum)}")
         writers.close()
         with stop.deferred():  # a second signal must not cut the checkpoint short
-            if pending is not None:
-                record(*pending)
-                completed = pending[0] + 1
+            if _carry_is_alive(carry):
+                carry = pipeline.settle(carry)
+            while pipeline.finished:
+                record(chunk_of(pipeline.finished[0]) - 1, pipeline.finished[0])
+                completed = chunk_of(pipeline.finished.pop(0))
             if _carry_is_alive(carry) and last_saved != completed:
                 save(completed)
                 say(f"saved the carry after {completed} chunks to {checkpoint_dir}; continue with --resume {out}")

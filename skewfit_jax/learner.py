@@ -93,7 +93,7 @@ from skewfit_jax.goal_distribution import (SkewCache, exploration_goals, goal_sa
                                            skew_refresh)
 from skewfit_jax.learner_config import LearnerConfig
 from skewfit_jax.observation_models import ObservationModel
-from skewfit_jax.sac import SACBatch, SACConfig, init_sac, policy_action, sac_update_block
+from skewfit_jax.sac import SACBatch, SACConfig, init_sac, policy_action, policy_actions_mixed, sac_update_block
 
 Metrics = dict[str, jax.Array]
 
@@ -106,6 +106,7 @@ class Clock:
     env_steps: jax.Array  # int32, env steps per run so far (over its E envs)
     vae_phases: jax.Array  # int32, VAE phases run so far
     evaluations: jax.Array  # int32, evaluations run so far
+    evaluation_owed: jax.Array  # bool, the last chunk's evaluation is still to run (overlap_evaluation)
 
 
 @struct.dataclass
@@ -139,12 +140,19 @@ class TrainOutputs(NamedTuple):
     clock: the Clock after the chunk.
     snapshot: PolicySnapshot [A, S] of the runs at the end of the chunk (what its
       evaluation, number clock.evaluations, evaluates).
+    incoming_evaluation: with `overlap_evaluation`, dict name -> [A, S] float32: the
+      evaluation of the policy the chunk started from (the previous chunk's, run inside this
+      chunk's rollout), valid where `incoming_evaluated`; else {}.
+    incoming_evaluated: [] bool, whether that evaluation was owed and ran (False: its
+      values are to be ignored, and nothing of it was kept).
     """
 
     iteration_metrics: Metrics
     phase_flags: dict[str, jax.Array]
     clock: Clock
     snapshot: Any
+    incoming_evaluation: Metrics
+    incoming_evaluated: jax.Array
 
 
 class ChunkOutputs(NamedTuple):
@@ -320,47 +328,113 @@ def _phase_if(name: str, pred, phase, state, *args):
 # ----------------------------------------------------------------------------- 1. rollout
 
 
-def run_episode(spec: LearnerSpec, run: RunState, clock: Clock, rng) -> tuple[RunState, Metrics]:
+class EvaluationLanes(NamedTuple):
+    """Evaluation episodes that run beside an exploration episode (`overlap_evaluation`), L of
+    them: leading [L] (or [P, L] for the P episodes of a rollout)."""
+
+    env_state: Any  # GoalEnvState: the envs they start from
+    goals: Goal  # their goals
+    z_goal: jax.Array  # [L, Z] the goals' latents
+
+
+def _concat_envs(first, second):
+    return jax.tree.map(lambda a, b: jnp.concatenate([a, b], axis=0), first, second)
+
+
+def _env_rows(tree, rows: slice):
+    return jax.tree.map(lambda leaf: leaf[rows], tree)
+
+
+def run_episode(spec: LearnerSpec, run: RunState, clock: Clock, rng,
+                lanes: EvaluationLanes | None = None) -> tuple[RunState, Metrics, tuple | None]:
     """One episode of every exploration env; metrics: the env's metrics at its last step
-    (mean over envs) and the final latent distance to the goal."""
+    (mean over envs) and the final latent distance to the goal.
+
+    With `lanes` ([L] leading), L evaluation episodes run in the same batched steps: the E
+    exploration envs and the L evaluation envs are one [E + L] batch for the encoder, the
+    policy network (stochastic actions for the first E rows, deterministic for the others)
+    and the env step, so the evaluation adds work but not sequential steps. Returns
+    (run, metrics, None) or (run, metrics, (the L envs' final states, per-episode metrics
+    [L] as `evaluation_episode` reports them))."""
     config, model, env = spec.config, spec.model, spec.env
     num_envs, action_dim = config.num_envs, spec.replay_config.action_dim
     goal_key, step_key = jax.random.split(rng)
     goal_latents, goal_observations = exploration_goals(spec, run, clock, run.replay, goal_key, num_envs)
     # The env's own goal is irrelevant to the learner (it acts on latent goals): keep it.
-    env_state = jax.vmap(traced_once(env.begin_episode))(run.env_state, run.env_state.goal)
+    env_state, env_goals, policy_goals = run.env_state, run.env_state.goal, goal_latents
+    if lanes is not None:
+        env_state = _concat_envs(env_state, lanes.env_state)
+        env_goals = _concat_envs(env_goals, lanes.goals)
+        policy_goals = jnp.concatenate([goal_latents, lanes.z_goal], axis=0)
+    env_state = jax.vmap(traced_once(env.begin_episode))(env_state, env_goals)
+    explorers = slice(0, num_envs)
 
     def env_step(carry, inputs):
         env_state, buffer = carry
         t, key = inputs
-        observations = env_state.obs  # [E, *O]
-        z_obs = model.encode(run.model, observations)  # [E, Z]
-        actions = policy_action(run.sac.policy_params, z_obs, goal_latents, key, False, spec.sac_config)
-        buffer = replay_lib.add_step(buffer, observations, actions, z_obs, goal_latents, goal_observations,
-                                     jnp.full((num_envs,), t == 0))
+        observations = env_state.obs  # [E (+ L), *O]
+        z_obs = model.encode(run.model, observations)  # [E (+ L), Z]
+        if lanes is None:
+            actions = policy_action(run.sac.policy_params, z_obs, policy_goals, key, False, spec.sac_config)
+        else:
+            actions = policy_actions_mixed(run.sac.policy_params, z_obs, policy_goals, key, num_envs, spec.sac_config)
+        buffer = replay_lib.add_step(buffer, observations[explorers], actions[explorers], z_obs[explorers],
+                                     goal_latents, goal_observations, jnp.full((num_envs,), t == 0))
         return (jax.vmap(traced_once(env.step))(env_state, actions), buffer), None
 
     (env_state, buffer), _ = jax.lax.scan(
         env_step, (env_state, run.replay), (jnp.arange(config.episode_length),
                                             jax.random.split(step_key, config.episode_length)))
-    final_observations = env_state.obs
-    z_final = model.encode(run.model, final_observations)
+    z_final_all = model.encode(run.model, env_state.obs)
+    final_observations, z_final = env_state.obs[explorers], z_final_all[explorers]
     buffer = replay_lib.add_step(buffer, final_observations, jnp.zeros((num_envs, action_dim), jnp.float32),
                                  z_final, goal_latents, goal_observations, jnp.zeros((num_envs,), bool))
-    metrics = {f"exploration_final_{name}": jnp.mean(value.astype(jnp.float32))
+    metrics = {f"exploration_final_{name}": jnp.mean(value[explorers].astype(jnp.float32))
                for name, value in env_state.metrics.items()}
     metrics["exploration_final_latent_distance"] = jnp.mean(jnp.linalg.norm(z_final - goal_latents, axis=-1))
-    return run.replace(env_state=env_state, replay=buffer), metrics
+    evaluated = None
+    if lanes is not None:
+        evaluators = slice(num_envs, None)
+        eval_metrics = {f"final_{name}": value[evaluators].astype(jnp.float32)
+                        for name, value in env_state.metrics.items()}
+        eval_metrics["final_latent_distance"] = jnp.linalg.norm(z_final_all[evaluators] - lanes.z_goal, axis=-1)
+        evaluated = (_env_rows(env_state, evaluators), eval_metrics)
+    return run.replace(env_state=_env_rows(env_state, explorers), replay=buffer), metrics, evaluated
 
 
-def rollout(spec: LearnerSpec, run: RunState, clock: Clock, rng) -> tuple[RunState, Metrics]:
-    """`episodes_per_iteration` episodes; metrics averaged over them, plus the episode count."""
-    run, metrics = jax.lax.scan(lambda r, key: run_episode(spec, r, clock, key), run,
-                                jax.random.split(rng, spec.config.episodes_per_iteration))
+def rollout(spec: LearnerSpec, run: RunState, clock: Clock, rng,
+            evaluation: EvaluationLanes | None = None) -> tuple[RunState, Metrics, tuple | None]:
+    """`episodes_per_iteration` episodes; metrics averaged over them, plus the episode count.
+
+    evaluation ([num_eval_envs] leading, `overlap_evaluation`): the evaluation episodes, run
+    beside the P exploration episodes, episodes [p·L, (p + 1)·L) beside episode p (L =
+    `eval_episodes_per_rollout_episode`). Returns (run, metrics, None) or (run, metrics,
+    (the evaluation envs' final states [num_eval_envs], per-episode metrics [num_eval_envs]))."""
+    config = spec.config
+    keys = jax.random.split(rng, config.episodes_per_iteration)
+    if evaluation is None:
+        def one_episode(r, key):
+            r, metrics, _ = run_episode(spec, r, clock, key)
+            return r, metrics
+
+        run, metrics = jax.lax.scan(one_episode, run, keys)
+        evaluated = None
+    else:
+        per_episode = config.eval_episodes_per_rollout_episode
+        lanes = jax.tree.map(lambda leaf: leaf.reshape((config.episodes_per_iteration, per_episode) + leaf.shape[1:]),
+                             evaluation)
+
+        def one_episode(r, key_and_lanes):
+            r, metrics, lane_results = run_episode(spec, r, clock, *key_and_lanes)
+            return r, (metrics, lane_results)
+
+        run, (metrics, lane_results) = jax.lax.scan(one_episode, run, (keys, lanes))
+        evaluated = jax.tree.map(lambda leaf: leaf.reshape((config.num_eval_envs,) + leaf.shape[2:]),
+                                 lane_results)  # [P, L] -> [n]
     metrics = {name: jnp.mean(value) for name, value in metrics.items()}
     metrics["exploration_episodes"] = jnp.asarray(spec.config.num_envs * spec.config.episodes_per_iteration,
                                                   jnp.float32)
-    return run, metrics
+    return run, metrics, evaluated
 
 
 # ----------------------------------------------------------------------------- 2. SAC
@@ -433,29 +507,56 @@ def over_runs(fn):
     return jax.vmap(jax.vmap(fn, in_axes=(0, None)), in_axes=(0, None))
 
 
-def iterate_run(spec: LearnerSpec, run: RunState, clock: Clock) -> tuple[RunState, Metrics]:
-    """Rollout, SAC (if due) and VAE + latent refresh (if due) of one run."""
+def incoming_evaluation_lanes(spec: LearnerSpec, run: RunState, clock: Clock) -> EvaluationLanes:
+    """The evaluation `evaluate_run` would run now (number clock.evaluations of the policy the
+    run holds), as lanes ([num_eval_envs]) for the rollout (`overlap_evaluation`)."""
+    goals = evaluation_goals(spec, run.rng, clock.evaluations)
+    return EvaluationLanes(env_state=run.eval_env_state, goals=goals,
+                           z_goal=spec.model.encode(inference_model_state(run.model), goals.image))
+
+
+def iterate_run(spec: LearnerSpec, run: RunState, clock: Clock) -> tuple[RunState, Metrics, Metrics]:
+    """Rollout, SAC (if due) and VAE + latent refresh (if due) of one run. With
+    `overlap_evaluation` the rollout also runs the evaluation of the policy the run starts
+    with, kept when `clock.evaluation_owed`; the third result is that evaluation's report
+    (`evaluate_run`'s; {} without overlap_evaluation)."""
+    evaluation, report = None, {}
+    if spec.config.overlap_evaluation:
+        evaluation = incoming_evaluation_lanes(spec, run, clock)
+        report = _buffer_metrics(spec, run)  # of the buffer the evaluated policy was trained on
     rng, rollout_key, sac_key, vae_key = jax.random.split(run.rng, 4)
     with jax.named_scope("rollout"):
-        run, rollout_metrics = rollout(spec, run.replace(rng=rng), clock, rollout_key)
+        run, rollout_metrics, evaluated = rollout(spec, run.replace(rng=rng), clock, rollout_key, evaluation)
+    if evaluated is not None:
+        final_env_state, per_episode = evaluated
+        kept = jax.tree.map(lambda new, old: jnp.where(clock.evaluation_owed, new, old),
+                            final_env_state, run.eval_env_state)
+        run = run.replace(eval_env_state=kept)
+        report = {**{name: jnp.mean(value) for name, value in per_episode.items()}, **report}
     flags = phase_flags(spec, clock)
 
     run, sac_metrics = _phase_if("sac", flags["sac"], lambda r, c, k: sac_phase(spec, r, c, k), run, clock, sac_key)
     run, vae_metrics = _phase_if("vae", flags["vae"], lambda r, c, k, n: train_vae(spec, r, c, k, n),
                                  run, clock, vae_key, batches_due(spec, clock))
-    return run, {**rollout_metrics, **sac_metrics, **vae_metrics}
+    return run, {**rollout_metrics, **sac_metrics, **vae_metrics}, report
 
 
-def iterate_all(spec: LearnerSpec, carry: LearnerCarry) -> tuple[LearnerCarry, tuple[Metrics, dict]]:
-    """One iteration of every run, then the skew refresh of the skewed runs (if due)."""
-    runs, metrics = over_runs(lambda run, clock: iterate_run(spec, run, clock))(carry.runs, carry.clock)
+def iterate_all(spec: LearnerSpec, carry: LearnerCarry) -> tuple[LearnerCarry, tuple[Metrics, dict, Metrics]]:
+    """One iteration of every run, then the skew refresh of the skewed runs (if due). The
+    third output: the evaluation `iterate_run` ran ([A, S] per metric; {} without
+    overlap_evaluation), counted in the clock when it was owed."""
+    runs, metrics, evaluation = over_runs(lambda run, clock: iterate_run(spec, run, clock))(carry.runs, carry.clock)
     flags = phase_flags(spec, carry.clock)
 
     runs, skew_metrics = _phase_if("skew_refresh", flags["skew"], lambda r: skew_refresh(spec, r), runs)
     # After a VAE phase the cached weights are p̂^alpha exactly when that phase's refresh skewed.
     ready = jnp.where(flags["vae"], flags["skew"], runs.skew.ready)
     runs = runs.replace(skew=runs.skew.replace(ready=ready))
-    return LearnerCarry(runs=runs, clock=advance_clock(spec, carry.clock)), ({**metrics, **skew_metrics}, flags)
+    clock = advance_clock(spec, carry.clock)
+    if spec.config.overlap_evaluation:  # the evaluation that ran, and the one this iteration's end owes
+        clock = clock.replace(evaluations=clock.evaluations + carry.clock.evaluation_owed.astype(jnp.int32),
+                              evaluation_owed=jnp.asarray(evaluation_due(spec.config, clock.env_steps)))
+    return LearnerCarry(runs=runs, clock=clock), ({**metrics, **skew_metrics}, flags, evaluation)
 
 
 # ----------------------------------------------------------------------------- evaluation
@@ -554,6 +655,15 @@ def evaluate_policy(spec: LearnerSpec, snapshot: PolicySnapshot, evaluation_inde
     return env_state, jax.tree.map(flatten, metrics), None if frames is None else flatten(frames), goals
 
 
+def _buffer_metrics(spec: LearnerSpec, run: RunState) -> Metrics:
+    """`buffer_metrics` of the run's buffer as `buffer_<name>` ({} without them)."""
+    if spec.buffer_metrics is None:
+        return {}
+    written = replay_lib.written_mask(run.replay).reshape(-1)
+    extra = spec.buffer_metrics(replay_lib.flat_frames(run.replay), written)
+    return {f"buffer_{name}": value for name, value in extra.items()}
+
+
 def evaluate_run(spec: LearnerSpec, run: RunState, clock: Clock) -> tuple[RunState, Metrics]:
     env_state, metrics, _, _ = evaluate_policy(spec, policy_snapshot(spec, run), clock.evaluations)
     if spec.config.eval_on_exploration_envs:
@@ -561,11 +671,7 @@ def evaluate_run(spec: LearnerSpec, run: RunState, clock: Clock) -> tuple[RunSta
     else:
         run = run.replace(eval_env_state=env_state)
     metrics = {name: jnp.mean(value) for name, value in metrics.items()}
-    if spec.buffer_metrics is not None:
-        written = replay_lib.written_mask(run.replay).reshape(-1)
-        extra = spec.buffer_metrics(replay_lib.flat_frames(run.replay), written)
-        metrics.update({f"buffer_{name}": value for name, value in extra.items()})
-    return run, metrics
+    return run, {**metrics, **_buffer_metrics(spec, run)}
 
 
 def evaluate_snapshots(spec: LearnerSpec, snapshots: PolicySnapshot, evaluation_index, record: bool):
@@ -591,20 +697,29 @@ def run_policy(spec: LearnerSpec, snapshots: PolicySnapshot, keys, goals: Goal, 
 
 
 def evaluate_all(spec: LearnerSpec, carry: LearnerCarry) -> tuple[LearnerCarry, Metrics]:
+    """The evaluation of every run's policy as it is now (number clock.evaluations); it
+    settles an owed one (`overlap_evaluation`)."""
     runs, metrics = over_runs(lambda run, clock: evaluate_run(spec, run, clock))(carry.runs, carry.clock)
-    return LearnerCarry(runs=runs, clock=carry.clock.replace(evaluations=carry.clock.evaluations + 1)), metrics
+    clock = carry.clock.replace(evaluations=carry.clock.evaluations + 1, evaluation_owed=jnp.zeros((), bool))
+    return LearnerCarry(runs=runs, clock=clock), metrics
 
 
 def train_chunk(spec: LearnerSpec, carry: LearnerCarry) -> tuple[LearnerCarry, TrainOutputs]:
-    """`iterations_per_evaluation` iterations of every run (`lax.scan`)."""
-    carry, (metrics, flags) = jax.lax.scan(lambda c, _: iterate_all(spec, c), carry, None,
-                                           length=spec.config.iterations_per_evaluation)
+    """`iterations_per_evaluation` iterations of every run (`lax.scan`; one iteration, and in
+    its rollout the evaluation the previous chunk owes, with `overlap_evaluation`)."""
+    evaluation_owed = carry.clock.evaluation_owed
+    carry, (metrics, flags, evaluation) = jax.lax.scan(lambda c, _: iterate_all(spec, c), carry, None,
+                                                       length=spec.config.iterations_per_evaluation)
     snapshot = over_runs(lambda run, _: policy_snapshot(spec, run))(carry.runs, carry.clock)
-    return carry, TrainOutputs(iteration_metrics=metrics, phase_flags=flags, clock=carry.clock, snapshot=snapshot)
+    evaluation = {name: value[0] for name, value in evaluation.items()}  # the first (only) iteration's
+    return carry, TrainOutputs(iteration_metrics=metrics, phase_flags=flags, clock=carry.clock, snapshot=snapshot,
+                               incoming_evaluation=evaluation,
+                               incoming_evaluated=evaluation_owed & spec.config.overlap_evaluation)
 
 
-def evaluation_due(config: LearnerConfig, env_steps: int) -> bool:
-    """Whether a chunk that ends at `env_steps` is evaluated: not during the pre-collection."""
+def evaluation_due(config: LearnerConfig, env_steps):
+    """Whether a chunk that ends at `env_steps` (an int, or a traced [] int32) is evaluated:
+    not during the pre-collection."""
     return env_steps >= config.pre_collection_env_steps
 
 
@@ -622,15 +737,79 @@ def chunk_runner(spec: LearnerSpec, train: Callable, evaluate: Callable) -> Call
     clock (it waits for the chunk to finish)."""
     def run(carry: LearnerCarry) -> tuple[LearnerCarry, ChunkOutputs]:
         carry, out = train(carry)
-        evaluated = evaluation_due(spec.config, int(out.clock.env_steps))
         evaluation = None
-        if evaluated:
+        if evaluation_due(spec.config, int(out.clock.env_steps)):  # settles what the chunk owes (overlap_evaluation)
             carry, evaluation = evaluate(carry)
-        return carry, ChunkOutputs(iteration_metrics=out.iteration_metrics, phase_flags=out.phase_flags,
-                                   evaluation=evaluation, evaluated=evaluated, clock=carry.clock,
-                                   snapshot=out.snapshot)
+        return carry, _finished_chunk(out, evaluation)
 
     return run
+
+
+def _finished_chunk(out: TrainOutputs, evaluation: Metrics | None) -> ChunkOutputs:
+    """A chunk's `ChunkOutputs` from its `TrainOutputs` and its evaluation (None: none ran)."""
+    clock = out.clock
+    if evaluation is not None:
+        clock = clock.replace(evaluations=clock.evaluations + 1, evaluation_owed=jnp.zeros((), bool))
+    return ChunkOutputs(iteration_metrics=out.iteration_metrics, phase_flags=out.phase_flags, evaluation=evaluation,
+                        evaluated=evaluation is not None, clock=clock, snapshot=out.snapshot)
+
+
+class ChunkPipeline:
+    """Chunks one after another, each handed over once its evaluation is known:
+
+        pipeline = ChunkPipeline(spec, train, evaluate)   # the programs, jitted or compiled
+        carry = pipeline.step(carry)       # a chunk; the chunks it finished join pipeline.finished
+        carry = pipeline.settle(carry)     # before a checkpoint, and at the end
+        outputs = pipeline.finished.pop(0)  # ChunkOutputs, oldest first, once reported
+
+    Without `overlap_evaluation` a step is `chunk_runner`'s (the chunk, then its evaluation
+    when due) and finishes that chunk. With it, a chunk's evaluation runs inside the next
+    chunk's rollout, so a step finishes the previous chunk, evaluated in it (and its own
+    chunk when that one is not evaluated: the pre-collection). The newest evaluated chunk
+    stays pending until the next step or `settle`, which evaluates it with `evaluate`, a
+    program of its own (the same result). Only a carry with nothing `pending` belongs in a
+    checkpoint: a restored carry starts a new pipeline. A finished chunk joins `finished`
+    before its step returns, so a signal that stops the caller between the two loses none.
+    """
+
+    def __init__(self, spec: LearnerSpec, train: Callable, evaluate: Callable):
+        self._spec, self._train, self._evaluate = spec, train, evaluate
+        self._pending: TrainOutputs | None = None  # the chunk whose evaluation is owed
+        self.finished: list[ChunkOutputs] = []
+
+    @property
+    def pending(self) -> bool:
+        """Whether a chunk waits for its evaluation (the carry owes it)."""
+        return self._pending is not None
+
+    def step(self, carry: LearnerCarry) -> LearnerCarry:
+        config = self._spec.config
+        if not config.overlap_evaluation:
+            carry, outputs = chunk_runner(self._spec, self._train, self._evaluate)(carry)
+            self.finished.append(outputs)
+            return carry
+        if self._pending is None and bool(carry.clock.evaluation_owed):
+            raise ValueError("the carry owes an evaluation of a chunk this pipeline did not run: settle it with "
+                             "the pipeline that ran that chunk (a checkpoint holds only settled carries)")
+        carry, out = self._train(carry)
+        if self._pending is not None:
+            if not bool(out.incoming_evaluated):
+                raise RuntimeError("the chunk did not run the evaluation the previous chunk owes")
+            self.finished.append(_finished_chunk(self._pending, out.incoming_evaluation))
+            self._pending = None
+        if evaluation_due(config, int(out.clock.env_steps)):
+            self._pending = out
+        else:
+            self.finished.append(_finished_chunk(out, None))
+        return carry
+
+    def settle(self, carry: LearnerCarry) -> LearnerCarry:
+        """Run the pending chunk's evaluation now, on its own, and finish that chunk."""
+        if self._pending is not None:
+            carry, evaluation = self._evaluate(carry)
+            self.finished.append(_finished_chunk(self._pending, evaluation))
+            self._pending = None
+        return carry
 
 
 # ----------------------------------------------------------------------------- init
@@ -659,7 +838,8 @@ def init_grid(spec: LearnerSpec, rng, alphas, num_seeds: int) -> LearnerCarry:
     seed_keys = jax.random.split(rng, num_seeds)  # seed s: the same key for every alpha
     runs = jax.vmap(lambda alpha: jax.vmap(lambda key: init_run(spec, key, alpha))(seed_keys))(alphas)
     zero = jnp.zeros((), jnp.int32)
-    clock = Clock(iteration=zero, env_steps=zero, vae_phases=zero, evaluations=zero)
+    clock = Clock(iteration=zero, env_steps=zero, vae_phases=zero, evaluations=zero,
+                  evaluation_owed=jnp.zeros((), bool))
     return LearnerCarry(runs=runs, clock=clock)
 
 

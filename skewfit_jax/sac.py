@@ -297,6 +297,23 @@ def policy_action(
     return action
 
 
+def policy_actions_mixed(
+    params: Params,
+    obs: jax.Array,
+    goal: jax.Array,
+    rng: jax.Array,
+    num_stochastic: int,
+    config: SACConfig,
+) -> jax.Array:
+    """Actions [N, A] for obs [N, O] and goal [N, G] from ONE pass of the policy network:
+    rows [:num_stochastic] sampled as `policy_action(deterministic=False)` samples them for
+    those rows alone (the same key, the same noise), rows [num_stochastic:] deterministic,
+    tanh(mean). num_stochastic is a Python int."""
+    mean, log_std = make_policy_network(config, _action_dim_of(params)).apply(params, obs, goal)
+    sampled, _ = tanh_gaussian_sample(rng, mean[:num_stochastic], log_std[:num_stochastic])
+    return jnp.concatenate([sampled, jnp.tanh(mean[num_stochastic:])], axis=0)
+
+
 # -------------------------------------------------------------------------- losses
 
 
