@@ -10,9 +10,10 @@ trained on a GPU evaluates on a CPU) and the task's settings from RUN_DIR/args.j
   itself (the same goals, start states and deterministic policy) and compares every
   metric with the run's metrics.jsonl row (`buffer_*` metrics describe the replay buffer,
   which exports do not hold, and are left out). Evaluations on envs of their own repeat
-  bit for bit; those on the exploration envs (the release's Door protocol) have been seen to
-  agree only to float rounding (1.3e-5 rad on the Door quick preset with `--protocol
-  release`), so the differences are printed.
+  bit for bit on a CPU, also those that ran inside the next chunk's rollout
+  (`--overlap-evaluation`; tested on Door's quick preset); those on the exploration envs
+  (the release's Door protocol) have been seen to agree only to float rounding (1.3e-5 rad
+  on the Door quick preset with `--protocol release`), so the differences are printed.
 - With --episodes N: N episodes per run from fresh envs, towards the first N goals of
   the task's evaluation set (cycled) or, with --goals uniform, goals drawn from the
   task's goal space.

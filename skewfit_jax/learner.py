@@ -9,10 +9,18 @@ and returns pure functions of ONE carry pytree (`LearnerCarry`):
     carry, evaluation = trainer.evaluate(carry)                (jitted, carry donated)
     carry, out = trainer.run_chunk(carry)                      the two: a chunk, then its
         evaluation unless still pre-collecting (`evaluation_due`)
+    pipeline = ChunkPipeline(trainer.spec, trainer.train_chunk, trainer.evaluate)
+    carry = pipeline.step(carry); pipeline.finished            what the host loop runs
 
 Training and evaluation are two programs, not one: the evaluation is compiled once for the
 untrained policy's evaluation and every later one, instead of a second time inside the
-chunk (`experiments.program_census` counts both).
+chunk (`experiments.program_census` counts both). With `overlap_evaluation` the chunk's
+rollout also runs the evaluation the previous chunk owes (the policy it evaluates is the one
+the rollout acts with), batched with the exploration's env steps: an evaluation is 100
+sequential env steps of a few envs, latency on a GPU, and beside the rollout it costs no
+sequential steps of its own. `ChunkPipeline` hands each chunk over once its evaluation is
+done; `Trainer.evaluate` still runs the untrained policy's evaluation, the last one and any
+that a checkpoint cannot wait for.
 
 The phases below are module-level pure functions of a `LearnerSpec` (the static settings)
 and one run's state; `iterate_all` is one iteration of every run. Where goals come from and
@@ -61,7 +69,9 @@ Evaluation (end of every chunk after the pre-collection): `num_eval_envs` episod
 DETERMINISTIC policy on goals of the evaluation set (goal images encoded by the current
 encoder) in the configured order (`eval_goal_order`), on envs of their own or on the
 exploration envs (`eval_on_exploration_envs`). Reported: `final_<metric>` = mean over the
-episodes of the env's metrics at the last step, and `final_latent_distance`.
+episodes of the env's metrics at the last step, and `final_latent_distance`. The same
+episodes whether they run on their own (`evaluate_policy`) or beside the next chunk's
+exploration episodes (`overlap_evaluation`, `run_episode`'s lanes).
 
 Shapes (per run): E envs, H steps, Z latent dim, A action dim, N = replay_capacity slots,
 obs [*O] = [48, 48, 3] uint8 images or [2] float32 states.
@@ -954,7 +964,7 @@ def phase_alone(spec: LearnerSpec, name: str):
     (timing only, not training)."""
     skew_batches = jnp.asarray(spec.config.vae_schedule.skew_batches, jnp.int32)
     per_run = {
-        "rollout": lambda run, clock, key: rollout(spec, run, clock, key),
+        "rollout": lambda run, clock, key: rollout(spec, run, clock, key)[:2],
         "sac": lambda run, clock, key: sac_phase(spec, run, clock, key),
         "vae": lambda run, clock, key: train_vae(spec, run, clock, key, skew_batches),
         "refresh": lambda run, clock, key: (refresh_run_latents(spec, run), {}),
