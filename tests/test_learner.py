@@ -317,6 +317,84 @@ def test_the_chunk_and_its_evaluation_as_two_programs_equal_one_program(trainer)
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=jax.tree_util.keystr(path))
 
 
+def overlap_trainer(overlap: bool):
+    env = PointMassEnv()
+    config = pointmass_config(iterations_per_evaluation=1, overlap_evaluation=overlap)  # 16 eval envs, 2 episodes
+    return learner.make_train(config, env, observation_models.make_state_observation_model(),
+                              SACConfig(policy_hidden_sizes=(32, 32), q_hidden_sizes=(32, 32)),
+                              env.eval_goal_set(jax.random.PRNGKey(7), 64), ALPHAS)
+
+
+def test_the_evaluation_inside_the_next_rollout_equals_the_evaluation_on_its_own():
+    """With overlap_evaluation every evaluation but the last runs inside the next chunk's
+    rollout (8 evaluation episodes beside each of the 2 exploration episodes); a settle in
+    the middle evaluates one chunk on its own. Against the evaluation after each chunk: the
+    same carry, iteration metrics, snapshots and clocks bit for bit, the same evaluations
+    (the final latent distance to float rounding: its norm is reduced in another fusion)."""
+    separate, overlapped = overlap_trainer(False), overlap_trainer(True)
+    expected, carry = [], separate.init(jax.random.PRNGKey(0), NUM_SEEDS)
+    for _ in range(5):
+        carry, outputs = separate.run_chunk(carry)
+        expected.append(jax.device_get(outputs))
+    expected_carry = jax.device_get(carry)
+
+    pipeline = learner.ChunkPipeline(overlapped.spec, overlapped.train_chunk, overlapped.evaluate)
+    carry = overlapped.init(jax.random.PRNGKey(0), NUM_SEEDS)
+    handed_over = []
+    for chunk in range(5):
+        carry = pipeline.step(carry)
+        if chunk == 2:  # as before a checkpoint
+            carry = pipeline.settle(carry)
+            assert not pipeline.pending and not bool(carry.clock.evaluation_owed)
+        handed_over.append(len(pipeline.finished))
+        assert pipeline.pending == (chunk != 2)
+    carry = pipeline.settle(carry)
+    assert handed_over == [0, 1, 3, 3, 4]  # chunk k is handed over by chunk k + 1 (or the settle)
+    got = jax.device_get(pipeline.finished)
+    assert len(got) == 5 and all(outputs.evaluated for outputs in got)
+
+    def assert_equal(a, b, exact=True):
+        leaves_a, tree_a = jax.tree_util.tree_flatten_with_path(a)
+        leaves_b, tree_b = jax.tree_util.tree_flatten_with_path(b)
+        assert tree_a == tree_b
+        for (path, x), (_, y) in zip(leaves_a, leaves_b):
+            if exact or "latent_distance" not in jax.tree_util.keystr(path):
+                np.testing.assert_array_equal(np.asarray(x), np.asarray(y), err_msg=jax.tree_util.keystr(path))
+            else:
+                np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6, atol=0,
+                                           err_msg=jax.tree_util.keystr(path))
+
+    for chunk, (a, b) in enumerate(zip(got, expected)):
+        assert_equal((a.iteration_metrics, a.phase_flags, a.snapshot, a.clock),
+                     (b.iteration_metrics, b.phase_flags, b.snapshot, b.clock))
+        assert_equal(a.evaluation, b.evaluation, exact=False)
+    assert_equal(jax.device_get(carry), expected_carry)
+
+
+def test_a_new_pipeline_refuses_a_carry_that_owes_an_evaluation():
+    overlapped = overlap_trainer(True)
+    pipeline = learner.ChunkPipeline(overlapped.spec, overlapped.train_chunk, overlapped.evaluate)
+    carry = pipeline.step(overlapped.init(jax.random.PRNGKey(0), NUM_SEEDS))
+    assert bool(carry.clock.evaluation_owed)
+    fresh = learner.ChunkPipeline(overlapped.spec, overlapped.train_chunk, overlapped.evaluate)
+    with pytest.raises(ValueError, match="owes an evaluation of a chunk this pipeline did not run"):
+        fresh.step(carry)
+
+
+@pytest.mark.parametrize("changes, message", [
+    ({"eval_on_exploration_envs": True}, r"runs on the exploration envs"),
+    ({"iterations_per_evaluation": 5}, r"iterations_per_evaluation=5 must be 1"),
+    ({"iterations_per_evaluation": 1, "num_eval_envs": 15}, r"num_eval_envs=15 must be a multiple of "
+                                                              r"episodes_per_iteration=2"),
+])
+def test_config_refuses_an_overlap_the_settings_do_not_allow(changes, message):
+    with pytest.raises(ValueError, match=r"overlap_evaluation=True: .*" + message):
+        pointmass_config(overlap_evaluation=True, **changes)
+    config = pointmass_config(**changes)
+    assert lc.overlap_evaluation_misfit(config) and not lc.overlap_evaluation_fits(config)
+    assert lc.overlap_evaluation_fits(pointmass_config(iterations_per_evaluation=1))
+
+
 @pytest.mark.slow
 def test_pointmass_run_learns_to_reach_goals(trainer):
     carry, untrained = trainer.evaluate(fresh_carry(trainer))

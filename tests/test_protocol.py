@@ -78,6 +78,24 @@ def test_density_dtype_reaches_the_model_density_pass():
     assert task.notes["density"]["density_dtype"] == "bfloat16" and task.notes["vae_config"]["latent_dim"] == 16
 
 
+def test_the_evaluation_overlaps_the_next_rollout_where_the_settings_allow():
+    from experiments import host_loop
+
+    def overlap(protocol_name: str, num_envs: int, *flags: str) -> bool:
+        settings = protocol.RELEASE if protocol_name == "release" else protocol.PAPER
+        config = presets.image_task_configs(door.SETTINGS, "paper", num_envs, settings)[0]
+        args = parse("--protocol", protocol_name, "--num-envs", str(num_envs), *flags)
+        return host_loop.override_learner_config(config, args).overlap_evaluation
+
+    assert overlap("paper", 5) and overlap("paper", 1)  # 10 evaluation episodes: 10 or 2 beside each episode
+    assert not overlap("paper", 5, "--overlap-evaluation", "off")
+    assert not overlap("release", 5)  # the release evaluates Door on the exploration envs
+    with pytest.raises(SystemExit, match=r"--overlap-evaluation on: the evaluation runs on the exploration envs"):
+        overlap("release", 5, "--overlap-evaluation", "on")
+    with pytest.raises(SystemExit):
+        parse("--overlap-evaluation", "sometimes")
+
+
 def test_release_settings_reach_the_door_configuration():
     config, sac_config, density, total = presets.image_task_configs(door.SETTINGS, "paper", 5, protocol.RELEASE)
     assert total == 95_000 and config.pre_collection_env_steps == 10_000

@@ -218,3 +218,26 @@ def test_the_custom_environment_example_is_an_image_task_whose_state_follows_its
         float(np.linalg.norm(np.asarray(moved.sim_state[:2] - moved.goal.sim_state[:2]))), rel=1e-5)
     with pytest.raises(ValueError, match="is a built-in task"):
         presets.register_image_task(presets.IMAGE_TASKS["door"], lambda episode_length: None)
+
+
+@pytest.mark.slow
+def test_evaluations_inside_the_next_rollout_write_the_same_rows_and_repeat_exactly(tmp_path):
+    """Door's quick preset, 4 chunks, a checkpoint after chunk 3: with --overlap-evaluation on
+    the evaluations of chunks 1 and 2 run inside the next chunk's rollout, those of chunks 3
+    and 4 (the checkpoint's and the last) on their own. Every metrics.jsonl row equals the
+    run with --overlap-evaluation off, and experiments.evaluate repeats chunk 2's evaluation
+    (one that ran inside chunk 3) exactly."""
+    from experiments import door, run_folder
+
+    rows = {}
+    for mode in ("on", "off"):
+        out = str(tmp_path / mode)
+        door.main(["--preset", "quick", "--seeds", "1", "--alpha", "-0.5", "0", "--env-steps", "2000",
+                   "--checkpoint-every", "3", "--video-every", "0", "--overlap-evaluation", mode, "--out", out])
+        with open(os.path.join(out, "summary.json")) as f:
+            assert json.load(f)["learner_config"]["overlap_evaluation"] == (mode == "on")
+        rows[mode] = run_folder.read_rows(os.path.join(out, "metrics.jsonl"), report=print)
+    assert [row["chunk"] for row in rows["on"]] == [0, 0, 1, 1, 2, 2, 3, 3, 4, 4]
+    assert rows["on"] == rows["off"]
+    result = evaluate.main([str(tmp_path / "on"), "--checkpoint", "2"])
+    assert result["chunk"] == 2 and result["comparison"]["identical_to_the_run"], result["comparison"]

@@ -19,6 +19,7 @@ from skewfit_jax.sac import (
     make_policy_network,
     make_q_network,
     policy_action,
+    policy_actions_mixed,
     sac_update,
     sac_update_block,
     soft_td_target,
@@ -176,6 +177,22 @@ def test_policy_action_shapes_and_range():
     assert not np.allclose(stochastic, deterministic)
     with pytest.raises(ValueError, match="needs an rng"):
         policy_action(state.policy_params, obs, goal, None, False, SMALL)
+
+
+def test_mixed_actions_are_the_stochastic_and_the_deterministic_actions_of_their_rows():
+    """One policy pass for exploration rows (sampled) and evaluation rows (tanh(mean)): each
+    part equals policy_action on those rows alone, bit for bit (the same key, the same noise)."""
+    state = init_sac(jax.random.key(0), OBS_DIM, GOAL_DIM, ACTION_DIM, SMALL)
+    obs = jax.random.normal(jax.random.key(1), (7, OBS_DIM))
+    goal = jax.random.normal(jax.random.key(4), (7, GOAL_DIM))
+    key = jax.random.key(2)
+    mixed = jax.jit(policy_actions_mixed, static_argnums=(4, 5))(state.policy_params, obs, goal, key, 3, SMALL)
+    sampled = jax.jit(policy_action, static_argnums=(4, 5))(state.policy_params, obs[:3], goal[:3], key, False, SMALL)
+    mean = jax.jit(policy_action, static_argnums=(4, 5))(state.policy_params, obs[3:], goal[3:], None, True, SMALL)
+    assert mixed.shape == (7, ACTION_DIM)
+    np.testing.assert_array_equal(mixed[:3], sampled)
+    np.testing.assert_array_equal(mixed[3:], mean)
+    assert not np.allclose(mixed[:3], policy_action(state.policy_params, obs[:3], goal[:3], None, True, SMALL))
 
 
 @pytest.mark.parametrize("bias, clamped", [(50.0, 2.0), (-50.0, -20.0)])
