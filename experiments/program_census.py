@@ -1,7 +1,7 @@
 """What the fused learner's chunk programs are made of: loops, branches, calls and their size.
 
     python -m experiments.program_census --out DIR [--task door|pusher|pickup]
-        [--seeds 3] [--alpha -0.5 0] [--num-envs 5] [--compile]
+        [--seeds 3] [--alpha -0.5 0] [--num-envs 5] [--compile] [--overlap-evaluation auto|on|off]
 
 Traces and lowers the two programs a chunk of training runs, `Trainer.train_chunk` and
 `Trainer.evaluate`, of the task's paper program (the shapes of the experiment's own program;
@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import dataclasses
 import json
 import os
 import re
@@ -163,19 +164,22 @@ def census_of_program(program, carry, compile_program: bool) -> dict:
 
 
 def census_of_chunk(task_name: str, num_seeds: int, alphas: list[float], num_envs: int | None,
-                    compile_program: bool) -> dict:
+                    compile_program: bool, overlap_evaluation: bool | None = None) -> dict:
     """The census of each of the chunk's programs (`learner.chunk_programs`), traced in that order
     (the evaluation reuses the traces of the env step the chunk made)."""
     from experiments import bench_learner  # imports this module
     from skewfit_jax import learner
 
     task = bench_learner.paper_task(task_name, num_envs)
-    trainer = learner.make_train(task.learner_config, task.env, task.model, task.sac_config, task.eval_goals, alphas)
+    config = task.learner_config  # overlap_evaluation as the experiment sets it, unless given
+    if overlap_evaluation is not None:
+        config = dataclasses.replace(config, overlap_evaluation=overlap_evaluation)
+    trainer = learner.make_train(config, task.env, task.model, task.sac_config, task.eval_goals, alphas)
     carry = jax.eval_shape(lambda key: trainer.init(key, num_seeds), jax.random.PRNGKey(0))
     programs = {name: census_of_program(program, carry, compile_program)
                 for name, program in learner.chunk_programs(trainer).items()}
     result = {"task": task_name, "seeds": num_seeds, "alphas": alphas, "runs": num_seeds * len(alphas),
-              "num_envs": task.learner_config.num_envs, "programs": programs}
+              "num_envs": config.num_envs, "overlap_evaluation": config.overlap_evaluation, "programs": programs}
     if compile_program:
         result["backend"] = jax.default_backend()
         result["compile_s"] = sum(program["compile_s"] for program in programs.values())
@@ -214,6 +218,9 @@ def main(argv=None) -> dict:
                         help="the alpha axis (default -0.5 0: Skew-Fit and RIG, the experiments' program shape)")
     parser.add_argument("--num-envs", type=int, default=5, help="envs per run (the Door experiment's 5)")
     parser.add_argument("--compile", action="store_true", help="also compile it on this backend (slow on CPU)")
+    parser.add_argument("--overlap-evaluation", choices=("auto", "on", "off"), default="auto",
+                        help="the chunk with the evaluation inside its rollout (on) or not (off); auto: as the "
+                             "experiment runs it")
     args = parser.parse_args(argv)
     if args.seeds < 1 or args.num_envs < 1:
         parser.error(f"--seeds={args.seeds} and --num-envs={args.num_envs} must be >= 1")
@@ -222,8 +229,13 @@ def main(argv=None) -> dict:
     settings = runtime.configure_jax("highest")
     if args.compile:  # a compile time, not a cache read
         jax.config.update("jax_enable_compilation_cache", False)
-    result = census_of_chunk(args.task, args.seeds, args.alpha, args.num_envs, args.compile)
-    print(f"[program_census] {args.task}, {result['runs']} runs x {result['num_envs']} envs", flush=True)
+    overlap = {"auto": None, "on": True, "off": False}[args.overlap_evaluation]
+    try:
+        result = census_of_chunk(args.task, args.seeds, args.alpha, args.num_envs, args.compile, overlap)
+    except ValueError as error:  # an overlap the settings do not allow
+        parser.error(str(error))
+    print(f"[program_census] {args.task}, {result['runs']} runs x {result['num_envs']} envs, overlap_evaluation="
+          f"{result['overlap_evaluation']}", flush=True)
     for name, program in result["programs"].items():
         print(f"[program_census]   {summary_line(name, program, result.get('backend'))}", flush=True)
     if args.compile:
