@@ -71,10 +71,25 @@ class Task:
     notes: dict = dataclasses.field(default_factory=dict)
 
 
+def checkpoint_every_of(args) -> int | None:
+    """Chunks between checkpoints: --checkpoint-every, 1 for quick presets, else None (by time)."""
+    return getattr(args, "checkpoint_every", None) or (1 if args.preset == "quick" else None)
+
+
+def overlap_evaluation_refusal(config: LearnerConfig, args) -> str | None:
+    """Why --overlap-evaluation auto leaves the evaluations after their chunks, or None: the
+    settings do not allow it (`learner_config.overlap_evaluation_misfit`), or a checkpoint
+    after every chunk (a checkpoint holds a carry that owes no evaluation) leaves none to run
+    in the next chunk."""
+    misfit = learner_config.overlap_evaluation_misfit(config)
+    if misfit is None and checkpoint_every_of(args) == 1:
+        return "a checkpoint after every chunk (--checkpoint-every 1) leaves none to run in the next"
+    return misfit
+
+
 def override_learner_config(config: LearnerConfig, args) -> LearnerConfig:
-    """Apply --num-envs / --iterations-per-eval, then --overlap-evaluation (auto: where
-    `learner_config.overlap_evaluation_misfit` finds nothing against it); validated again by
-    LearnerConfig."""
+    """Apply --num-envs / --iterations-per-eval, then --overlap-evaluation (auto: unless
+    `overlap_evaluation_refusal` says why not); validated again by LearnerConfig."""
     changes = {}
     if args.num_envs is not None:
         changes["num_envs"] = args.num_envs
@@ -86,7 +101,8 @@ def override_learner_config(config: LearnerConfig, args) -> LearnerConfig:
         misfit = learner_config.overlap_evaluation_misfit(config)
         if mode == "on" and misfit:
             raise SystemExit(f"--overlap-evaluation on: {misfit}")
-        return dataclasses.replace(config, overlap_evaluation=mode == "on" or (mode == "auto" and misfit is None))
+        overlap = mode == "on" or (mode == "auto" and overlap_evaluation_refusal(config, args) is None)
+        return dataclasses.replace(config, overlap_evaluation=overlap)
     except ValueError as error:
         raise SystemExit(f"invalid configuration: {error}") from None
 
@@ -257,7 +273,7 @@ def _run(task: Task, args, settings: dict, stop: StopSignals, compile_log: runti
     if not resuming:
         with open(os.path.join(out, "args.json"), "w") as f:
             json.dump(vars(args), f, indent=2)
-    checkpoint_every = args.checkpoint_every or (1 if args.preset == "quick" else None)
+    checkpoint_every = checkpoint_every_of(args)
     checkpoint_minutes = getattr(args, "checkpoint_minutes", None)
     if checkpoint_minutes is None and checkpoint_every is None:
         checkpoint_minutes = DEFAULT_CHECKPOINT_MINUTES
@@ -265,13 +281,7 @@ def _run(task: Task, args, settings: dict, stop: StopSignals, compile_log: runti
     metrics_path = os.path.join(out, "metrics.jsonl")
     tag = f"[{task.name}]"
     evaluation_note = ("--overlap-evaluation off" if getattr(args, "overlap_evaluation", "auto") == "off"
-                       else learner_config.overlap_evaluation_misfit(config))
-    if config.overlap_evaluation and checkpoint_every == 1 and getattr(args, "overlap_evaluation", "auto") == "auto":
-        # A checkpoint holds a carry that owes no evaluation: with one after every chunk, no
-        # evaluation would run inside the next chunk.
-        evaluation_note = "a checkpoint after every chunk (--checkpoint-every 1) leaves none to run in the next"
-        config = dataclasses.replace(config, overlap_evaluation=False)
-        task = dataclasses.replace(task, learner_config=config)
+                       else overlap_evaluation_refusal(config, args))
 
     devices = select_devices(getattr(args, "devices", None), len(alphas), num_seeds)
     trainer = make_trainer(task, alphas, devices)

@@ -384,10 +384,7 @@ def run_episode(spec: LearnerSpec, run: RunState, clock: Clock, rng,
         t, key = inputs
         observations = env_state.obs  # [E (+ L), *O]
         z_obs = model.encode(run.model, observations)  # [E (+ L), Z]
-        if lanes is None:
-            actions = policy_action(run.sac.policy_params, z_obs, policy_goals, key, False, spec.sac_config)
-        else:
-            actions = policy_actions_mixed(run.sac.policy_params, z_obs, policy_goals, key, num_envs, spec.sac_config)
+        actions = policy_actions_mixed(run.sac.policy_params, z_obs, policy_goals, key, num_envs, spec.sac_config)
         buffer = replay_lib.add_step(buffer, observations[explorers], actions[explorers], z_obs[explorers],
                                      goal_latents, goal_observations, jnp.full((num_envs,), t == 0))
         return (jax.vmap(traced_once(env.step))(env_state, actions), buffer), None
@@ -421,26 +418,17 @@ def rollout(spec: LearnerSpec, run: RunState, clock: Clock, rng,
     `eval_episodes_per_rollout_episode`). Returns (run, metrics, None) or (run, metrics,
     (the evaluation envs' final states [num_eval_envs], per-episode metrics [num_eval_envs]))."""
     config = spec.config
-    keys = jax.random.split(rng, config.episodes_per_iteration)
-    if evaluation is None:
-        def one_episode(r, key):
-            r, metrics, _ = run_episode(spec, r, clock, key)
-            return r, metrics
+    episodes, per_episode = config.episodes_per_iteration, config.eval_episodes_per_rollout_episode
+    keys = jax.random.split(rng, episodes)
+    lanes = jax.tree.map(lambda leaf: leaf.reshape((episodes, per_episode) + leaf.shape[1:]), evaluation)  # or None
 
-        run, metrics = jax.lax.scan(one_episode, run, keys)
-        evaluated = None
-    else:
-        per_episode = config.eval_episodes_per_rollout_episode
-        lanes = jax.tree.map(lambda leaf: leaf.reshape((config.episodes_per_iteration, per_episode) + leaf.shape[1:]),
-                             evaluation)
+    def one_episode(r, key_and_lanes):
+        r, metrics, lane_results = run_episode(spec, r, clock, *key_and_lanes)
+        return r, (metrics, lane_results)
 
-        def one_episode(r, key_and_lanes):
-            r, metrics, lane_results = run_episode(spec, r, clock, *key_and_lanes)
-            return r, (metrics, lane_results)
-
-        run, (metrics, lane_results) = jax.lax.scan(one_episode, run, (keys, lanes))
-        evaluated = jax.tree.map(lambda leaf: leaf.reshape((config.num_eval_envs,) + leaf.shape[2:]),
-                                 lane_results)  # [P, L] -> [n]
+    run, (metrics, lane_results) = jax.lax.scan(one_episode, run, (keys, lanes))
+    evaluated = jax.tree.map(lambda leaf: leaf.reshape((config.num_eval_envs,) + leaf.shape[2:]),
+                             lane_results)  # [P, L] -> [n], or None
     metrics = {name: jnp.mean(value) for name, value in metrics.items()}
     metrics["exploration_episodes"] = jnp.asarray(spec.config.num_envs * spec.config.episodes_per_iteration,
                                                   jnp.float32)
@@ -724,7 +712,7 @@ def train_chunk(spec: LearnerSpec, carry: LearnerCarry) -> tuple[LearnerCarry, T
     evaluation = {name: value[0] for name, value in evaluation.items()}  # the first (only) iteration's
     return carry, TrainOutputs(iteration_metrics=metrics, phase_flags=flags, clock=carry.clock, snapshot=snapshot,
                                incoming_evaluation=evaluation,
-                               incoming_evaluated=evaluation_owed & spec.config.overlap_evaluation)
+                               incoming_evaluated=evaluation_owed)
 
 
 def evaluation_due(config: LearnerConfig, env_steps):
