@@ -13,13 +13,18 @@ construction, so every method can be `jax.jit`-ed and `jax.vmap`-ed:
 
 Shapes for one environment (`jax.vmap` adds a leading [E]):
   state.pipeline_state   mjx.Data
-  state.image            [H, W, 3] uint8 (48 x 48 by default)
+  state.image            [H, W, 3] uint8 (48 x 48 by default); observation="sim_state": [S] float32,
+                         the simulator state (nothing is rendered)
   state.sim_state        [S] float32, the task's simulator state used for metrics
                          (Door [hand xyz, angle], Pusher [hand xy, puck xy],
                           Pickup [hand xyz, cube xyz])
-  state.goal.sim_state   [S] float32;  state.goal.image [H, W, 3] uint8
+  state.goal.sim_state   [S] float32;  state.goal.image like state.image
   state.obs              observation="image": the image [H, W, 3] uint8;
                          observation="state": concat(sim_state, goal.sim_state) [2S] float32
+                         (brax's trainers: the goal is part of the observation);
+                         observation="sim_state": the sim_state [S] float32, which is also what
+                         state.image and goal.image hold (the point mass's convention: code that
+                         stores frames and encodes goal images runs unchanged on states)
   state.reward, .done    [] float32 (brax convention); reward = -task distance (an oracle
                          state-space reward for sanity checks; Skew-Fit computes its own)
   state.step_count       [] int32, steps taken in the current episode
@@ -48,7 +53,7 @@ from mujoco import mjx
 
 from envs_mjx import render as render_lib
 
-OBSERVATION_MODES = ("image", "state")
+OBSERVATION_MODES = ("image", "state", "sim_state")
 
 
 @struct.dataclass
@@ -100,7 +105,8 @@ class EnvConfig:
       on every substep; 4 and 8 give the same states to 7e-6 on these scenes
       (docs/scenes.md, "Solver settings").
     action_scale_m: metres the hand target moves per step at |action| = 1.
-    observation: "image" (uint8 frame) or "state" (sim_state ++ goal sim_state, float32).
+    observation: "image" (uint8 frame), "state" (sim_state ++ goal sim_state, float32) or
+      "sim_state" (the sim_state, float32, held in the image fields too; nothing rendered).
     render_images: False skips rendering (images and goal images are all-zero uint8 of the
       right shape); for state-based sanity runs and physics-only benchmarks.
     camera: the fixed camera of the task.
@@ -253,13 +259,24 @@ class GoalEnv(abc.ABC):
             return jnp.zeros(self.image_shape, jnp.uint8)
         return self.renderer.render(data)
 
+    def initial_sim_state(self) -> np.ndarray:
+        """[S] float32: the sim_state of a fresh simulator (the task's start state)."""
+        return np.asarray(self.sim_state_of(self._initial_data), np.float32)
+
+    def frame(self, data: mjx.Data) -> jax.Array:
+        """What state.image and a goal's image hold: the rendered frame [H, W, 3] uint8, or
+        with observation "sim_state" the simulator state [S] float32."""
+        if self.config.observation == "sim_state":
+            return self.sim_state_of(data)
+        return self.render(data)
+
     def data_from_configuration(self, qpos: jax.Array, ctrl: jax.Array) -> mjx.Data:
         """mjx.Data at rest at qpos [nq] with actuator targets ctrl [nu] (kinematics, contacts)."""
         data = self._initial_data.replace(qpos=qpos, qvel=jnp.zeros_like(self._initial_data.qvel), ctrl=ctrl)
         return mjx.forward(self.mjx_model, data)
 
     def goal_from_data(self, data: mjx.Data) -> Goal:
-        return Goal(sim_state=self.sim_state_of(data), image=self.render(data))
+        return Goal(sim_state=self.sim_state_of(data), image=self.frame(data))
 
     def sample_goal(self, rng: jax.Array) -> Goal:
         """The default goal source: a state from the task's goal space, consistent by
@@ -269,13 +286,13 @@ class GoalEnv(abc.ABC):
 
     # ----- episodes ----------------------------------------------------------------------
     def _observation(self, image: jax.Array, sim_state: jax.Array, goal: Goal):
-        if self.config.observation == "image":
+        if self.config.observation != "state":
             return image
         return jnp.concatenate([sim_state, goal.sim_state]).astype(jnp.float32)
 
     def _episode_start_fields(self, data: mjx.Data, goal: Goal) -> dict[str, Any]:
         sim_state = self.sim_state_of(data)
-        image = self.render(data)
+        image = self.frame(data)
         step_count = jnp.zeros((), jnp.int32)
         metrics = self.task_metrics(sim_state, goal.sim_state, None, step_count)
         return dict(pipeline_state=data, obs=self._observation(image, sim_state, goal),
@@ -303,7 +320,7 @@ class GoalEnv(abc.ABC):
         data = state.pipeline_state
         data = self.physics_step(data, self.action_to_ctrl(data.ctrl, action))
         sim_state = self.sim_state_of(data)
-        image = self.render(data)
+        image = self.frame(data)
         step_count = state.step_count + 1
         metrics = {**state.metrics, **self.task_metrics(sim_state, state.goal.sim_state, state.metrics, step_count)}
         done = (step_count >= self.config.episode_length).astype(jnp.float32)

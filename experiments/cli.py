@@ -19,6 +19,8 @@ DENSITY_DTYPES = ("float32", "bfloat16")  # skewfit_jax.vae_conv.DENSITY_DTYPES
 
 
 OVERLAP_EVALUATION = ("auto", "on", "off")
+OBSERVATIONS = ("image", "state")  # what the image tasks' learner sees (experiments.presets)
+CONV_VAE_OPTIONS = ("beta", "vae_loss", "vae_conv_implementation", "density_dtype")  # the conv VAE's only
 
 
 def build_parser(task_name: str, description: str, default_alphas: list[float]) -> argparse.ArgumentParser:
@@ -66,6 +68,11 @@ def add_image_task_arguments(parser: argparse.ArgumentParser) -> argparse.Argume
     """The conv-VAE options and the protocol switch of the image tasks (door, pusher, pickup)."""
     from experiments import protocol
 
+    parser.add_argument("--observation", default="image", choices=OBSERVATIONS,
+                        help="image (default): 48 x 48 frames through the conv VAE, as in the paper; state: "
+                             "the simulator state itself (Door hand xyz and angle, Pusher hand and puck xy, "
+                             "Pickup hand and cube yz; no gripper opening) with the identity encoder and an MLP "
+                             "VAE as p_phi, nothing rendered: the same RL, goals and evaluation without vision")
     parser.add_argument("--vae-loss", default="release_as_run", choices=VAE_LOSSES,
                         help="VAE likelihood convention (skewfit_jax/vae_conv.py): release_as_run = what the "
                              "release computed on PyTorch 0.4.1 (squared error summed over batch and pixels); "
@@ -81,6 +88,19 @@ def add_image_task_arguments(parser: argparse.ArgumentParser) -> argparse.Argume
                              "(GPU tensor cores; log p̂ stays float32; `python -m experiments.density_precision` "
                              "measures what it changes)")
     return parser
+
+
+def refuse_conv_vae_options_for_states(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """parser.error for a conv-VAE option (or --door-arm, which only draws) given with
+    --observation state, where no image and no conv VAE exist."""
+    if getattr(args, "observation", "image") != "state":
+        return
+    given = [name for name in CONV_VAE_OPTIONS + ("door_arm",)
+             if hasattr(args, name) and getattr(args, name) != parser.get_default(name)]
+    if given:
+        flags = ", ".join(f"--{name.replace('_', '-')}={getattr(args, name)}" for name in given)
+        parser.error(f"{flags}: applies to image observations only; --observation state has no images and "
+                     "no conv VAE (leave it out)")
 
 
 def require_at_least(parser: argparse.ArgumentParser, args: argparse.Namespace, minimums: dict[str, int]) -> None:

@@ -113,6 +113,33 @@ def plot_image_goal_samples(path: str, samples: np.ndarray, alphas) -> None:
     plt.close(fig)
 
 
+def plot_state_goal_samples(path: str, samples: np.ndarray, alphas, axis_pairs, names) -> None:
+    """samples [A, S, n, D] float states -> per alpha, seed 0's samples in each plane of
+    axis_pairs ((i, j) dimension pairs), the axes named by names [D]."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    samples = np.asarray(samples)
+    if samples.ndim != 4 or any(max(pair) >= samples.shape[-1] for pair in axis_pairs):
+        raise ValueError(f"samples {samples.shape} must be [A, S, n, D] with every dimension of axis_pairs="
+                         f"{axis_pairs} below D")
+    rows, columns = len(alphas), len(axis_pairs)
+    fig, axes = plt.subplots(rows, columns, figsize=(3.0 * columns, 2.8 * rows), squeeze=False)
+    for a, alpha in enumerate(alphas):
+        for c, (i, j) in enumerate(axis_pairs):
+            ax = axes[a, c]
+            ax.scatter(samples[a, 0, :, i], samples[a, 0, :, j], s=2, alpha=0.4, rasterized=True)
+            ax.set_xlabel(names[i], fontsize=8)
+            ax.set_ylabel(names[j], fontsize=8)
+            ax.tick_params(labelsize=7)
+            ax.set_title(f"α={alpha:g}", fontsize=8)
+    fig.suptitle("goal states sampled from p_phi, seed 0", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def save_reached_goals(path_npz: str, goals: np.ndarray, final_frames: np.ndarray, final_metric: np.ndarray,
                        metric_name: str, alphas, env_steps: int) -> None:
     """goals, final_frames [A, S, n, H, W, 3] uint8, final_metric [A, S, n] -> a compressed

@@ -2,6 +2,8 @@
 
     IMAGE_TASKS["door" | "pusher" | "pickup"]   the paper's per-task settings
     image_task_configs(settings, preset, num_envs, protocol)   -> learner / SAC / density configs
+    image_model / state_model                    the model the learner sees the task through
+                                                 (`--observation image | state`)
     build_image_task(name, args)                 -> host_loop.Task (env, model, goals, configs)
     main(name, argv)                             `python -m experiments.<name>`
 """
@@ -10,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import math
 
 from experiments import cli
@@ -63,11 +66,28 @@ def register_image_task(settings: ImageTaskSettings, make_env) -> None:
 
 
 def _make_env(name: str, episode_length: int, args=None):
+    states = getattr(args, "observation", "image") == "state"
     if name in ENV_FACTORIES:
+        if states:
+            raise ValueError(f"--observation state: task {name!r} is registered with an image env factory; "
+                             f"state observations exist for {', '.join(STATE_PLOT_AXES)}")
         return ENV_FACTORIES[name](episode_length)
     env_class, env_config_class = _env_classes(name)
     options = {"draw_arm": bool(getattr(args, "door_arm", False))} if name == "door" else {}
+    if states:
+        options.update(observation="sim_state", render_images=False)
     return env_class(env_config_class(episode_length=episode_length, **options))
+
+
+# --observation state: what each coordinate of a task's sim_state is, and the planes the
+# goal-sample figure draws (Pickup's x coordinates are fixed at 0).
+STATE_NAMES = {
+    "door": ("hand x (m)", "hand y (m)", "hand z (m)", "door angle (rad)"),
+    "pusher": ("hand x (m)", "hand y (m)", "puck x (m)", "puck y (m)"),
+    "pickup": ("hand x (m)", "hand y (m)", "hand z (m)", "cube x (m)", "cube y (m)", "cube z (m)"),
+}
+STATE_PLOT_AXES = {"door": ((0, 1), (2, 3)), "pusher": ((0, 1), (2, 3)), "pickup": ((1, 2), (4, 5))}
+STATE_DECODER_STD = 0.25  # the MLP VAE's decoder std in standardised units (as the point mass's)
 
 
 def _env_classes(name: str):
@@ -175,13 +195,28 @@ def image_model(settings: ImageTaskSettings, args, protocol_settings, density: d
     return observation_models.make_conv_observation_model(vae_config, **density), vae_config, density
 
 
+def state_model(env, density: dict):
+    """(the identity-encoder observation model on env's sim_state [S], its `StateModelConfig`)
+    for --observation state: an MLP VAE (paper E.2: 2 x 32 ReLU, latent 16) on the states
+    standardised by the buffer's mean / std, its initial decoder giving the env's start
+    state, and the preset's density options (K, estimator, chunk)."""
+    from skewfit_jax import observation_models, vae_mlp
+
+    config = observation_models.StateModelConfig(
+        vae=vae_mlp.MLPVAEConfig(data_dim=env.sim_state_size, decoder_std=STATE_DECODER_STD),
+        initial_output=tuple(float(v) for v in env.initial_sim_state()),
+        num_latent_samples=density["num_latent_samples"], density_estimator=density["density_estimator"],
+        density_chunk_size=density["density_chunk_size"])
+    return observation_models.make_state_observation_model(config), config
+
+
 def build_image_task(name: str, args):
     """The `host_loop.Task` of image task `name` for the parsed arguments."""
     import jax
 
     from experiments import protocol as protocol_lib
     from experiments.host_loop import Task, override_learner_config, jsonable
-    from experiments.plots import plot_image_goal_samples
+    from experiments.plots import plot_image_goal_samples, plot_state_goal_samples
     from skewfit_jax.eval_goals import make_eval_goal_set
 
     settings = IMAGE_TASKS[name]
@@ -193,7 +228,18 @@ def build_image_task(name: str, args):
         config = dataclasses.replace(config, pre_collection_env_steps=args.pre_collection_steps)
     config = override_learner_config(config, args)
     env = _make_env(name, config.episode_length, args)
-    model, vae_config, density = image_model(settings, args, protocol_settings, density)
+    if getattr(args, "observation", "image") == "state":
+        model, state_config = state_model(env, density)
+        plot_goal_samples = functools.partial(plot_state_goal_samples, axis_pairs=STATE_PLOT_AXES[name],
+                                              names=STATE_NAMES[name])
+        model_notes = {"observation": "state", "state_model_config": jsonable(dataclasses.asdict(state_config)),
+                       "density": density,
+                       "not_used": "the conv VAE's settings and the protocol's vae_decoder_output (no images)"}
+    else:
+        model, vae_config, density = image_model(settings, args, protocol_settings, density)
+        plot_goal_samples = plot_image_goal_samples
+        model_notes = {"observation": "image", "vae_config": jsonable(vae_config), "density": density,
+                       "vae_loss_convention": vae_config.loss_convention}
     eval_goal_sampler = None
     if config.eval_goal_order == "fresh":
         eval_goal_sampler = env.sample_goal
@@ -210,12 +256,11 @@ def build_image_task(name: str, args):
     return Task(
         name=settings.name, env=env, model=model, learner_config=config, sac_config=sac_config,
         eval_goals=eval_goals, total_env_steps=args.env_steps or total_env_steps,
-        headline_metric=settings.headline_metric, plot_goal_samples=plot_image_goal_samples,
+        headline_metric=settings.headline_metric, plot_goal_samples=plot_goal_samples,
         eval_goal_sampler=eval_goal_sampler,
         protocol={**protocol_lib.as_record(protocol_settings, args),
                   "pre_collection_steps": config.pre_collection_env_steps},
-        notes={"paper_settings": jsonable(settings), "vae_config": jsonable(vae_config), "density": density,
-               "vae_loss_convention": vae_config.loss_convention, "eval_goals": eval_note},
+        notes={"paper_settings": jsonable(settings), **model_notes, "eval_goals": eval_note},
     )
 
 
@@ -231,7 +276,9 @@ def parser(name: str, description: str) -> argparse.ArgumentParser:
 
 def main(name: str, description: str, argv=None) -> dict:
     """Parse (no JAX import before this succeeds), then build and run the task."""
-    args = cli.parse_args(parser(name, description), argv)
+    task_parser = parser(name, description)
+    args = cli.parse_args(task_parser, argv)
+    cli.refuse_conv_vae_options_for_states(task_parser, args)
     from experiments import host_loop
 
     return host_loop.main(lambda a: build_image_task(name, a), args)
