@@ -11,7 +11,7 @@ smooths its curves over 25 epochs within each seed: `--smooth-epochs 25` does th
 trailing mean over the evaluations of the last 25 epochs) and says so in the title.
 
 The task is read from the metric names, so partial runs without a summary.json draw too;
-a `run.json` beside the metrics (card, date, commit, command, protocol) goes into the title.
+a `run.json` beside the metrics (card, date, commit, command, protocol, observation) goes into the title.
 A run folder with goal_samples.npz / reached_goals.npz (`compact_run` keeps them) also
 gets `<folder>_goal_samples.png` and `<folder>_reached_goals.png` (Figs. 11-13: the goals
 each method proposes at the end, and goals over the frames the final evaluation reached);
@@ -118,6 +118,8 @@ def plot_run(folder: str, out_path: str, smooth_epochs: int = 0) -> dict:
     ax.set_xlabel("env steps")
     ax.set_ylabel(f"{metric} ({UNITS[task]})")
     title = f"{task}: {metric}" + (f" — {info['protocol']} protocol" if info.get("protocol") else "")
+    if info.get("observation", "image") != "image":  # --observation state: no images
+        title += f", {info['observation']} observations"
     if smooth_epochs:
         title += f", smoothed over {smooth_epochs} epochs"
     subtitle = ", ".join(str(info[k]) for k in ("card", "date", "commit") if info.get(k))

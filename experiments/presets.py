@@ -87,6 +87,7 @@ STATE_NAMES = {
     "pickup": ("hand x (m)", "hand y (m)", "hand z (m)", "cube x (m)", "cube y (m)", "cube z (m)"),
 }
 STATE_PLOT_AXES = {"door": ((0, 1), (2, 3)), "pusher": ((0, 1), (2, 3)), "pickup": ((1, 2), (4, 5))}
+STATE_GOAL_SAMPLES = 500  # p_phi's samples in goal_samples.png (a scatter; images show 16)
 STATE_DECODER_STD = 0.25  # the MLP VAE's decoder std in standardised units (as the point mass's)
 
 
@@ -232,12 +233,14 @@ def build_image_task(name: str, args):
         model, state_config = state_model(env, density)
         plot_goal_samples = functools.partial(plot_state_goal_samples, axis_pairs=STATE_PLOT_AXES[name],
                                               names=STATE_NAMES[name])
+        num_goal_samples = STATE_GOAL_SAMPLES
         model_notes = {"observation": "state", "state_model_config": jsonable(dataclasses.asdict(state_config)),
                        "density": density,
                        "not_used": "the conv VAE's settings and the protocol's vae_decoder_output (no images)"}
     else:
         model, vae_config, density = image_model(settings, args, protocol_settings, density)
         plot_goal_samples = plot_image_goal_samples
+        num_goal_samples = 16
         model_notes = {"observation": "image", "vae_config": jsonable(vae_config), "density": density,
                        "vae_loss_convention": vae_config.loss_convention}
     eval_goal_sampler = None
@@ -257,7 +260,7 @@ def build_image_task(name: str, args):
         name=settings.name, env=env, model=model, learner_config=config, sac_config=sac_config,
         eval_goals=eval_goals, total_env_steps=args.env_steps or total_env_steps,
         headline_metric=settings.headline_metric, plot_goal_samples=plot_goal_samples,
-        eval_goal_sampler=eval_goal_sampler,
+        eval_goal_sampler=eval_goal_sampler, num_goal_samples=num_goal_samples,
         protocol={**protocol_lib.as_record(protocol_settings, args),
                   "pre_collection_steps": config.pre_collection_env_steps},
         notes={"paper_settings": jsonable(settings), **model_notes, "eval_goals": eval_note},

@@ -55,6 +55,7 @@ def test_the_door_task_on_states_takes_the_identity_encoder_and_state_goals(tmp_
     assert task.model.name == "identity_mlp_vae" and task.model.observation_shape == (4,)
     np.testing.assert_array_equal(task.eval_goals.image, task.eval_goals.sim_state)  # goals are states
     assert task.notes["observation"] == "state" and "vae_config" not in task.notes
+    assert task.num_goal_samples == presets.STATE_GOAL_SAMPLES
     model_config = task.notes["state_model_config"]
     assert model_config["initial_output"] == list(np.append(door_env.HAND_START, 0.0).astype(np.float32).tolist())
     assert model_config["num_latent_samples"] == task.notes["density"]["num_latent_samples"] == 2
