@@ -192,15 +192,16 @@ class DoorEnv(base.GoalEnv):
     def reward_of(self, metrics: Mapping[str, jax.Array]) -> jax.Array:
         return -metrics["angle_difference"] - metrics["hand_distance"]
 
-    def sample_goal_configuration(self, rng: jax.Array):
-        """Angle uniform in 0..0.83; for it, the first hand position (uniform in the hand
+    def sample_goal_configuration(self, rng: jax.Array, angle: jax.Array | None = None):
+        """Angle uniform in 0..0.83 (or `angle`); for it, the first hand position (uniform in the hand
         box) that configuration_is_valid accepts: of GOAL_CANDIDATES draws, the first
         GOAL_CONTACT_CHECKS that are far enough in front of the door (cheap, analytic) are
         checked for contacts with mjx.forward. valid is False only if none passes: at the
         widest angle ~10% of the box is in front and most of that is free, so that has
         probability ~1e-5 there (far less at smaller angles)."""
         angle_key, hand_key = jax.random.split(rng)
-        angle = jax.random.uniform(angle_key, (), minval=ANGLE_RANGE[0], maxval=ANGLE_RANGE[1])
+        if angle is None:
+            angle = jax.random.uniform(angle_key, (), minval=ANGLE_RANGE[0], maxval=ANGLE_RANGE[1])
         hands = jax.random.uniform(hand_key, (GOAL_CANDIDATES, 3), minval=HAND_LOW, maxval=HAND_HIGH)
         in_front = jax.vmap(lambda hand: door_frame_coordinates(hand[:2], angle)[1] >= GOAL_CLEARANCE)(hands)
         checked = jnp.argsort(~in_front, stable=True)[:GOAL_CONTACT_CHECKS]  # first in-front draws
@@ -208,6 +209,12 @@ class DoorEnv(base.GoalEnv):
         valid = jax.vmap(self.configuration_is_valid)(qpos)
         index = base.first_valid(valid)
         return qpos[index], qpos[index, :3], valid[index]
+
+    def sample_reach_goal(self, rng: jax.Array) -> base.Goal:
+        """A goal only the hand has to reach: the door closed, as a fresh env starts, and the
+        hand drawn as for the evaluation goals (`experiments.evaluate --goals reach`)."""
+        qpos, ctrl, _ = self.sample_goal_configuration(rng, jnp.zeros((), jnp.float32))
+        return self.goal_from_data(self.data_from_configuration(qpos, ctrl))
 
     def configuration_is_valid(self, qpos: jax.Array) -> jax.Array:
         """[] bool: the hand sphere wholly in front of the door's plane (robot side, at least

@@ -1,7 +1,7 @@
 """Evaluate the policies of a run folder from its exports, on any machine.
 
     python -m experiments.evaluate RUN_DIR [--checkpoint CHUNK] [--episodes N]
-                                   [--goals eval|uniform|grid] [--grid-cells 20] [--video] [--out DIR]
+                                   [--goals eval|uniform|reach|grid] [--grid-cells 20] [--video] [--out DIR]
 
 Loads every run's policy and VAE from RUN_DIR/exports (written before each evaluation; a run
 trained on a GPU evaluates on a CPU) and the task's settings from RUN_DIR/args.json.
@@ -16,7 +16,9 @@ trained on a GPU evaluates on a CPU) and the task's settings from RUN_DIR/args.j
   on the Door quick preset with `--protocol release`), so the differences are printed.
 - With --episodes N: N episodes per run from fresh envs, towards the first N goals of
   the task's evaluation set (cycled) or, with --goals uniform, goals drawn from the
-  task's goal space.
+  task's goal space, or with --goals reach, goals only the hand has to reach (the object as
+  a fresh env starts: Door's door closed; envs with `sample_reach_goal`), which tells
+  whether a policy can reach at all when nothing else has to move.
 - With --goals grid (tasks whose env has a `goal_grid`: the point-mass): one episode per
   valid cell of a --grid-cells x --grid-cells grid over the arena, towards the cell's
   centre, from fresh envs; heatmap.npz holds the final distance per run and cell (NaN
@@ -34,7 +36,7 @@ import json
 import os
 import sys
 
-GOAL_CHOICES = ("eval", "uniform", "grid")
+GOAL_CHOICES = ("eval", "uniform", "reach", "grid")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -47,6 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="N episodes per run from fresh envs (default: repeat the run's own evaluation)")
     p.add_argument("--goals", choices=GOAL_CHOICES, default="eval",
                    help="eval: the task's evaluation goals; uniform: goals drawn from the task's goal space; "
+                        "reach: goals only the hand has to reach (Door: the door closed); "
                         "grid: a goal at the centre of every valid cell of a grid (point-mass: Fig. 9b)")
     p.add_argument("--grid-cells", type=int, default=20, metavar="N",
                    help="cells per side of the --goals grid grid (divisible by 4, 4..100; default 20)")
@@ -70,8 +73,8 @@ def parse_args(argv=None) -> tuple[argparse.Namespace, argparse.Namespace]:
         parser.error(f"RUN_DIR={args.run_dir}: args.json names no task (a run from before tasks were recorded)")
     if args.episodes is not None and args.episodes < 1:
         parser.error(f"--episodes={args.episodes} must be >= 1")
-    if args.episodes is None and args.goals == "uniform":
-        parser.error("--goals uniform needs --episodes N (the run's own evaluation uses its evaluation goals)")
+    if args.episodes is None and args.goals in ("uniform", "reach"):
+        parser.error(f"--goals {args.goals} needs --episodes N (the run's own evaluation uses its evaluation goals)")
     if args.goals == "grid" and args.episodes is not None:
         parser.error(f"--episodes={args.episodes} with --goals grid: the grid sets the episodes (one per valid cell)")
     if not (4 <= args.grid_cells <= 100 and args.grid_cells % 4 == 0):
@@ -117,6 +120,10 @@ def main(argv=None) -> dict:
     task = importlib.import_module(f"experiments.{saved.task}").build_task(saved)
     if args.goals == "grid" and not hasattr(task.env, "goal_grid"):
         raise SystemExit(f"--goals grid: the {saved.task} env has no goal grid (only the point-mass has one)")
+    if args.video and not host_loop.observations_are_images(task.model):
+        raise SystemExit(f"--video: the observations of {saved.task} are states, not images")
+    if args.goals == "reach" and not hasattr(task.env, "sample_reach_goal"):
+        raise SystemExit(f"--goals reach: the {saved.task} env has no reach-only goals (Door has them)")
     alphas = [float(a) for a in saved.alpha]
     trainer = host_loop.make_trainer(task, alphas)
     snapshots, metadata, chunk = policy_export.load_export(args.run_dir, trainer, saved.seeds, args.checkpoint)
@@ -146,8 +153,9 @@ def main(argv=None) -> dict:
         env_key, goal_key = jax.random.split(jax.random.PRNGKey(args.seed))
         if args.goals == "grid":
             goals, cell_ids = task.env.goal_grid(args.grid_cells)
-        elif args.goals == "uniform":
-            goals = jax.vmap(task.env.sample_goal)(jax.random.split(goal_key, args.episodes))
+        elif args.goals in ("uniform", "reach"):
+            sampler = task.env.sample_goal if args.goals == "uniform" else task.env.sample_reach_goal
+            goals = jax.vmap(sampler)(jax.random.split(goal_key, args.episodes))
         else:
             goals = index_goal(task.eval_goals, np.arange(args.episodes) % task.eval_goals.image.shape[0])
         env_keys = jax.random.split(env_key, goals.image.shape[0])
@@ -180,8 +188,6 @@ def main(argv=None) -> dict:
         print(f"{tag} heat map of {headline} over {len(cell_ids)} goal cells -> "
               f"{plots.plot_goal_heatmap_file(path, os.path.join(out, 'heatmap.png'))}", flush=True)
     if args.video:
-        if not host_loop.observations_are_images(task.model):
-            raise SystemExit(f"--video: the observations of {saved.task} are states, not images")
         k = min(args.video_episodes, np.asarray(frames).shape[2])
         paths = videos.write_run_videos(out, np.asarray(frames)[:, :, :k], np.asarray(goal_images)[:, :, :k],
                                         np.asarray(per_episode[headline])[:, :, :k], headline, alphas)

@@ -80,6 +80,7 @@ def test_goal_grid_tiles_samples_row_by_row():
 @pytest.mark.parametrize("flags, message", [
     (["--episodes", "0"], "--episodes=0 must be >= 1"),
     (["--goals", "uniform"], "--goals uniform needs --episodes N"),
+    (["--goals", "reach"], "--goals reach needs --episodes N"),
     (["--goals", "grid", "--episodes", "3"], "the grid sets the episodes"),
     (["--goals", "grid", "--grid-cells", "10"], "--grid-cells=10 must be divisible by 4"),
 ])

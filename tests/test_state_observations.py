@@ -45,6 +45,21 @@ def test_door_sim_state_observations_hold_the_state_and_leave_the_physics_alone(
     np.testing.assert_array_equal(states.initial_sim_state(), np.append(door_env.HAND_START, 0.0))
 
 
+def test_door_reach_goals_keep_the_door_closed_and_draw_the_hand_as_the_evaluation_goals():
+    env = door_env.DoorEnv(door_env.DoorConfig(observation="sim_state", render_images=False))
+    keys = jax.random.split(jax.random.PRNGKey(3), 16)
+    goals = jax.jit(jax.vmap(env.sample_reach_goal))(keys)
+    states = np.asarray(goals.sim_state)
+    np.testing.assert_array_equal(states[:, 3], 0.0)  # the door as a fresh env starts: closed
+    assert (states[:, :3] >= door_env.HAND_LOW - 1e-6).all() and (states[:, :3] <= door_env.HAND_HIGH + 1e-6).all()
+    in_front = jax.vmap(lambda s: door_env.door_frame_coordinates(s[:2], s[3])[1])(goals.sim_state)
+    assert (np.asarray(in_front) >= door_env.GOAL_CLEARANCE - 1e-4).all()
+    assert np.unique(states[:, :3], axis=0).shape[0] == 16  # every key its own hand position
+    # The hand of a reach goal is the one sample_goal_configuration draws for angle 0.
+    qpos, _, _ = jax.jit(jax.vmap(lambda k: env.sample_goal_configuration(k, jnp.zeros(()))))(keys)
+    np.testing.assert_allclose(states[:, :3], np.asarray(qpos)[:, :3], atol=1e-6)
+
+
 def parse(*flags: str):
     return cli.parse_args(presets.parser("door", ""), ["--out", "unused", *flags])
 
@@ -105,3 +120,10 @@ def test_door_on_states_runs_and_records_its_observation(tmp_path):
     skewed = [row["train/skew_valid_slots"] for row in rows if row.get("train/skew_valid_slots") is not None]
     assert skewed and max(skewed) > 0  # the density pass ran on the states
     assert os.path.isfile(os.path.join(out, "goal_samples.png")) and not os.path.exists(os.path.join(out, "videos"))
+    from experiments import evaluate
+
+    reach = evaluate.main([out, "--episodes", "3", "--goals", "reach"])
+    assert reach["goals"] == "reach" and len(reach["per_episode"]["final_hand_distance"]["-0.5"][0]) == 3
+    with pytest.raises(SystemExit, match="--video: the observations of door are states"):
+        evaluate.main([out, "--episodes", "2", "--video", "--out", str(tmp_path / "video")])
+    assert not (tmp_path / "video").exists()  # refused before any work
