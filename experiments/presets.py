@@ -65,8 +65,13 @@ def register_image_task(settings: ImageTaskSettings, make_env) -> None:
     ENV_FACTORIES[settings.name] = make_env
 
 
+def observes_states(args) -> bool:
+    """--observation state: the learner sees the simulator state, not frames."""
+    return getattr(args, "observation", "image") == "state"
+
+
 def _make_env(name: str, episode_length: int, args=None):
-    states = getattr(args, "observation", "image") == "state"
+    states = observes_states(args)
     if name in ENV_FACTORIES:
         if states:
             raise ValueError(f"--observation state: task {name!r} is registered with an image env factory; "
@@ -229,18 +234,18 @@ def build_image_task(name: str, args):
         config = dataclasses.replace(config, pre_collection_env_steps=args.pre_collection_steps)
     config = override_learner_config(config, args)
     env = _make_env(name, config.episode_length, args)
-    if getattr(args, "observation", "image") == "state":
+    if observes_states(args):
         model, state_config = state_model(env, density)
         plot_goal_samples = functools.partial(plot_state_goal_samples, axis_pairs=STATE_PLOT_AXES[name],
                                               names=STATE_NAMES[name])
-        num_goal_samples = STATE_GOAL_SAMPLES
+        task_options = {"num_goal_samples": STATE_GOAL_SAMPLES}
         model_notes = {"observation": "state", "state_model_config": jsonable(dataclasses.asdict(state_config)),
                        "density": density,
                        "not_used": "the conv VAE's settings and the protocol's vae_decoder_output (no images)"}
     else:
         model, vae_config, density = image_model(settings, args, protocol_settings, density)
         plot_goal_samples = plot_image_goal_samples
-        num_goal_samples = 16
+        task_options = {}
         model_notes = {"observation": "image", "vae_config": jsonable(vae_config), "density": density,
                        "vae_loss_convention": vae_config.loss_convention}
     eval_goal_sampler = None
@@ -260,7 +265,7 @@ def build_image_task(name: str, args):
         name=settings.name, env=env, model=model, learner_config=config, sac_config=sac_config,
         eval_goals=eval_goals, total_env_steps=args.env_steps or total_env_steps,
         headline_metric=settings.headline_metric, plot_goal_samples=plot_goal_samples,
-        eval_goal_sampler=eval_goal_sampler, num_goal_samples=num_goal_samples,
+        eval_goal_sampler=eval_goal_sampler, **task_options,
         protocol={**protocol_lib.as_record(protocol_settings, args),
                   "pre_collection_steps": config.pre_collection_env_steps},
         notes={"paper_settings": jsonable(settings), **model_notes, "eval_goals": eval_note},
