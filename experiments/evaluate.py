@@ -107,7 +107,20 @@ def compare_with_run(means: dict, rows: list[dict], chunk: int, alphas, num_seed
 
 
 def main(argv=None) -> dict:
+    """Parse, then evaluate; SIGINT / SIGTERM end the process at once (exit 128 + signal) with
+    one line, and an output folder this evaluation created is removed (`run_folder.StopSignals`)."""
     args, saved = parse_args(argv)
+    from experiments.run_folder import StopSignals
+
+    with StopSignals(report=lambda line: print(f"[evaluate {saved.task}] {line}", flush=True)) as stop:
+        stop.at_once(lambda name: f"stopped by {name} while loading the run; nothing was written")
+        return evaluate(args, saved, stop)
+
+
+def evaluate(args: argparse.Namespace, saved: argparse.Namespace, stop) -> dict:
+    """The evaluation `main` runs (args: this module's arguments; saved: the run's args.json)."""
+    import shutil
+
     import jax
     import numpy as np
 
@@ -136,6 +149,10 @@ def main(argv=None) -> dict:
     out = args.out or os.path.join(args.run_dir, "evaluations", f"{chunk:06d}_{args.goals}_{mode}")
     if os.path.isdir(out) and os.listdir(out):
         raise SystemExit(f"{out} already holds an evaluation: pass --out")
+    created = not os.path.exists(out)
+    stop.before_exit = lambda: created and shutil.rmtree(out, ignore_errors=True)
+    stop.at_once(lambda name: f"stopped by {name} while evaluating; nothing was kept"
+                 + (f" ({out} removed)" if created and os.path.exists(out) else ""))
     cell_ids = None
     if args.episodes is None and args.goals != "grid":
         means, per_episode, frames, goal_images = trainer.evaluate_snapshots(

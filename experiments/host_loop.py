@@ -26,7 +26,8 @@ chunks the host only logs, plots and checkpoints. Writes to --out DIR:
     exports/           policy + VAE of every run before each evaluation, the newest
                        --keep-exports (`experiments.policy_export`, `experiments.evaluate`)
     checkpoints/       the whole carry (orbax), every --checkpoint-every chunks, at the
-                       end and on Ctrl-C; `--resume DIR` continues bit-identically
+                       end and on SIGINT / SIGTERM (after the chunk in flight, `run`);
+                       `--resume DIR` continues bit-identically
 """
 
 from __future__ import annotations
@@ -43,7 +44,8 @@ import jax
 import numpy as np
 
 from experiments import plots, policy_export, videos
-from experiments.run_folder import RunLock, StopSignals, Stopped, append_rows, read_rows, write_rows
+from experiments.run_folder import (RunLock, StopSignals, Stopped, append_rows, read_rows, signal_name, write_json,
+                                    write_rows)
 from skewfit_jax import checkpoint, learner, learner_config, replay, runtime
 from skewfit_jax.learner_config import LearnerConfig
 from skewfit_jax.observation_models import ObservationModel
@@ -148,10 +150,6 @@ def _check_finite(train: dict, chunk: int, fewest_valid_slots: float | None = No
             raise FloatingPointError(f"chunk {chunk}: {name} is infinite: {values.tolist()}")
 
 
-def _carry_is_alive(carry) -> bool:
-    return not any(getattr(leaf, "is_deleted", lambda: False)() for leaf in jax.tree.leaves(carry))
-
-
 def _format_eval(evaluation: dict, name: str, alphas) -> str:
     values = evaluation[name]
     return ", ".join(f"α={alpha:g} {values[a].mean():.4f}±{values[a].std():.4f}" for a, alpha in enumerate(alphas))
@@ -194,12 +192,6 @@ def write_evaluation_videos(trainer, snapshots, evaluation_index: int, folder: s
     return paths, {"goals": all_goals, "final_frames": all_frames[:, :, :, -1], "final_metric": all_final}
 
 
-def signal_name(signum: int) -> str:
-    import signal
-
-    return signal.Signals(signum).name
-
-
 def make_trainer(task: Task, alphas, devices=None) -> learner.Trainer:
     """The learner of a task (training, `experiments.evaluate`), on `devices` (default one)."""
     return learner.make_train(task.learner_config, task.env, task.model, task.sac_config, task.eval_goals, alphas,
@@ -233,28 +225,42 @@ def refuse_to_overwrite_a_run(out: str) -> None:
                          f"another --out, or delete that directory first")
 
 
-def run(task: Task, args, settings: dict) -> dict:
+def run(task: Task, args, settings: dict, stop: StopSignals | None = None) -> dict:
     """The host loop; returns the summary dict (also written to summary.json).
     `settings`: what `runtime.configure_jax` returned (call it before building the task).
+    `stop`: the signals' handler `main` opened before the task was built (None: one of its own).
 
-    The run folder has one writer at a time (`run_folder.RunLock`); SIGINT and SIGTERM stop
-    the run at the next chunk boundary with a checkpoint (a checkpoint being written is
-    finished first) and exit with 128 + the signal's number."""
+    The run folder has one writer at a time (`run_folder.RunLock`). SIGINT and SIGTERM
+    (`run_folder.StopSignals`): until the first chunk starts (building, compiling, the
+    untrained evaluation) and while the final outputs are written, the process ends at once
+    with one line saying what is on disk; while training, the chunk in flight finishes, its
+    rows, export and a checkpoint are written, and the run exits with 128 + the signal's
+    number. A second signal waits for that save; a third ends the process at once (the newest
+    complete checkpoint stays resumable)."""
+    if stop is None:
+        with StopSignals(report=lambda line: print(f"[{task.name}] {line}", flush=True)) as own:
+            return run(task, args, settings, own)
     out = args.out
     if not args.resume:
         refuse_to_overwrite_a_run(out)
     created = not os.path.exists(out)
     lock = RunLock.acquire(out, report=lambda message: print(f"[{task.name}] {message}", flush=True))
+
+    def leave_the_folder() -> None:
+        lock.release()
+        if created and os.path.isdir(out) and not os.listdir(out):
+            os.rmdir(out)  # a run refused before it wrote anything leaves nothing behind
+
+    stop.before_exit = leave_the_folder
     try:
-        with StopSignals() as stop, runtime.CompileLog() as compile_log:
+        with runtime.CompileLog() as compile_log:
             try:
                 return _run(task, args, settings, stop, compile_log)
             except Stopped as stopped:
                 raise SystemExit(stopped.exit_status) from None
     finally:
-        lock.release()
-        if created and os.path.isdir(out) and not os.listdir(out):
-            os.rmdir(out)  # a run refused before it wrote anything leaves nothing behind
+        stop.at_once(lambda name: f"stopped by {name}")
+        leave_the_folder()
 
 
 def _run(task: Task, args, settings: dict, stop: StopSignals, compile_log: runtime.CompileLog) -> dict:
@@ -283,6 +289,17 @@ def _run(task: Task, args, settings: dict, stop: StopSignals, compile_log: runti
     evaluation_note = ("--overlap-evaluation off" if getattr(args, "overlap_evaluation", "auto") == "off"
                        else overlap_evaluation_refusal(config, args))
 
+    def start_up(stage: str) -> None:
+        """Until training starts a signal ends the process at once, saying what is on disk."""
+        def why(name: str) -> str:
+            step = checkpoint.latest_step(checkpoint_dir)
+            kept = ("nothing was trained and no checkpoint written: start the run again" if step is None else
+                    f"the newest checkpoint (after {step} chunks, {checkpoint_dir}) is unchanged: continue with "
+                    f"--resume {out}")
+            return f"stopped by {name} while {stage}; {kept}"
+        stop.at_once(why)
+
+    start_up("building the learner")
     devices = select_devices(getattr(args, "devices", None), len(alphas), num_seeds)
     trainer = make_trainer(task, alphas, devices)
     buffer_bytes = replay.replay_memory_bytes(trainer.replay_config)
@@ -297,6 +314,7 @@ def _run(task: Task, args, settings: dict, stop: StopSignals, compile_log: runti
     start_chunk, wall_before, protected_step = 0, 0.0, None
     say = lambda message: print(f"{tag} {message}", flush=True)  # noqa: E731
     if resuming:
+        start_up("restoring the checkpoint")
         if checkpoint.latest_step(checkpoint_dir) is None:
             raise SystemExit(f"--resume {out}: no checkpoint in {checkpoint_dir}")
         target = jax.eval_shape(lambda key: trainer.init(key, num_seeds), init_key)
@@ -314,10 +332,12 @@ def _run(task: Task, args, settings: dict, stop: StopSignals, compile_log: runti
         policy_export.drop_exports_after(out, start_chunk)
         say(f"resumed from {checkpoint_dir}/{step}: {start_chunk}/{num_chunks} chunks done")
     else:
+        start_up("initialising the runs")
         carry = trainer.init(init_key, num_seeds)
         if os.path.exists(metrics_path):
             os.remove(metrics_path)
 
+    start_up("compiling")
     t_compile = time.perf_counter()
     programs = runtime.compile_programs(learner.chunk_programs(trainer), carry)
     evaluate = programs["evaluate"]
@@ -353,6 +373,7 @@ def _run(task: Task, args, settings: dict, stop: StopSignals, compile_log: runti
 
     t_start = time.perf_counter()
     if evaluate_untrained:
+        start_up("evaluating the untrained policy")
         carry, evaluation = evaluate(carry)
         evaluation = {k: np.asarray(v) for k, v in jax.device_get(evaluation).items()}
         untrained_rows = _rows(0, 0, alphas, num_seeds, evaluation, {})
@@ -367,20 +388,20 @@ def _run(task: Task, args, settings: dict, stop: StopSignals, compile_log: runti
                                              f"every {checkpoint_minutes:g} minutes" if checkpoint_minutes else "")
                            if part)
     say(f"checkpoints: {checkpoint_bytes / 2**30:.2f} GiB each, {cadence}, at the end and on SIGINT / SIGTERM "
-        f"(in {checkpoint_dir})")
+        f"(after the chunk in flight; in {checkpoint_dir})")
     last_save_time = time.perf_counter()
     last_saved = start_chunk if resuming else None
 
     def save(completed_chunks: int) -> None:
-        """Write a checkpoint; a stop signal arriving meanwhile waits until it is complete."""
-        nonlocal last_save_time, last_saved
-        with stop.deferred():
-            wall = wall_before + time.perf_counter() - t_start
-            checkpoint.save_checkpoint(checkpoint_dir, completed_chunks, carry,
-                                       {"completed_chunks": completed_chunks, "wall_seconds": wall,
-                                        "env_steps": completed_chunks * steps_per_chunk}, keep=2,
-                                       protect=protected_step)
-            last_saved, last_save_time = completed_chunks, time.perf_counter()
+        """Write a checkpoint (a stop signal meanwhile waits for it: `StopSignals.deferred`)."""
+        nonlocal last_save_time, last_saved, in_flight
+        in_flight = f"the checkpoint after chunk {completed_chunks} is being written"
+        wall = wall_before + time.perf_counter() - t_start
+        checkpoint.save_checkpoint(checkpoint_dir, completed_chunks, carry,
+                                   {"completed_chunks": completed_chunks, "wall_seconds": wall,
+                                    "env_steps": completed_chunks * steps_per_chunk}, keep=2,
+                                   protect=protected_step)
+        last_saved, last_save_time = completed_chunks, time.perf_counter()
 
     def save_due(completed_chunks: int) -> bool:
         if completed_chunks == num_chunks:
@@ -408,18 +429,18 @@ def _run(task: Task, args, settings: dict, stop: StopSignals, compile_log: runti
 
     def report(outputs, chunk_seconds: float) -> None:
         """Rows, export, videos and progress line of a finished chunk."""
-        nonlocal completed, last_snapshot
+        nonlocal completed, last_snapshot, in_flight
         chunk = chunk_of(outputs)
+        in_flight = f"the results of chunk {chunk}/{num_chunks} are being written"
         evaluation, sac_updates = record(chunk - 1, outputs)
         completed = chunk
         pipeline.finished.pop(0)
         if evaluation is not None:
             evaluation_index = int(outputs.clock.evaluations) - 1
             last_snapshot = (outputs.snapshot, evaluation_index, int(outputs.clock.env_steps))
-            with stop.deferred():
-                policy_export.save_export(out, chunk, outputs.snapshot,
-                                          {"env_steps": last_snapshot[2], "evaluation_index": evaluation_index,
-                                           "alphas": alphas, "seeds": num_seeds}, keep=keep_exports)
+            policy_export.save_export(out, chunk, outputs.snapshot,
+                                      {"env_steps": last_snapshot[2], "evaluation_index": evaluation_index,
+                                       "alphas": alphas, "seeds": num_seeds}, keep=keep_exports)
             if make_videos and video_every and evaluation_index % video_every == 0:
                 write_evaluation_videos(trainer, outputs.snapshot, evaluation_index,
                                         os.path.join(out, "videos", f"{chunk:06d}"), video_episodes,
@@ -440,41 +461,50 @@ def _run(task: Task, args, settings: dict, stop: StopSignals, compile_log: runti
     # reported one chunk later (or when the pipeline settles: before a checkpoint, at the end).
     pipeline = learner.ChunkPipeline(trainer.spec, programs["train_chunk"], evaluate)  # .finished: rows not written yet
     completed = trained = start_chunk  # chunks whose rows are written / chunks the carry holds
+    in_flight = f"chunk {start_chunk + 1}/{num_chunks} is running"  # what a stop signal waits for (said)
+
+    def kept() -> str:
+        """What is on disk, said when a third signal ends the process at once."""
+        if last_saved is None:
+            return "no checkpoint was written yet: nothing to resume"
+        return f"the newest complete checkpoint (after {last_saved} chunks) is in {checkpoint_dir}: continue with " \
+               f"--resume {out}"
+
+    def settle_and_report(chunk_seconds: float) -> None:
+        """Evaluate what the carry owes and write every finished chunk's rows (before a checkpoint)."""
+        nonlocal carry, in_flight
+        if pipeline.pending:
+            in_flight = f"the evaluation of chunk {trained}/{num_chunks} is running"
+        carry = pipeline.settle(carry)
+        while pipeline.finished:
+            report(pipeline.finished[0], chunk_seconds)
+
+    stop.deferred(lambda: in_flight, kept)
     chunk_start_time = time.perf_counter()
-    try:
-        for chunk_index in range(start_chunk, num_chunks):
-            carry = pipeline.step(carry)
-            trained = chunk_index + 1
-            save_now = save_due(trained)
-            if save_now:  # a checkpoint holds a carry that owes no evaluation
-                carry = pipeline.settle(carry)
-            now = time.perf_counter()
-            chunk_seconds, chunk_start_time = now - chunk_start_time, now
-            while pipeline.finished:
-                report(pipeline.finished[0], chunk_seconds)
-            if save_now:
-                save(completed)
-    except Stopped as stopped:
-        say(f"stopped by {signal_name(stopped.signum)}")
-        writers.close()
-        with stop.deferred():  # a second signal must not cut the checkpoint short
-            if _carry_is_alive(carry):
-                carry = pipeline.settle(carry)
-            while pipeline.finished:
-                record(chunk_of(pipeline.finished[0]) - 1, pipeline.finished[0])
-                completed = chunk_of(pipeline.finished.pop(0))
-            if _carry_is_alive(carry) and last_saved != completed:
-                save(completed)
-                say(f"saved the carry after {completed} chunks to {checkpoint_dir}; continue with --resume {out}")
-            elif not _carry_is_alive(carry) and last_saved is None:
-                say(f"the carry was consumed by an unfinished call before any checkpoint was written: nothing to "
-                    f"resume; start the run again")
-            elif not _carry_is_alive(carry):
-                say(f"the carry was consumed by an unfinished call; the newest checkpoint ({last_saved} chunks) "
-                    f"is in {checkpoint_dir}; continue with --resume {out}")
-            else:
-                say(f"the newest checkpoint ({completed} chunks) is in {checkpoint_dir}; continue with --resume {out}")
-        raise
+    for chunk_index in range(start_chunk, num_chunks):
+        in_flight = f"chunk {chunk_index + 1}/{num_chunks} is running"
+        carry = pipeline.step(carry)
+        trained = chunk_index + 1
+        in_flight = f"chunk {trained}/{num_chunks} has ended and its results are being written"
+        save_now = save_due(trained) or stop.requested is not None
+        now = time.perf_counter()
+        chunk_seconds, chunk_start_time = now - chunk_start_time, now
+        if save_now:  # a checkpoint holds a carry that owes no evaluation
+            settle_and_report(chunk_seconds)
+        while pipeline.finished:
+            report(pipeline.finished[0], chunk_seconds)
+        if stop.requested is not None:  # also a signal that came in while the chunk's results were written
+            settle_and_report(chunk_seconds)
+        if (save_now or stop.requested is not None) and last_saved != completed:
+            save(completed)
+        if stop.requested is not None:
+            writers.close()
+            say(f"stopped by {signal_name(stop.requested)}: saved the carry after {completed} chunks to "
+                f"{checkpoint_dir}; continue with --resume {out}")
+            raise Stopped(stop.requested)
+    stop.at_once(lambda name: f"stopped by {name} while writing the final outputs; the final checkpoint (after "
+                              f"{num_chunks} chunks, {checkpoint_dir}) and metrics.jsonl are complete: --resume {out} "
+                              "writes summary.json and the plots again")
     wall_seconds = wall_before + time.perf_counter() - t_start
 
     rows = read_rows(metrics_path, report=say)
@@ -482,8 +512,7 @@ def _run(task: Task, args, settings: dict, stop: StopSignals, compile_log: runti
                            buffer_bytes, trainer)
     summary_path = os.path.join(out, "summary.json")
     summary["compilations"] = compile_log.summary()
-    with open(summary_path, "w") as f:  # before the plots: results survive a plot error
-        json.dump(summary, f, indent=2)
+    write_json(summary_path, summary)  # before the plots: results survive a plot error
     samples = trainer.sample_goal_observations(carry, jax.random.PRNGKey(args.seed + 1), task.num_goal_samples)
     np.save(os.path.join(out, "goal_samples.npy"), np.asarray(samples))
     plots.plot_curves(out, task.name, task.headline_metric, rows, alphas)
@@ -505,8 +534,7 @@ def _run(task: Task, args, settings: dict, stop: StopSignals, compile_log: runti
         plots.plot_exploration_pickups(os.path.join(out, "exploration_pickups.png"), rows, alphas,
                                  config.iterations_per_evaluation)
     summary["compilations"] = compilations = compile_log.summary()  # the final videos' programs too
-    with open(summary_path, "w") as f:
-        json.dump(summary, f, indent=2)
+    write_json(summary_path, summary)
     print(f"{tag} compiled {compilations['programs']} programs in this process: tracing "
           f"{compilations['trace_s']:.1f}s, lowering {compilations['lower_s']:.1f}s, compiling "
           f"{compilations['compile_s']:.1f}s (summary.json: compilations)", flush=True)
@@ -557,10 +585,14 @@ def make_summary(task: Task, args, rows, alphas, num_seeds, wall_seconds, compil
 
 
 def main(build_task: Callable[[argparse.Namespace], Task], args: argparse.Namespace) -> dict:
-    """Configure JAX, build the task from the parsed arguments, run it."""
-    settings = runtime.configure_jax(args.matmul_precision)
-    try:
-        task = build_task(args)
-    except ValueError as error:
-        raise SystemExit(f"invalid configuration: {error}") from None
-    return run(task, args, settings)
+    """Configure JAX, build the task from the parsed arguments, run it. SIGINT / SIGTERM while
+    the task is built end the process at once (nothing is written yet); `run` says the rest."""
+    name = getattr(args, "task", None) or "run"
+    with StopSignals(report=lambda line: print(f"[{name}] {line}", flush=True)) as stop:
+        stop.at_once(lambda signal: f"stopped by {signal} while building the task; nothing was written")
+        settings = runtime.configure_jax(args.matmul_precision)
+        try:
+            task = build_task(args)
+        except ValueError as error:
+            raise SystemExit(f"invalid configuration: {error}") from None
+        return run(task, args, settings, stop)

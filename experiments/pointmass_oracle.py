@@ -9,6 +9,11 @@ Writes to --out:
     entropy.csv          one row per (iteration, alpha, seed)
     entropy.png          visited-state entropy vs iteration, mean ± std over seeds (Fig. 6 right)
     visited_states.png   scatter of the visited states at a few iterations, seed 0 (Fig. 6 left)
+
+SIGINT / SIGTERM: while compiling the process ends at once (nothing is written); while
+iterating, the call in flight finishes, the files above are written for the iterations
+done (summary.json says `"stopped_after_iterations"`) and the process exits 128 + signal.
+The oracle keeps no checkpoints: a stopped run is started again, not resumed.
 """
 
 from __future__ import annotations
@@ -93,6 +98,19 @@ def build_config(args) -> oracle.OracleConfig:
 
 
 def run(args) -> dict:
+    from experiments.run_folder import StopSignals, Stopped
+
+    with StopSignals(report=lambda line: print(f"[pointmass_oracle] {line}", flush=True)) as stop:
+        stop.at_once(lambda name: f"stopped by {name} while compiling; nothing was written")
+        try:
+            return _run(args, stop)
+        except Stopped as stopped:
+            raise SystemExit(stopped.exit_status) from None
+
+
+def _run(args, stop) -> dict:
+    from experiments.run_folder import Stopped, signal_name
+
     os.makedirs(args.out, exist_ok=True)
     settings = runtime.configure_jax(args.matmul_precision)
     config = build_config(args)
@@ -113,7 +131,12 @@ def run(args) -> dict:
     entropy = np.zeros((len(args.alpha), args.seeds, args.iterations))
     rows, snapshot_states = [], {}
     t_start = time.perf_counter()
+    in_flight = "the first call is running"
+    stop.deferred(lambda: in_flight, lambda: "the oracle keeps no checkpoints: nothing was written",
+                  then="the files are written for the iterations done")
+    done = 0
     for chunk_start in range(0, args.iterations, args.iterations_per_call):
+        in_flight = f"iterations {chunk_start + 1}-{chunk_start + args.iterations_per_call} are running"
         carry, out = compiled(carry)
         out = jax.device_get(out)
         _check_finite(out, chunk_start)
@@ -137,9 +160,17 @@ def run(args) -> dict:
         latest = ", ".join(f"{n} {entropy[a, :, done - 1].mean():.2f}" for a, n in enumerate(names))
         print(f"[pointmass_oracle] iteration {done}/{args.iterations}  entropy (mean over seeds): {latest} "
               f"/ max {pointmass.max_grid_entropy():.2f}  elapsed {elapsed:.0f}s  eta {eta:.0f}s", flush=True)
+        if stop.requested is not None:
+            break
     wall_seconds = time.perf_counter() - t_start
+    stopped = stop.requested
+    if stopped is not None:
+        entropy = entropy[:, :, :done]
+        snapshot_states = {it: states for it, states in snapshot_states.items() if it < done}
 
     summary = _summary(args, config, settings, names, entropy, wall_seconds, compile_seconds)
+    if stopped is not None:
+        summary["stopped_after_iterations"] = done
     with open(os.path.join(args.out, "summary.json"), "w") as f:
         json.dump(summary, f, indent=2)
     with open(os.path.join(args.out, "entropy.csv"), "w", newline="") as f:
@@ -150,6 +181,10 @@ def run(args) -> dict:
     _plot_states(os.path.join(args.out, "visited_states.png"), names, snapshot_states)
     print(f"[pointmass_oracle] wrote {args.out}/summary.json, entropy.csv, entropy.png, visited_states.png "
           f"(wall {wall_seconds:.1f}s + compile {compile_seconds:.1f}s)", flush=True)
+    if stopped is not None:
+        print(f"[pointmass_oracle] stopped by {signal_name(stopped)} after {done} of {args.iterations} iterations: "
+              f"the files hold those iterations", flush=True)
+        raise Stopped(stopped)
     return summary
 
 
@@ -175,7 +210,7 @@ def _summary(args, config, settings, names, entropy, wall_seconds, compile_secon
         first_hit[name] = int(hits[0]) if hits.size else None
     return {
         "max_entropy": pointmass.max_grid_entropy(),
-        "iterations": args.iterations,
+        "iterations": entropy.shape[-1],
         "seeds": args.seeds,
         "alphas": {name: alpha for name, alpha in zip(names, args.alpha)},
         "entropy": {name: mean[a].round(5).tolist() for a, name in enumerate(names)},

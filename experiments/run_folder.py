@@ -4,10 +4,12 @@ written whole, and signals that wait for a checkpoint to be complete.
     lock = RunLock.acquire(out)        out/.lock holds {pid, host, started}; a second writer
                                        is refused, a stale lock (its process is gone) taken over
     append_rows(path, rows)            one os.write per row, on an O_APPEND descriptor, fsynced
+    write_rows / write_json            a whole file replaced atomically (temporary file, rename)
     read_rows(path, report)            a torn last line (a kill mid-write) is dropped and said
                                        so; any other bad line raises naming the file and line
-    with StopSignals() as stop:        SIGINT and SIGTERM raise `Stopped` at the next safe point;
-        with stop.deferred(): ...      inside, they wait until the block (a checkpoint) is done
+    with StopSignals() as stop:        SIGINT / SIGTERM: at start-up the process ends at once with
+                                       one line; while training the chunk in flight finishes, is
+                                       written and checkpointed, and the run exits 128 + signal
 """
 
 from __future__ import annotations
@@ -17,6 +19,8 @@ import json
 import os
 import signal
 import socket
+import sys
+import threading
 import time
 
 LOCK_NAME = ".lock"
@@ -117,6 +121,17 @@ def read_rows(path: str, report=print) -> list[dict]:
     return rows
 
 
+def write_json(path: str, value) -> None:
+    """Replace a JSON file atomically (a temporary file, fsync, rename): a kill leaves the old
+    file or the new one, never half of one."""
+    temporary = f"{path}.tmp"
+    with open(temporary, "w") as f:
+        json.dump(value, f, indent=2)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(temporary, path)
+
+
 def write_rows(path: str, rows: list[dict]) -> None:
     """Replace a JSON-lines file atomically (a temporary file, fsync, rename)."""
     temporary = f"{path}.tmp"
@@ -128,7 +143,8 @@ def write_rows(path: str, rows: list[dict]) -> None:
 
 
 class Stopped(Exception):
-    """SIGINT or SIGTERM arrived; `exit_status` is the conventional 128 + signal number."""
+    """Raised by the host loop once a stop a signal asked for is done; `exit_status` is the
+    conventional 128 + signal number."""
 
     def __init__(self, signum: int):
         super().__init__(signal.Signals(signum).name)
@@ -136,43 +152,128 @@ class Stopped(Exception):
         self.exit_status = 128 + signum
 
 
+def signal_name(signum: int) -> str:
+    return signal.Signals(signum).name
+
+
 class StopSignals:
-    """Turn SIGINT / SIGTERM into `Stopped`, deferred while a `deferred()` block runs."""
+    """SIGINT and SIGTERM, handled where a run can keep what it has done.
+
+    A thread of its own reads the signals (`signal.set_wakeup_fd`), so a signal is seen at
+    once even while the main thread is inside XLA (a compile, a chunk's program): it says
+    what happens and, where that is the mode, ends the process. The Python handler, which
+    runs in the main thread, only notes the signal in `requested`, and nothing is ever
+    raised inside a call that has taken the carry. Two modes:
+
+    - `at_once(why)` (start-up, the final outputs, `experiments.evaluate`): a signal ends the
+      process at once with exit status 128 + signal, after printing `why(name)` (one line)
+      and calling `before_exit` (e.g. release the run folder's lock). A compile in flight is
+      abandoned; the process never unwinds through XLA's threads.
+    - `deferred(activity, kept)` (training): the first signal is noted (`requested`) and
+      said so, naming `activity()` (what is in flight); the caller finishes it, writes and
+      checkpoints it, and exits. A second signal is said to wait for that; a third ends the
+      process at once, printing `kept()` (what is on disk).
+
+        with StopSignals(report) as stop:
+            stop.at_once(lambda name: f"stopped by {name} while compiling")
+            ...
+            stop.deferred(lambda: "chunk 3 is running", lambda: "checkpoint 2 is on disk")
+            for chunk in ...:
+                ...
+                if stop.requested is not None: save, then raise Stopped(stop.requested)
+    """
 
     SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
-    def __init__(self):
-        self._deferring = False
-        self._pending: int | None = None
+    def __init__(self, report=print, before_exit=None):
+        self._report = report
+        self.before_exit = before_exit  # called (once) before the process ends at once
+        self._lock = threading.Lock()
+        self._why = lambda name: f"stopped by {name}"
+        self._activity = None  # deferred mode when set: () -> what is in flight
+        self._kept = lambda: ""
+        self._then = ""
+        self.requested: int | None = None  # the first signal in deferred mode (set in the main thread)
+        self.received = 0  # signals the watcher saw in deferred mode
         self._previous = {}
+        self._previous_wakeup = -1
+        self._pipe = None
+        self._thread = None
 
-    def _handle(self, signum, frame):
-        if self._deferring:
-            self._pending = self._pending or signum
-            return
-        raise Stopped(signum)
+    # -- modes
+    def at_once(self, why) -> None:
+        """From now on a signal ends the process at once: why(signal name) -> the line said."""
+        with self._lock:
+            self._why, self._activity = why, None
+
+    def deferred(self, activity, kept, then: str = "its results and a checkpoint are written") -> None:
+        """From now on a signal is noted in `requested` (activity() -> what is in flight, and
+        `then`, what follows it, for the line said); a third ends the process at once, saying
+        kept()."""
+        with self._lock:
+            self._activity, self._kept, self._then = activity, kept, then
+
+    # -- the watcher
+    def _on_signal(self, signum: int) -> None:
+        name = signal_name(signum)
+        with self._lock:
+            if self._activity is None:
+                self._exit_now(signum, self._why(name))
+            self.received += 1
+            if self.received == 1:
+                self._report(f"{name}: {self._activity()}; once it is done {self._then} and the process exits "
+                             f"with {128 + signum} (a second signal waits for that, a third ends it at once)")
+            elif self.received == 2:
+                self._report(f"{name} again: still finishing ({self._activity()}); a third signal ends the process "
+                             "at once")
+            else:
+                self._exit_now(signum, f"{name} a third time: ending at once; {self._kept()}")
+
+    def _note(self, signum, frame) -> None:
+        """The Python handler (main thread, between two bytecodes): a request to stop, in
+        deferred mode (in at_once mode the watcher ends the process)."""
+        if self._activity is not None and self.requested is None:
+            self.requested = signum
+
+    def _exit_now(self, signum: int, line: str) -> None:
+        try:
+            self._report(line)
+            if self.before_exit is not None:
+                self.before_exit()
+        finally:
+            for stream in (sys.stdout, sys.stderr):
+                with contextlib.suppress(Exception):
+                    stream.flush()
+            os._exit(128 + signum)
+
+    def _watch(self, read_fd: int) -> None:
+        while True:
+            try:
+                data = os.read(read_fd, 64)
+            except OSError:
+                return
+            if not data:
+                return
+            for signum in data:
+                if signum in self.SIGNALS:
+                    self._on_signal(signum)
 
     def __enter__(self) -> "StopSignals":
-        for signum in self.SIGNALS:
-            self._previous[signum] = signal.signal(signum, self._handle)
+        read_fd, write_fd = os.pipe()
+        os.set_blocking(write_fd, False)
+        self._pipe = (read_fd, write_fd)
+        for signum in self.SIGNALS:  # the C handler writes the fd; the Python handler notes the signal
+            self._previous[signum] = signal.signal(signum, self._note)
+        self._previous_wakeup = signal.set_wakeup_fd(write_fd, warn_on_full_buffer=False)
+        self._thread = threading.Thread(target=self._watch, args=(read_fd,), name="stop-signals", daemon=True)
+        self._thread.start()
         return self
 
     def __exit__(self, *exc) -> None:
+        signal.set_wakeup_fd(self._previous_wakeup)
         for signum, handler in self._previous.items():
             signal.signal(signum, handler)
-
-    @contextlib.contextmanager
-    def deferred(self):
-        """Signals arriving inside wait until the block ends, then raise `Stopped`."""
-        self._deferring = True
-        try:
-            yield
-        finally:
-            self._deferring = False
-        if self._pending is not None:
-            signum, self._pending = self._pending, None
-            raise Stopped(signum)
-
-    @property
-    def pending(self) -> int | None:
-        return self._pending
+        read_fd, write_fd = self._pipe
+        os.close(write_fd)  # the watcher reads end-of-file and returns
+        self._thread.join(timeout=5)
+        os.close(read_fd)
