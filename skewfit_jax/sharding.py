@@ -42,14 +42,18 @@ def run_mesh(num_alphas: int, num_seeds: int, devices) -> Mesh:
 
 
 def _leaf_sharding(mesh: Mesh, leaf, run_axes: bool) -> NamedSharding:
-    if run_axes and getattr(leaf, "ndim", 0) >= 2:
+    """Split over the [A, S] run axes, or replicated: the clock, and zero-size leaves (MJX's
+    empty fields, e.g. `act` [A, S, E, 0] of a scene without actuator state), which a program
+    returns replicated whatever it was asked, so a split one would not fit the next call."""
+    if run_axes and getattr(leaf, "ndim", 0) >= 2 and getattr(leaf, "size", 1) > 0:
         return NamedSharding(mesh, PartitionSpec(*AXES))
     return NamedSharding(mesh, PartitionSpec())
 
 
 def carry_shardings(carry, mesh: Mesh):
     """A pytree like carry (a `learner.LearnerCarry`) of NamedShardings: every leaf of
-    carry.runs split over its leading [A, S] axes, the clock replicated."""
+    carry.runs split over its leading [A, S] axes (zero-size ones replicated), the clock
+    replicated."""
     runs = jax.tree.map(lambda leaf: _leaf_sharding(mesh, leaf, True), carry.runs)
     clock = jax.tree.map(lambda leaf: _leaf_sharding(mesh, leaf, False), carry.clock)
     return carry.replace(runs=runs, clock=clock)
