@@ -88,12 +88,21 @@ def parse_args(argv=None) -> tuple[argparse.Namespace, argparse.Namespace]:
     return args, saved
 
 
-def compare_with_run(means: dict, rows: list[dict], chunk: int, alphas, num_seeds: int) -> dict:
-    """For each metric: the largest |difference| from the run's own row of that chunk."""
+# A repeat is another program than the run's evaluation (the evaluation alone, where the run
+# may have evaluated inside the next chunk's rollout; another device): XLA fuses it
+# differently, so a metric may differ in its last float32 places. Within this relative
+# tolerance (plus REPEAT_ATOL for metrics near zero) the repeat agrees with the run.
+REPEAT_RTOL = 1e-5
+REPEAT_ATOL = 1e-6
+
+
+def compare_with_run(means: dict, rows: list[dict], chunk: int, alphas, num_seeds: int) -> tuple[dict, bool]:
+    """For each metric the largest |difference| from the run's own row of that chunk, and
+    whether every metric agrees within REPEAT_RTOL · |row| + REPEAT_ATOL."""
     import numpy as np
 
     by_run = {(row["alpha"], row["seed"]): row for row in rows if row["chunk"] == chunk and row.get("evaluated")}
-    differences = {}
+    differences, agrees = {}, True
     for name, values in means.items():
         worst = 0.0
         for a, alpha in enumerate(alphas):
@@ -101,9 +110,13 @@ def compare_with_run(means: dict, rows: list[dict], chunk: int, alphas, num_seed
                 row = by_run.get((alpha, s))
                 if row is None or name not in row:
                     raise SystemExit(f"metrics.jsonl has no {name} for chunk {chunk}, alpha {alpha:g}, seed {s}")
-                worst = max(worst, abs(float(np.float32(values[a, s])) - float(np.float32(row[name]))))
+                repeated, recorded = float(np.float32(values[a, s])), float(np.float32(row[name]))
+                difference = (0.0 if np.isnan(repeated) and np.isnan(recorded) else
+                              float("inf") if np.isnan(repeated) or np.isnan(recorded) else abs(repeated - recorded))
+                worst = max(worst, difference)
+                agrees = agrees and difference <= REPEAT_RTOL * abs(recorded) + REPEAT_ATOL
         differences[name] = worst
-    return differences
+    return differences, agrees
 
 
 def main(argv=None) -> dict:
@@ -159,13 +172,15 @@ def evaluate(args: argparse.Namespace, saved: argparse.Namespace, stop) -> dict:
             snapshots, np.int32(metadata["evaluation_index"]), args.video)
         means = {k: np.asarray(v) for k, v in means.items()}
         rows = read_rows(os.path.join(args.run_dir, "metrics.jsonl"))
-        differences = compare_with_run(means, rows, chunk, alphas, saved.seeds)
+        differences, agrees = compare_with_run(means, rows, chunk, alphas, saved.seeds)
         matches = all(d == 0.0 for d in differences.values())
+        listed = ", ".join(f"{k} by {v:.3g}" for k, v in differences.items() if v)
         print(f"{tag} repeated evaluation {metadata['evaluation_index']} of the run: "
               + ("identical to metrics.jsonl in every metric" if matches else
-                 "differs from metrics.jsonl: " + ", ".join(f"{k} by {v:.3g}" for k, v in differences.items() if v)),
-              flush=True)
-        comparison = {"identical_to_the_run": matches, "largest_abs_difference": differences}
+                 f"agrees with metrics.jsonl to float rounding (relative {REPEAT_RTOL:g}): {listed}" if agrees else
+                 f"differs from metrics.jsonl: {listed}"), flush=True)
+        comparison = {"identical_to_the_run": matches, "agrees_with_the_run": agrees,
+                      "tolerance": {"rtol": REPEAT_RTOL, "atol": REPEAT_ATOL}, "largest_abs_difference": differences}
     else:
         env_key, goal_key = jax.random.split(jax.random.PRNGKey(args.seed))
         if args.goals == "grid":

@@ -407,7 +407,8 @@ def test_door_arm_changes_the_images_and_not_the_physics():
 
     plain_states, plain_images = jax.jit(lambda: roll(plain))()
     arm_states, arm_images = jax.jit(lambda: roll(with_arm))()
-    np.testing.assert_array_equal(np.asarray(plain_states), np.asarray(arm_states))
+    # The same physics: two programs (one draws the arm), so to float32 rounding.
+    np.testing.assert_allclose(np.asarray(plain_states), np.asarray(arm_states), rtol=1e-6, atol=1e-7)
     assert np.all(np.any(np.asarray(plain_images) != np.asarray(arm_images), axis=(1, 2, 3)))
 
     goals = plain.eval_goal_set(jax.random.PRNGKey(0), 16)

@@ -21,6 +21,7 @@ from envs_mjx.pointmass_env import PointMassEnv
 from skewfit_jax import checkpoint, learner, observation_models, replay, skew
 from skewfit_jax import learner_config as lc
 from skewfit_jax.sac import SACConfig
+from tree_compare import assert_trees_close, assert_trees_equal
 
 ALPHAS = [-1.0, 0.0]
 NUM_SEEDS = 2
@@ -175,15 +176,17 @@ def test_alpha_is_the_only_difference_until_skewing_starts(one_chunk):
     _, outputs = one_chunk
     metrics = outputs.iteration_metrics
     # Iterations 0 and 1 train the VAE on uniform batches for both alphas (same seeds, same keys).
+    # The two alphas are rows of one vmapped program: the same arithmetic, though XLA may
+    # vectorise one row and finish another in a remainder loop, hence float32 rounding.
     for t in (0, 1):
-        np.testing.assert_array_equal(metrics["vae_loss"][t, 0], metrics["vae_loss"][t, 1])
-        np.testing.assert_array_equal(metrics["exploration_final_latent_distance"][t, 0],
-                                      metrics["exploration_final_latent_distance"][t, 1])
+        np.testing.assert_allclose(metrics["vae_loss"][t, 0], metrics["vae_loss"][t, 1], rtol=1e-6)
+        np.testing.assert_allclose(metrics["exploration_final_latent_distance"][t, 0],
+                                   metrics["exploration_final_latent_distance"][t, 1], rtol=1e-6)
     # The refresh at the end of iteration 1 is the first skewed one: alpha = -1 departs from uniform;
     # alpha = 0 has no density pass at all.
     assert np.all(metrics["skew_effective_sample_fraction"][1, 0] < 0.9)
     assert np.all(np.isnan(metrics["skew_effective_sample_fraction"][1:, 1]))
-    assert not np.array_equal(metrics["vae_loss"][2, 0], metrics["vae_loss"][2, 1])
+    assert not np.allclose(metrics["vae_loss"][2, 0], metrics["vae_loss"][2, 1], rtol=1e-5)
 
 
 def test_alpha_zero_samples_uniformly_over_written_slots(trainer, one_chunk):
@@ -245,14 +248,15 @@ def test_each_phase_alone_does_its_own_work_and_nothing_else(trainer, one_chunk)
 
     after, metrics = trainer.phases["refresh"](copy())
     assert not _changed(runs.model, after.runs.model) and not _changed(runs.sac, after.runs.sac)
-    # The chunk ended with a refresh of this model with the same keys: the same weights again.
-    np.testing.assert_array_equal(np.asarray(after.runs.skew.cdf), np.asarray(runs.skew.cdf))
+    # The chunk ended with a refresh of this model with the same keys: the same weights again
+    # (computed by another program than the chunk's: to float32 rounding).
+    np.testing.assert_allclose(np.asarray(after.runs.skew.cdf), np.asarray(runs.skew.cdf), rtol=1e-5, atol=1e-6)
     np.testing.assert_array_equal(np.asarray(after.runs.replay.scored),
                                   np.asarray(jax.vmap(jax.vmap(replay.written_mask))(after.runs.replay)))
 
     after, metrics = trainer.phases["density"](copy())
     assert not _changed(runs.replay, after.runs.replay) and not _changed(runs.model, after.runs.model)
-    np.testing.assert_array_equal(np.asarray(after.runs.skew.cdf), np.asarray(runs.skew.cdf))
+    np.testing.assert_allclose(np.asarray(after.runs.skew.cdf), np.asarray(runs.skew.cdf), rtol=1e-5, atol=1e-6)
     assert np.all(np.isfinite(np.asarray(metrics["skew_mean_log_density"][0])))
     assert np.all(np.isnan(np.asarray(metrics["skew_mean_log_density"][1])))  # alpha = 0: not computed
 
@@ -280,21 +284,17 @@ def test_checkpoint_resume_reproduces_the_uninterrupted_run(trainer, tmp_path):
         restored, outputs = trainer.run_chunk(restored)
         resumed_outputs.append(jax.device_get(outputs))
 
-    leaves_a, tree_a = jax.tree_util.tree_flatten_with_path(uninterrupted)
-    leaves_b, tree_b = jax.tree_util.tree_flatten_with_path(restored)
-    assert tree_a == tree_b
-    for (path, a), (_, b) in zip(leaves_a, leaves_b):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=jax.tree_util.keystr(path))
+    # The same compiled chunk runs on both sides: bit for bit.
+    assert_trees_equal(restored, uninterrupted)
     for expected, got in zip(uninterrupted_outputs[1:], resumed_outputs):
-        for (path, a), (_, b) in zip(jax.tree_util.tree_flatten_with_path(expected)[0],
-                                     jax.tree_util.tree_flatten_with_path(got)[0]):
-            np.testing.assert_array_equal(a, b, err_msg=jax.tree_util.keystr(path))
+        assert_trees_equal(got, expected)
 
 
 def test_the_chunk_and_its_evaluation_as_two_programs_equal_one_program(trainer):
     """`run_chunk` compiles the chunk and the evaluation apart; the same two steps fused
-    into one program (as the chunk was compiled before) give bit-identical carries and
-    evaluations, over two chunks."""
+    into one program (as the chunk was compiled before) give the same carries and
+    evaluations over two chunks: integers exactly, floats to relative 1e-5 (two programs,
+    fused differently by XLA, may round differently in the last place)."""
     spec = trainer.spec
 
     def fused(carry):
@@ -310,11 +310,7 @@ def test_the_chunk_and_its_evaluation_as_two_programs_equal_one_program(trainer)
         assert outputs.evaluated
         got = (split, outputs.evaluation, outputs.iteration_metrics, outputs.snapshot, outputs.clock)
         expected = (one, evaluation, train_outputs.iteration_metrics, train_outputs.snapshot, one.clock)
-        leaves_a, tree_a = jax.tree_util.tree_flatten_with_path(got)
-        leaves_b, tree_b = jax.tree_util.tree_flatten_with_path(expected)
-        assert tree_a == tree_b
-        for (path, a), (_, b) in zip(leaves_a, leaves_b):
-            np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=jax.tree_util.keystr(path))
+        assert_trees_close(got, expected, rtol=1e-5, atol=1e-6, why="the chunk and its evaluation fused or apart")
 
 
 def overlap_trainer(overlap: bool):
@@ -329,8 +325,11 @@ def test_the_evaluation_inside_the_next_rollout_equals_the_evaluation_on_its_own
     """With overlap_evaluation every evaluation but the last runs inside the next chunk's
     rollout (8 evaluation episodes beside each of the 2 exploration episodes); a settle in
     the middle evaluates one chunk on its own. Against the evaluation after each chunk: the
-    same carry, iteration metrics, snapshots and clocks bit for bit, the same evaluations
-    (the final latent distance to float rounding: its norm is reduced in another fusion)."""
+    same carry, iteration metrics, snapshots, clocks and evaluations, integers exactly and
+    floats to relative 1e-5. The two are different programs (the rollout with the
+    evaluation envs beside it, the evaluation alone): XLA fuses them differently, and on
+    some instruction sets a value differs in its last place (an env's observation by one
+    float32 ulp after five chunks on an AVX2 CPU), never by more than rounding."""
     separate, overlapped = overlap_trainer(False), overlap_trainer(True)
     expected, carry = [], separate.init(jax.random.PRNGKey(0), NUM_SEEDS)
     for _ in range(5):
@@ -353,22 +352,12 @@ def test_the_evaluation_inside_the_next_rollout_equals_the_evaluation_on_its_own
     got = jax.device_get(pipeline.finished)
     assert len(got) == 5 and all(outputs.evaluated for outputs in got)
 
-    def assert_equal(a, b, exact=True):
-        leaves_a, tree_a = jax.tree_util.tree_flatten_with_path(a)
-        leaves_b, tree_b = jax.tree_util.tree_flatten_with_path(b)
-        assert tree_a == tree_b
-        for (path, x), (_, y) in zip(leaves_a, leaves_b):
-            if exact or "latent_distance" not in jax.tree_util.keystr(path):
-                np.testing.assert_array_equal(np.asarray(x), np.asarray(y), err_msg=jax.tree_util.keystr(path))
-            else:
-                np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6, atol=0,
-                                           err_msg=jax.tree_util.keystr(path))
-
+    why = "the evaluation inside the rollout and on its own are two programs"
     for chunk, (a, b) in enumerate(zip(got, expected)):
-        assert_equal((a.iteration_metrics, a.phase_flags, a.snapshot, a.clock),
-                     (b.iteration_metrics, b.phase_flags, b.snapshot, b.clock))
-        assert_equal(a.evaluation, b.evaluation, exact=False)
-    assert_equal(jax.device_get(carry), expected_carry)
+        assert_trees_close((a.iteration_metrics, a.phase_flags, a.snapshot, a.clock),
+                           (b.iteration_metrics, b.phase_flags, b.snapshot, b.clock), rtol=1e-5, atol=1e-6, why=why)
+        assert_trees_close(a.evaluation, b.evaluation, rtol=1e-5, atol=1e-6, why=why)
+    assert_trees_close(jax.device_get(carry), expected_carry, rtol=1e-5, atol=1e-6, why=why)
 
 
 def test_a_new_pipeline_refuses_a_carry_that_owes_an_evaluation():

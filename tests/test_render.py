@@ -47,6 +47,24 @@ SLIDER_SCENE = """
 """
 
 
+def _on_a_silhouette(ids):
+  """[H, W] bool: pixels whose 4-neighbourhood holds another geom id (or the background)."""
+  padded = np.pad(ids, 1, mode="edge")
+  centre = padded[1:-1, 1:-1]
+  return ((padded[:-2, 1:-1] != centre) | (padded[2:, 1:-1] != centre)
+          | (padded[1:-1, :-2] != centre) | (padded[1:-1, 2:] != centre))
+
+
+def assert_ids_match(got, expected, most_differing=2):
+  """Geom ids of two programs that trace the same rays: equal on every pixel but those on
+  a silhouette, where a ray that grazes an edge is a tie the two may round either way;
+  at most most_differing such pixels."""
+  got, expected = np.asarray(got), np.asarray(expected)
+  differ = got != expected
+  assert not (differ & ~_on_a_silhouette(expected)).any(), np.argwhere(differ & ~_on_a_silhouette(expected))
+  assert differ.sum() <= most_differing, np.argwhere(differ)
+
+
 def _scene(xml):
   """(MjModel, mjx.Model, mjx.Data) with positions computed on the host."""
   mj_model = mujoco.MjModel.from_xml_string(xml)
@@ -115,10 +133,10 @@ def test_geom_ids_and_distances_match_mjx_ray(camera):
   cyl_wins = np.isfinite(cyl_t) & ((oracle_id < 0) | (cyl_t < oracle_distance))
   oracle_id = np.where(cyl_wins, cyl, oracle_id)
   oracle_distance = np.where(cyl_wins, cyl_t, oracle_distance)
-  np.testing.assert_array_equal(np.asarray(geom_id), oracle_id)  # every pixel, exactly
-  hit = oracle_id >= 0
+  assert_ids_match(geom_id, oracle_id)  # every pixel but a grazing ray or two on an edge
+  hit = (oracle_id >= 0) & (np.asarray(geom_id) == oracle_id)
   np.testing.assert_allclose(np.asarray(distance)[hit], oracle_distance[hit], atol=1e-4)
-  assert np.all(np.asarray(distance)[~hit] == -1.0)
+  assert np.all(np.asarray(distance)[np.asarray(geom_id) < 0] == -1.0)
   # Not vacuous: plane, background and several solids are in view; hidden ones are not.
   name = lambda i: mujoco.mj_id2name(mj_model, mujoco.mjtObj.mjOBJ_GEOM, i)
   seen = {name(i) for i in np.unique(oracle_id) if i >= 0}
@@ -155,7 +173,8 @@ def test_cylinder_matches_analytic_intersection(camera):
   expected_t, hit_z = _cylinder_analytic(origin, dirs, xpos, xmat, radius, half_len)
   hit = np.isfinite(expected_t)
   assert 100 < hit.sum() < hit.size  # the cylinder and the background are both in view
-  np.testing.assert_array_equal(np.asarray(geom_id), np.where(hit, 0, -1))
+  assert_ids_match(geom_id, np.where(hit, 0, -1))
+  hit = hit & (np.asarray(geom_id) == 0)
   np.testing.assert_allclose(np.asarray(distance)[hit], expected_t[hit], atol=1e-4)
   # Normals: light along the axis, no ambient -> a flat cap is fully lit (the +z cap;
   # the -z cap and the round side are black). Skip pixels within 1e-3 of a cap rim,
@@ -260,7 +279,12 @@ def test_render_jit_vmap_motion_and_occlusion():
   distance, ids = map(np.asarray, jax.jit(jax.vmap(renderer.trace))(batch))
   assert images.shape == (3, 48, 48, 3) and images.dtype == jnp.uint8
   single = jax.jit(renderer.render)(jax.tree.map(lambda x: x[1], batch))
-  np.testing.assert_array_equal(np.asarray(single), np.asarray(images[1]))
+  # The single and the batched render are two programs: the same pixels to one grey level,
+  # but a ray that grazes the ball's edge may land on either side of it.
+  single_ids = jax.jit(renderer.geom_id_image)(jax.tree.map(lambda x: x[1], batch))
+  assert_ids_match(single_ids, ids[1])
+  same_geom = np.asarray(single_ids) == ids[1]
+  assert np.abs(np.asarray(single, int) - np.asarray(images[1], int))[same_geom].max() <= 1
   ball = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_GEOM, "ball")
   wall = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_GEOM, "wall")
   ball_cols = [np.nonzero(ids[i] == ball)[1] for i in range(3)]

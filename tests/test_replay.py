@@ -321,6 +321,7 @@ def test_release_fractions_and_goal_sources():
     from_function = jax.jit(lambda buffer, rng: sample_rl_batch(
         buffer, rng, batch_size, lambda goal_rng, n: sampled_goal_rows(n), RELEASE_RELABEL_FRACTIONS))(
         buffer, jax.random.key(3))
+    # Exact across the two programs: goals are gathered rows, chosen by integer draws.
     np.testing.assert_array_equal(np.asarray(from_function.z_goal), np.asarray(batch.z_goal))
 
 

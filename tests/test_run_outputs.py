@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from experiments import evaluate, host_loop, tensorboard_log, videos
+from tree_compare import assert_rows_close
 
 
 def _frames(runs=(1, 2), episodes=2, steps=5, size=8):
@@ -98,9 +99,10 @@ def test_evaluate_refuses_a_folder_that_is_not_a_run(tmp_path, capsys):
     assert "args.json does not exist (not a run folder)" in capsys.readouterr().err
 
 
-def test_evaluate_repeats_the_last_evaluation_exactly_and_fresh_episodes_run(tmp_path):
+def test_evaluate_repeats_the_last_evaluation_and_fresh_episodes_run(tmp_path):
     """A point-mass quick run (2 chunks), then `experiments.evaluate` on its newest export:
-    the repeated evaluation equals metrics.jsonl in every metric; fresh episodes towards
+    the repeated evaluation (another program than the run's) agrees with metrics.jsonl in
+    every metric to evaluate.REPEAT_RTOL; fresh episodes towards
     uniform goals give one value per episode; the export is megabytes, not the carry."""
     from experiments import pointmass
 
@@ -115,7 +117,7 @@ def test_evaluate_repeats_the_last_evaluation_exactly_and_fresh_episodes_run(tmp
     assert compiles["train_chunk"] == compiles["init"] == compiles["evaluate"] == 1, compilations
     assert compilations["compile_s"] > 0 and compilations["programs"] >= 4
     result = evaluate.main([out])
-    assert result["comparison"]["identical_to_the_run"], result["comparison"]
+    assert result["comparison"]["agrees_with_the_run"], result["comparison"]
     assert result["chunk"] == 2 and set(result["means"]["final_distance"]) == {"-0.5", "0"}
     fresh = evaluate.main([out, "--episodes", "6", "--goals", "uniform", "--checkpoint", "1"])
     assert np.asarray(fresh["per_episode"]["final_distance"]["0"]).shape == (2, 6)
@@ -193,7 +195,7 @@ def test_an_image_task_writes_videos_and_tensorboard_and_evaluates_with_video(tm
     scalars = tensorboard_log.read_scalars(os.path.join(out, "tensorboard", "alpha=-1_seed=0"))
     assert [step for step, _ in scalars["final_puck_distance"]] == [0, 500, 1000]
     result = evaluate.main([out, "--video"])
-    assert result["comparison"]["identical_to_the_run"], result["comparison"]
+    assert result["comparison"]["agrees_with_the_run"], result["comparison"]
     assert len([n for n in os.listdir(os.path.join(out, "evaluations", "000002_eval_run")) if n.endswith(suffix)]) == 2
 
 
@@ -222,12 +224,13 @@ def test_the_custom_environment_example_is_an_image_task_whose_state_follows_its
 
 
 @pytest.mark.slow
-def test_evaluations_inside_the_next_rollout_write_the_same_rows_and_repeat_exactly(tmp_path):
+def test_evaluations_inside_the_next_rollout_write_the_same_rows_and_repeat(tmp_path):
     """Door's quick preset, 4 chunks, a checkpoint after chunk 3: with --overlap-evaluation on
     the evaluations of chunks 1 and 2 run inside the next chunk's rollout, those of chunks 3
     and 4 (the checkpoint's and the last) on their own. Every metrics.jsonl row equals the
-    run with --overlap-evaluation off, and experiments.evaluate repeats chunk 2's evaluation
-    (one that ran inside chunk 3) exactly."""
+    run with --overlap-evaluation off to float32 rounding (two programs), and
+    experiments.evaluate repeats chunk 2's evaluation (one that ran inside chunk 3) to
+    evaluate.REPEAT_RTOL."""
     from experiments import door, run_folder
 
     rows = {}
@@ -239,6 +242,7 @@ def test_evaluations_inside_the_next_rollout_write_the_same_rows_and_repeat_exac
             assert json.load(f)["learner_config"]["overlap_evaluation"] == (mode == "on")
         rows[mode] = run_folder.read_rows(os.path.join(out, "metrics.jsonl"), report=print)
     assert [row["chunk"] for row in rows["on"]] == [0, 0, 1, 1, 2, 2, 3, 3, 4, 4]
-    assert rows["on"] == rows["off"]
+    assert_rows_close(rows["on"], rows["off"], rtol=1e-5, atol=1e-6,
+                      why="the evaluation inside the next rollout and on its own are two programs")
     result = evaluate.main([str(tmp_path / "on"), "--checkpoint", "2"])
-    assert result["chunk"] == 2 and result["comparison"]["identical_to_the_run"], result["comparison"]
+    assert result["chunk"] == 2 and result["comparison"]["agrees_with_the_run"], result["comparison"]

@@ -181,7 +181,9 @@ def test_policy_action_shapes_and_range():
 
 def test_mixed_actions_are_the_stochastic_and_the_deterministic_actions_of_their_rows():
     """One policy pass for exploration rows (sampled) and evaluation rows (tanh(mean)): each
-    part equals policy_action on those rows alone, bit for bit (the same key, the same noise)."""
+    part equals policy_action on those rows alone (the same key, the same noise). Seven rows
+    and three are two programs whose matmuls XLA tiles differently, so the actions agree to
+    float32 rounding (relative 1e-6), not bit for bit."""
     state = init_sac(jax.random.key(0), OBS_DIM, GOAL_DIM, ACTION_DIM, SMALL)
     obs = jax.random.normal(jax.random.key(1), (7, OBS_DIM))
     goal = jax.random.normal(jax.random.key(4), (7, GOAL_DIM))
@@ -190,8 +192,8 @@ def test_mixed_actions_are_the_stochastic_and_the_deterministic_actions_of_their
     sampled = jax.jit(policy_action, static_argnums=(4, 5))(state.policy_params, obs[:3], goal[:3], key, False, SMALL)
     mean = jax.jit(policy_action, static_argnums=(4, 5))(state.policy_params, obs[3:], goal[3:], None, True, SMALL)
     assert mixed.shape == (7, ACTION_DIM)
-    np.testing.assert_array_equal(mixed[:3], sampled)
-    np.testing.assert_array_equal(mixed[3:], mean)
+    np.testing.assert_allclose(mixed[:3], sampled, rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(mixed[3:], mean, rtol=1e-6, atol=1e-9)
     assert not np.allclose(mixed[:3], policy_action(state.policy_params, obs[:3], goal[:3], None, True, SMALL))
 
 

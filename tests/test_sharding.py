@@ -10,6 +10,7 @@ import textwrap
 import pytest
 
 from skewfit_jax import sharding
+from tree_compare import assert_rows_close
 
 
 @pytest.mark.parametrize("alphas, seeds, devices, grid", [
@@ -63,7 +64,7 @@ SCRIPT = textwrap.dedent("""
                         "metrics": largest_difference(results[0][1], results[1][1])}
     print("RESULT", json.dumps({"rows": [rows["one"], rows["four"]], "phases": phases,
                                 "devices": [one["runtime"]["devices_used"], four["runtime"]["devices_used"]],
-                                "evaluate_identical": checked["comparison"]["identical_to_the_run"]}))
+                                "evaluate_agrees": checked["comparison"]["agrees_with_the_run"]}))
 """)
 
 
@@ -71,10 +72,10 @@ SCRIPT = textwrap.dedent("""
 def test_four_devices_compute_what_one_device_computes(tmp_path):
     """The point-mass quick preset (2 alphas x 2 seeds) on 1 and on 4 forced CPU devices in
     one process. The partitioned program's kernels round differently (differences of about
-    one float32 ulp per operation), so: the rollout and the density pass are bit-identical,
-    the refresh and the evaluation agree to 1e-6 (relative), one SAC or VAE phase of many
-    updates to 1e-3; a whole run starts from the same untrained evaluation and its export,
-    evaluated on one device, repeats its last evaluation exactly."""
+    one float32 ulp per operation), so: the rollout, the density pass, the refresh and the
+    evaluation agree to 1e-6 (relative), one SAC or VAE phase of many updates to 1e-3; a
+    whole run starts from the same untrained evaluation (to 1e-6) and its export, evaluated
+    on one device, repeats its last evaluation to evaluate.REPEAT_RTOL."""
     env = dict(os.environ)
     env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4").strip()
     result = subprocess.run([sys.executable, "-c", SCRIPT, str(tmp_path)], capture_output=True, text=True,
@@ -85,14 +86,15 @@ def test_four_devices_compute_what_one_device_computes(tmp_path):
     assert outcome["devices"] == [1, 4]
     one, four = outcome["rows"]
     assert len(one) == len(four) == 3 * 4
-    assert [r for r in one if r["chunk"] == 0] == [r for r in four if r["chunk"] == 0]
+    assert_rows_close([r for r in four if r["chunk"] == 0], [r for r in one if r["chunk"] == 0], rtol=1e-6,
+                      atol=1e-7, why="one device and four are two programs")
     phases = outcome["phases"]
-    assert phases["rollout"] == {"carry": 0.0, "metrics": 0.0} and phases["density"]["carry"] == 0.0, phases
-    for name in ("refresh", "evaluate"):
+    for name in ("rollout", "refresh", "evaluate"):
         assert max(phases[name].values()) <= 1e-6, phases
+    assert phases["density"]["carry"] <= 1e-6, phases
     for name in ("sac", "vae"):
         assert phases[name]["metrics"] <= 1e-3, phases
-    assert outcome["evaluate_identical"], outcome
+    assert outcome["evaluate_agrees"], outcome
 
 
 def test_too_many_devices_is_refused_before_any_work(tmp_path):
@@ -100,3 +102,98 @@ def test_too_many_devices_is_refused_before_any_work(tmp_path):
 
     with pytest.raises(SystemExit, match=r"--devices 64: only 1 cpu device\(s\) visible"):
         pointmass.main(["--preset", "quick", "--devices", "64", "--out", str(tmp_path / "run")])
+
+
+LAYOUT_SCRIPT = textwrap.dedent("""
+    import json, sys
+    import jax
+    from experiments import cli, host_loop, presets
+    from skewfit_jax import learner, sharding
+    result = {}
+    for name in ("door", "pusher", "pickup"):
+        parser = presets.parser(name, "")
+        args = cli.parse_args(parser, ["--preset", "quick", "--out", "unused"])
+        task = presets.build_image_task(name, args)
+        result[name] = {}
+        for count in (2, 4):
+            trainer = host_loop.make_trainer(task, args.alpha, jax.devices()[:count])
+            carry = trainer.init(jax.random.PRNGKey(0), args.seeds)
+            empty = [leaf.shape for leaf in jax.tree.leaves(carry) if leaf.size == 0]
+            # The chunk's programs return the carry through `keeping_layout`: a program that only
+            # passes it through has the same boundary, compiles in seconds, and must accept
+            # its own output again, as train_chunk takes evaluate's.
+            passing = jax.jit(learner.keeping_layout(trainer.spec, lambda c: (c, {}), "pass"), donate_argnums=0)
+            compiled = passing.lower(carry).compile()
+            carry, _ = compiled(carry)
+            carry, _ = compiled(carry)  # raised "compiled for input shardings that disagree" before
+            mesh = learner.run_mesh_of(trainer.spec, carry)
+            wanted = sharding.carry_shardings(carry, mesh)
+            mismatched = sum(not leaf.sharding.is_equivalent_to(want, leaf.ndim)
+                             for leaf, want in zip(jax.tree.leaves(carry), jax.tree.leaves(wanted)))
+            result[name][count] = {"empty_leaves": len(empty), "mismatched": mismatched,
+                                   "split": sum(len(leaf.sharding.device_set) == count and leaf.size > 0
+                                                for leaf in jax.tree.leaves(carry.runs))}
+    print("RESULT", json.dumps(result))
+""")
+
+
+@pytest.mark.slow
+def test_the_image_tasks_carry_keeps_its_layout_over_two_and_four_devices():
+    """Door, Pusher and Pickup's carries hold zero-size MJX leaves ([A, S, E, 0] `act`,
+    `eq_active`, ...): a program returns those replicated whatever it was asked, so they are
+    placed replicated too, and a compiled chunk program accepts the carry it returned."""
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4").strip()
+    result = subprocess.run([sys.executable, "-c", LAYOUT_SCRIPT], capture_output=True, text=True, timeout=1200,
+                            env=env)
+    lines = [line for line in result.stdout.splitlines() if line.startswith("RESULT ")]
+    assert result.returncode == 0 and lines, result.stdout[-2000:] + result.stderr[-4000:]
+    outcome = json.loads(lines[-1][len("RESULT "):])
+    for name in ("door", "pusher", "pickup"):
+        for count in ("2", "4"):
+            measured = outcome[name][count]
+            assert measured["empty_leaves"] > 0 and measured["mismatched"] == 0 and measured["split"] > 10, outcome
+
+
+DOOR_SCRIPT = textwrap.dedent("""
+    import json, os, sys
+    import jax
+    from experiments import door
+    out, flags = sys.argv[1], sys.argv[2:]
+    base = ["--preset", "quick", "--env-steps", "1500", "--video-every", "0"] + flags
+    summary = door.main(base + ["--out", out])
+    print("RESULT", json.dumps({"devices": summary["runtime"]["devices_used"], "visible": len(jax.devices())}))
+""")
+
+
+def run_door(folder, device_count, flags=()):
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={device_count}").strip()
+    result = subprocess.run([sys.executable, "-c", DOOR_SCRIPT, str(folder), *flags], capture_output=True, text=True,
+                            timeout=1500, env=env)
+    lines = [line for line in result.stdout.splitlines() if line.startswith("RESULT ")]
+    assert result.returncode == 0 and lines, result.stdout[-2000:] + result.stderr[-4000:]
+    rows = [json.loads(line) for line in open(os.path.join(folder, "metrics.jsonl"))]
+    return json.loads(lines[-1][len("RESULT "):]), rows
+
+
+@pytest.mark.slow
+def test_door_quick_on_two_devices_by_default_matches_one_device(tmp_path):
+    """`python -m experiments.door --preset quick` on a host of 2 devices shards over both by
+    default (it crashed after compiling before) and, to 1,500 env steps (every phase: SAC
+    from 1,000, the skewed VAE from 1,500), matches the one-device run: the untrained
+    evaluation and the first chunk (rollout, VAE of MLE batches, refresh) to 1e-6
+    relative, where the partitioned program's kernels round differently from the
+    single-device one's; the later chunks after SAC updates to 1e-2 absolute."""
+    two, rows_two = run_door(tmp_path / "two", 2)
+    one, rows_one = run_door(tmp_path / "one", 2, ["--devices", "1"])
+    assert (two["devices"], two["visible"], one["devices"]) == (2, 2, 1)
+    assert len(rows_one) == len(rows_two) == 4 * 4
+    for a, b in zip(rows_one, rows_two):
+        assert a.keys() == b.keys() and (a["chunk"], a["seed"], a["alpha"]) == (b["chunk"], b["seed"], b["alpha"])
+        for key, value in a.items():
+            if isinstance(value, float) and not key.startswith("train/sac") and not key.startswith("train/skew"):
+                if a["chunk"] <= 1:
+                    assert value == pytest.approx(b[key], rel=1e-6, abs=1e-6), (key, a, b)
+                else:
+                    assert value == pytest.approx(b[key], abs=1e-2), (key, a, b)

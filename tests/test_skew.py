@@ -185,4 +185,7 @@ def test_index_blocks_equal_one_search_per_key():
     keys = jax.random.split(jax.random.key(1), 40)
     blocks = np.asarray(jax.jit(lambda k: skew.sample_index_blocks(k, cdf, 64))(keys))
     one_by_one = np.stack([np.asarray(skew.sample_indices(key, cdf, 64)) for key in keys])
+    # Two programs, compared exactly: a draw is integer work (threefry bits, a uniform made
+    # from them by bit operations, one multiply by the total, comparisons), every step of
+    # which is exactly rounded in any program.
     np.testing.assert_array_equal(blocks, one_by_one)

@@ -36,7 +36,8 @@ def test_door_sim_state_observations_hold_the_state_and_leave_the_physics_alone(
     states = door_env.DoorEnv(door_env.DoorConfig(observation="sim_state", render_images=False))
     _, trajectory_images = jax.jit(lambda a: _rollout(images_off, a))(actions)
     final, trajectory_states = jax.jit(lambda a: _rollout(states, a))(actions)
-    np.testing.assert_array_equal(trajectory_states, trajectory_images)  # the same physics, bit for bit
+    # The same physics: two programs (the observation differs), so to float32 rounding.
+    np.testing.assert_allclose(trajectory_states, trajectory_images, rtol=1e-6, atol=1e-7)
     assert np.abs(np.diff(np.asarray(trajectory_states), axis=0)).max() > 1e-3  # the hand moved
     assert final.obs.dtype == jnp.float32 and final.obs.shape == (4,)
     np.testing.assert_array_equal(final.obs, final.sim_state)
@@ -80,8 +81,7 @@ def test_the_door_task_on_states_takes_the_identity_encoder_and_state_goals(tmp_
     path = tmp_path / "goal_samples.png"
     task.plot_goal_samples(str(path), np.zeros((2, 1, 20, 4), np.float32), [-0.5, 0.0])
     assert path.stat().st_size > 1000
-    images = presets.build_image_task("door", parse("--preset", "quick"))
-    assert images.model.name != "identity_mlp_vae" and images.notes["observation"] == "image"
+    assert not presets.observes_states(parse("--preset", "quick"))  # images unless asked (the slow tier builds it)
 
 
 @pytest.mark.parametrize("flags, message", [
