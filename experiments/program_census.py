@@ -92,7 +92,7 @@ def stablehlo_census(text: str) -> dict:
     }
 
 
-# The learner's phases as they appear in op names: `jit(name)` of `learner._phase_if` and of
+# The learner's phases as they appear in op names: `jit(name)` of `learner.schedule._phase_if` and of
 # the evaluation program, the rollout's `jax.named_scope`; and inside them the env's step (jitted once per env,
 # `learner.traced_once`) and the VAE's encoder and decoder (flax module scopes).
 PHASE_SCOPES = {"rollout": "rollout", "jit(sac)": "sac", "jit(vae)": "vae", "jit(skew_refresh)": "skew_refresh",

@@ -1,4 +1,4 @@
-"""The fused Skew-Fit learner (skewfit_jax/learner.py) end to end on CPU-sized settings.
+"""The fused Skew-Fit learner (the skewfit_jax/learner package) end to end on CPU-sized settings.
 
 One small point-mass configuration (2 envs × 2 episodes × 25 steps per iteration, SAC
 32-32, batch 64) is compiled once per module and shared: alpha = 0 sampling is exactly

@@ -1,0 +1,188 @@
+"""What a run's state is, and the static settings and results around it.
+
+The carry (`LearnerCarry`: the runs' `RunState`s with leading [A, S] axes and the shared
+`Clock`), what a chunk returns (`TrainOutputs`, `ChunkOutputs`), the static settings the
+phases close over (`LearnerSpec`), the `Trainer` that `make_train` builds, and the small
+helpers over the run axes and the device layout (`over_runs`, `run_mesh_of`,
+`keeping_layout`, `named`).
+
+Vectorisation. Runs (alpha × seed) are `jax.vmap`-ed twice over the leading [A, S] axes;
+alpha is an array in each run, so one program trains Skew-Fit and RIG side by side. The
+schedule lives in a `Clock` that is NOT vmapped (all runs share it: same config, same
+env-step count), so the schedule's `lax.cond`s keep a scalar predicate under vmap and
+really skip the SAC warm-up, the VAE phase, the density pass and the evaluation instead of
+computing both branches and selecting.
+
+Shapes (per run): E envs, H steps, Z latent dim, A action dim, N = replay_capacity slots,
+obs [*O] = [48, 48, 3] uint8 images or [2] float32 states.
+    RunState.env_state       GoalEnvState with leading [E]
+    RunState.eval_env_state  GoalEnvState with leading [num_eval_envs] (None when the
+                             evaluation runs on the exploration envs)
+    RunState.replay          ReplayBuffer (C = N / E rows × E envs, G episode slots per env)
+    RunState.skew            SkewCache: cdf [N] float32 of p_skewed at the last refresh, ready []
+    RunState.alpha           [] float32
+Per-iteration metrics are scalars per run ([T, A, S] per chunk), with per-iteration phase
+flags [T] saying which groups were measured (`skew_*` metrics are NaN for alpha = 0 runs,
+which have no density pass).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple
+
+import jax
+from flax import struct
+
+from envs_mjx.base import Goal
+from skewfit_jax import replay as replay_lib
+from skewfit_jax import sharding
+from skewfit_jax.goal_distribution import SkewCache
+from skewfit_jax.learner_config import LearnerConfig
+from skewfit_jax.observation_models import ObservationModel
+from skewfit_jax.sac import SACConfig
+
+Metrics = dict[str, jax.Array]
+
+
+@struct.dataclass
+class Clock:
+    """Schedule state shared by every run (never vmapped). All [] arrays."""
+
+    iteration: jax.Array  # int32, iterations completed
+    env_steps: jax.Array  # int32, env steps per run so far (over its E envs)
+    vae_phases: jax.Array  # int32, VAE phases run so far
+    evaluations: jax.Array  # int32, evaluations run so far
+    evaluation_owed: jax.Array  # bool, the last chunk's evaluation is still to run (overlap_evaluation)
+
+
+@struct.dataclass
+class RunState:
+    """One (alpha, seed) run; shapes in the module docstring."""
+
+    rng: jax.Array
+    alpha: jax.Array
+    env_state: Any
+    eval_env_state: Any
+    replay: replay_lib.ReplayBuffer
+    skew: SkewCache
+    model: Any
+    sac: Any
+
+
+@struct.dataclass
+class LearnerCarry:
+    """THE carry: runs with leading [A, S] axes, and the shared clock."""
+
+    runs: RunState
+    clock: Clock
+
+
+class TrainOutputs(NamedTuple):
+    """What `train_chunk` returns besides the carry.
+
+    iteration_metrics: dict name -> [T, A, S] float32, one value per iteration and run.
+    phase_flags: dict group -> [T] bool ("sac", "vae", "skew"): whether the metrics named
+      `<group>_*` were measured in that iteration (other groups are always measured).
+    clock: the Clock after the chunk.
+    snapshot: PolicySnapshot [A, S] of the runs at the end of the chunk (what its
+      evaluation, number clock.evaluations, evaluates).
+    incoming_evaluation: with `overlap_evaluation`, dict name -> [A, S] float32: the
+      evaluation of the policy the chunk started from (the previous chunk's, run inside this
+      chunk's rollout), valid where `incoming_evaluated`; else {}.
+    incoming_evaluated: [] bool, whether that evaluation was owed and ran (False: its
+      values are to be ignored, and nothing of it was kept).
+    """
+
+    iteration_metrics: Metrics
+    phase_flags: dict[str, jax.Array]
+    clock: Clock
+    snapshot: Any
+    incoming_evaluation: Metrics
+    incoming_evaluated: jax.Array
+
+
+class ChunkOutputs(NamedTuple):
+    """What one `run_chunk` (a chunk and its evaluation) returns besides the carry: the
+    fields of `TrainOutputs`, and
+
+    evaluation: dict name -> [A, S] float32, the evaluation at the end of the chunk, or
+      None when `evaluated` is False.
+    clock: the Clock after the chunk and its evaluation (which counts in clock.evaluations).
+    evaluated: bool, False during the pre-collection (no evaluation ran); the snapshot's
+      evaluation is number clock.evaluations - 1 when True.
+    """
+
+    iteration_metrics: Metrics
+    phase_flags: dict[str, jax.Array]
+    evaluation: Metrics | None
+    evaluated: bool
+    clock: Clock
+    snapshot: Any
+
+
+PHASES = ("rollout", "sac", "vae", "refresh", "density", "evaluate")
+
+
+class LearnerSpec(NamedTuple):
+    """Everything static the phases close over (hashable config objects, arrays of the
+    evaluation goal set, and `skewed_rows`: the alpha indices with alpha != 0)."""
+
+    config: LearnerConfig
+    env: Any
+    model: ObservationModel
+    sac_config: SACConfig
+    replay_config: replay_lib.ReplayConfig
+    eval_goals: Goal
+    eval_goal_sampler: Callable[[jax.Array], Goal] | None
+    skewed_rows: tuple[int, ...]
+    buffer_metrics: Callable[[jax.Array, jax.Array], Metrics] | None
+    devices: tuple | None = None  # more than one: the runs are sharded over them (`skewfit_jax.sharding`)
+
+
+def run_mesh_of(spec: LearnerSpec, carry: LearnerCarry):
+    """The device mesh of the carry's runs, or None on one device."""
+    if spec.devices is None or len(spec.devices) < 2:
+        return None
+    num_alphas, num_seeds = carry.runs.alpha.shape
+    return sharding.run_mesh(num_alphas, num_seeds, spec.devices)
+
+
+def over_runs(fn):
+    """fn(run, clock) vmapped over the [A, S] run axes with the clock shared."""
+    return jax.vmap(jax.vmap(fn, in_axes=(0, None)), in_axes=(0, None))
+
+
+def named(name: str, fn: Callable) -> Callable:
+    """fn under `name`: the name jit gives its program (compile logs, profiles, HLO dumps)."""
+    fn.__name__ = fn.__qualname__ = name
+    return fn
+
+
+def keeping_layout(spec: LearnerSpec, step: Callable, name: str) -> Callable:
+    """step (carry -> (carry, outputs)) whose returned carry keeps the runs' device layout
+    (`sharding.constrain_carry`; nothing on one device): applied once, at the jit boundary.
+    `name`: the jitted program's name."""
+    def constrained(carry):
+        carry, outputs = step(carry)
+        return sharding.constrain_carry(carry, run_mesh_of(spec, carry)), outputs
+
+    return named(name, constrained)
+
+
+class Trainer(NamedTuple):
+    spec: LearnerSpec  # the static settings the phases close over (module-level functions take it)
+    config: LearnerConfig
+    model: ObservationModel
+    sac_config: SACConfig
+    replay_config: replay_lib.ReplayConfig
+    alphas: tuple[float, ...]
+    init: Callable  # (rng, num_seeds) -> LearnerCarry   (jitted; num_seeds static), placed
+    place: Callable  # carry -> carry on the trainer's devices (a restored checkpoint)
+    train_chunk: Callable  # carry -> (carry, TrainOutputs)      (jitted, donates carry)
+    evaluate: Callable  # carry -> (carry, evaluation [A, S])    (jitted, donates carry)
+    run_chunk: Callable  # carry -> (carry, ChunkOutputs): train_chunk, then evaluate when due
+    sample_goal_observations: Callable  # (carry, rng, n) -> [A, S, n, *O]  (jitted; n static)
+    phases: dict  # name -> carry -> (carry, metrics [A, S]); one phase alone (jitted, for profiling)
+    snapshot_like: Callable  # num_seeds -> PolicySnapshot of shape structs [A, S] (a restore target)
+    evaluate_snapshots: Callable  # (snapshots, evaluation_index, record) -> see evaluate_snapshots (jitted)
+    run_policy: Callable  # (snapshots, keys [n], goals [n], record) -> see run_policy (jitted)

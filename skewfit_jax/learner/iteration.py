@@ -1,0 +1,272 @@
+"""The phases of one iteration: rollout, SAC, VAE, and the skew refresh of every run.
+
+The phases are module-level pure functions of a `LearnerSpec` (the static settings) and one
+run's state; `iterate_run` is one iteration of one run, `iterate_all` one iteration of every
+run. Where goals come from and the skew weights live in `skewfit_jax.goal_distribution`.
+
+One ITERATION of one run (`learner_config` module docstring has the counts):
+  1. rollout (`run_episode`): E envs × `episodes_per_iteration` episodes × H steps
+     (`lax.scan`). Each episode starts by drawing one goal per env from the configured
+     source (`exploration_goals`): the skewed buffer (latents of buffer slots drawn from
+     p_skewed) or the VAE prior. At every step the observation (image rendered inside
+     env.step, or the 2-D state) is encoded (z_obs = encoder mean), the stochastic policy
+     acts on (z_obs, z_goal), and the frame, action and z_obs are written to the replay
+     buffer, the goal latent and the goal's observation once per episode; after H steps
+     the final frame is written (H + 1 frames per episode).
+  2. SAC (`sac_phase`): `sac_updates_per_env_step` updates per env step, as
+     `sac_update_block` over presampled [k, B] blocks of relabelled batches (20 % rollout
+     goal, 50 % sampled goal from `relabel_goal_source`, 30 % future state of the same
+     episode; reward −‖z_goal − z_next‖ recomputed per batch from the buffer's current
+     latents), once the run has `min_env_steps_before_training` env steps and the
+     pre-collection is over. RL transitions are uniform.
+  3. VAE (`train_vae`, when the paper's schedule says so, `learner_config.VAESchedule`):
+     Adam steps on batches from the goal-sampling distribution (uniform over the written
+     slots until skewed weights exist, p_skewed after), then the latents of every written
+     slot AND of every stored episode goal are re-encoded (`replay.refresh_latents`), so
+     every goal latent is in the current encoder's coordinates.
+  4. skew weights (`skew_refresh`, grid level, after a VAE phase from
+     `skew_start_env_steps` on): the density pass p̂ over the (now scored) slots, the
+     weights p̂^alpha and their CDF, for the runs with alpha != 0 only: alpha = 0 never
+     uses them (RIG samples uniformly), so its density pass is not computed at all. Slots
+     written after a refresh have weight 0 until the next one.
+
+Goal-sampling distribution over buffer slots (exploration goals, "exploration" relabelled
+goals, VAE batches): p_skewed (the CDF cached at the last refresh) when the last refresh
+computed skewed weights AND alpha != 0; otherwise uniform over every written slot. alpha = 0
+is therefore exactly RIG: uniform everywhere, the density never enters. Exploration goals
+come from the prior while nothing is written and during the pre-collection (the release).
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from envs_mjx.base import Goal
+from skewfit_jax import replay as replay_lib
+from skewfit_jax import skew
+from skewfit_jax.goal_distribution import exploration_goals, goal_sampling_cdf, relabel_goal_sampler, skew_refresh
+from skewfit_jax.learner.carry import Clock, LearnerCarry, LearnerSpec, Metrics, RunState, over_runs
+from skewfit_jax.learner.evaluation import _buffer_metrics, evaluation_goals, inference_model_state
+from skewfit_jax.learner.schedule import (_phase_if, _zeros_of, advance_clock, batches_due, evaluation_due,
+                                          phase_flags, traced_once)
+from skewfit_jax.sac import SACBatch, policy_actions_mixed, sac_update_block
+
+
+# ----------------------------------------------------------------------------- 1. rollout
+
+
+class EvaluationLanes(NamedTuple):
+    """Evaluation episodes that run beside an exploration episode (`overlap_evaluation`), L of
+    them: leading [L] (or [P, L] for the P episodes of a rollout)."""
+
+    env_state: Any  # GoalEnvState: the envs they start from
+    goals: Goal  # their goals
+    z_goal: jax.Array  # [L, Z] the goals' latents
+
+
+def _concat_envs(first, second):
+    return jax.tree.map(lambda a, b: jnp.concatenate([a, b], axis=0), first, second)
+
+
+def _env_rows(tree, rows: slice):
+    return jax.tree.map(lambda leaf: leaf[rows], tree)
+
+
+def run_episode(spec: LearnerSpec, run: RunState, clock: Clock, rng,
+                lanes: EvaluationLanes | None = None) -> tuple[RunState, Metrics, tuple | None]:
+    """One episode of every exploration env; metrics: the env's metrics at its last step
+    (mean over envs) and the final latent distance to the goal.
+
+    With `lanes` ([L] leading), L evaluation episodes run in the same batched steps: the E
+    exploration envs and the L evaluation envs are one [E + L] batch for the encoder, the
+    policy network (stochastic actions for the first E rows, deterministic for the others)
+    and the env step, so the evaluation adds work but not sequential steps. Returns
+    (run, metrics, None) or (run, metrics, (the L envs' final states, per-episode metrics
+    [L] as `evaluation_episode` reports them))."""
+    config, model, env = spec.config, spec.model, spec.env
+    num_envs, action_dim = config.num_envs, spec.replay_config.action_dim
+    goal_key, step_key = jax.random.split(rng)
+    goal_latents, goal_observations = exploration_goals(spec, run, clock, run.replay, goal_key, num_envs)
+    # The env's own goal is irrelevant to the learner (it acts on latent goals): keep it.
+    env_state, env_goals, policy_goals = run.env_state, run.env_state.goal, goal_latents
+    if lanes is not None:
+        env_state = _concat_envs(env_state, lanes.env_state)
+        env_goals = _concat_envs(env_goals, lanes.goals)
+        policy_goals = jnp.concatenate([goal_latents, lanes.z_goal], axis=0)
+    env_state = jax.vmap(traced_once(env.begin_episode))(env_state, env_goals)
+    explorers = slice(0, num_envs)
+
+    def env_step(carry, inputs):
+        env_state, buffer = carry
+        t, key = inputs
+        observations = env_state.obs  # [E (+ L), *O]
+        z_obs = model.encode(run.model, observations)  # [E (+ L), Z]
+        actions = policy_actions_mixed(run.sac.policy_params, z_obs, policy_goals, key, num_envs, spec.sac_config)
+        buffer = replay_lib.add_step(buffer, observations[explorers], actions[explorers], z_obs[explorers],
+                                     goal_latents, goal_observations, jnp.full((num_envs,), t == 0))
+        return (jax.vmap(traced_once(env.step))(env_state, actions), buffer), None
+
+    (env_state, buffer), _ = jax.lax.scan(
+        env_step, (env_state, run.replay), (jnp.arange(config.episode_length),
+                                            jax.random.split(step_key, config.episode_length)))
+    z_final_all = model.encode(run.model, env_state.obs)
+    final_observations, z_final = env_state.obs[explorers], z_final_all[explorers]
+    buffer = replay_lib.add_step(buffer, final_observations, jnp.zeros((num_envs, action_dim), jnp.float32),
+                                 z_final, goal_latents, goal_observations, jnp.zeros((num_envs,), bool))
+    metrics = {f"exploration_final_{name}": jnp.mean(value[explorers].astype(jnp.float32))
+               for name, value in env_state.metrics.items()}
+    metrics["exploration_final_latent_distance"] = jnp.mean(jnp.linalg.norm(z_final - goal_latents, axis=-1))
+    evaluated = None
+    if lanes is not None:
+        evaluators = slice(num_envs, None)
+        eval_metrics = {f"final_{name}": value[evaluators].astype(jnp.float32)
+                        for name, value in env_state.metrics.items()}
+        eval_metrics["final_latent_distance"] = jnp.linalg.norm(z_final_all[evaluators] - lanes.z_goal, axis=-1)
+        evaluated = (_env_rows(env_state, evaluators), eval_metrics)
+    return run.replace(env_state=_env_rows(env_state, explorers), replay=buffer), metrics, evaluated
+
+
+def rollout(spec: LearnerSpec, run: RunState, clock: Clock, rng,
+            evaluation: EvaluationLanes | None = None) -> tuple[RunState, Metrics, tuple | None]:
+    """`episodes_per_iteration` episodes; metrics averaged over them, plus the episode count.
+
+    evaluation ([num_eval_envs] leading, `overlap_evaluation`): the evaluation episodes, run
+    beside the P exploration episodes, episodes [p·L, (p + 1)·L) beside episode p (L =
+    `eval_episodes_per_rollout_episode`). Returns (run, metrics, None) or (run, metrics,
+    (the evaluation envs' final states [num_eval_envs], per-episode metrics [num_eval_envs]))."""
+    config = spec.config
+    episodes, per_episode = config.episodes_per_iteration, config.eval_episodes_per_rollout_episode
+    keys = jax.random.split(rng, episodes)
+    lanes = jax.tree.map(lambda leaf: leaf.reshape((episodes, per_episode) + leaf.shape[1:]), evaluation)  # or None
+
+    def one_episode(r, key_and_lanes):
+        r, metrics, lane_results = run_episode(spec, r, clock, *key_and_lanes)
+        return r, (metrics, lane_results)
+
+    run, (metrics, lane_results) = jax.lax.scan(one_episode, run, (keys, lanes))
+    evaluated = jax.tree.map(lambda leaf: leaf.reshape((config.num_eval_envs,) + leaf.shape[2:]),
+                             lane_results)  # [P, L] -> [n], or None
+    metrics = {name: jnp.mean(value) for name, value in metrics.items()}
+    metrics["exploration_episodes"] = jnp.asarray(spec.config.num_envs * spec.config.episodes_per_iteration,
+                                                  jnp.float32)
+    return run, metrics, evaluated
+
+
+# ----------------------------------------------------------------------------- 2. SAC
+
+
+def sac_phase(spec: LearnerSpec, run: RunState, clock: Clock, rng) -> tuple[RunState, Metrics]:
+    config = spec.config
+    sampler = relabel_goal_sampler(spec, run, clock)
+    block_size = config.sac_updates_per_block
+
+    def update_block(sac_state, key):
+        batch_key, update_key = jax.random.split(key)
+        batches = jax.vmap(lambda k: replay_lib.sample_rl_batch(
+            run.replay, k, config.sac_batch_size, sampler, config.relabel_fractions))(
+            jax.random.split(batch_key, block_size))  # fields [k, B, ...]
+        block = SACBatch(obs=batches.z_obs, action=batches.action, next_obs=batches.z_next,
+                         goal=batches.z_goal, reward=config.reward_scale * batches.reward)
+        sac_state, metrics = sac_update_block(sac_state, block, update_key)
+        return sac_state, dict(metrics, relabelled_reward=jnp.mean(batches.reward))
+
+    num_blocks = config.sac_updates_per_iteration // block_size
+    sac_state, metrics = jax.lax.scan(update_block, run.sac, jax.random.split(rng, num_blocks))
+    return run.replace(sac=sac_state), {f"sac_{name}": jnp.mean(value) for name, value in metrics.items()}
+
+
+# ----------------------------------------------------------------------------- 3. VAE
+
+
+def train_vae(spec: LearnerSpec, run: RunState, clock: Clock, rng, num_batches) -> tuple[RunState, Metrics]:
+    """`num_batches` Adam steps on batches from the goal-sampling distribution, then the
+    latent refresh of every written slot and every stored episode goal."""
+    config, model = spec.config, spec.model
+    observations = replay_lib.flat_frames(run.replay)  # [N, *O]
+    written = replay_lib.written_mask(run.replay).reshape(-1)
+    model_state = model.prepare_fit(run.model, observations, written)
+    cdf = goal_sampling_cdf(run, clock)
+    # The slots of every batch the schedule can ask for, drawn in one search up front
+    # (batch i: the same keys and slots as a search inside the loop would give).
+    schedule = config.vae_schedule
+    max_batches = config.max_epoch_ends_per_iteration * max(schedule.mle_batches, schedule.skew_batches)
+    batch_keys = jax.vmap(lambda i: jax.random.split(jax.random.fold_in(rng, i)))(jnp.arange(max_batches))
+    batch_indices = skew.sample_index_blocks(batch_keys[:, 0], cdf, config.vae_batch_size)  # [max, B]
+
+    train_step = jax.jit(model.train_step)  # one trace for the shape query and the loop body
+
+    def train_batch(i, carry):
+        model_state, sums = carry
+        model_state, metrics = train_step(model_state, observations[batch_indices[i]], batch_keys[i, 1])
+        return model_state, jax.tree.map(jnp.add, sums, metrics)
+
+    metric_sums = _zeros_of(jax.eval_shape(train_step, model_state, observations[:config.vae_batch_size], rng)[1])
+    model_state, metric_sums = jax.lax.fori_loop(0, num_batches, train_batch, (model_state, metric_sums))
+    metrics = {name if name.startswith("vae_") else f"vae_{name}": value / jnp.maximum(num_batches, 1)
+               for name, value in metric_sums.items()}
+    metrics["vae_batches"] = num_batches.astype(jnp.float32)
+    return refresh_run_latents(spec, run.replace(model=model_state)), metrics
+
+
+def refresh_run_latents(spec: LearnerSpec, run: RunState) -> RunState:
+    buffer = replay_lib.refresh_latents(run.replay, lambda obs: spec.model.encode(run.model, obs),
+                                        spec.config.encode_chunk_size)
+    return run.replace(replay=buffer)
+
+
+# ----------------------------------------------------------------------------- iteration
+
+
+def incoming_evaluation_lanes(spec: LearnerSpec, run: RunState, clock: Clock) -> EvaluationLanes:
+    """The evaluation `evaluate_run` would run now (number clock.evaluations of the policy the
+    run holds), as lanes ([num_eval_envs]) for the rollout (`overlap_evaluation`)."""
+    goals = evaluation_goals(spec, run.rng, clock.evaluations)
+    return EvaluationLanes(env_state=run.eval_env_state, goals=goals,
+                           z_goal=spec.model.encode(inference_model_state(run.model), goals.image))
+
+
+def iterate_run(spec: LearnerSpec, run: RunState, clock: Clock) -> tuple[RunState, Metrics, Metrics]:
+    """Rollout, SAC (if due) and VAE + latent refresh (if due) of one run. With
+    `overlap_evaluation` the rollout also runs the evaluation of the policy the run starts
+    with, kept when `clock.evaluation_owed`; the third result is that evaluation's report
+    (`evaluate_run`'s; {} without overlap_evaluation)."""
+    evaluation, report = None, {}
+    if spec.config.overlap_evaluation:
+        evaluation = incoming_evaluation_lanes(spec, run, clock)
+        report = _buffer_metrics(spec, run)  # of the buffer the evaluated policy was trained on
+    rng, rollout_key, sac_key, vae_key = jax.random.split(run.rng, 4)
+    with jax.named_scope("rollout"):
+        run, rollout_metrics, evaluated = rollout(spec, run.replace(rng=rng), clock, rollout_key, evaluation)
+    if evaluated is not None:
+        final_env_state, per_episode = evaluated
+        kept = jax.tree.map(lambda new, old: jnp.where(clock.evaluation_owed, new, old),
+                            final_env_state, run.eval_env_state)
+        run = run.replace(eval_env_state=kept)
+        report = {**{name: jnp.mean(value) for name, value in per_episode.items()}, **report}
+    flags = phase_flags(spec, clock)
+
+    run, sac_metrics = _phase_if("sac", flags["sac"], lambda r, c, k: sac_phase(spec, r, c, k), run, clock, sac_key)
+    run, vae_metrics = _phase_if("vae", flags["vae"], lambda r, c, k, n: train_vae(spec, r, c, k, n),
+                                 run, clock, vae_key, batches_due(spec, clock))
+    return run, {**rollout_metrics, **sac_metrics, **vae_metrics}, report
+
+
+def iterate_all(spec: LearnerSpec, carry: LearnerCarry) -> tuple[LearnerCarry, tuple[Metrics, dict, Metrics]]:
+    """One iteration of every run, then the skew refresh of the skewed runs (if due). The
+    third output: the evaluation `iterate_run` ran ([A, S] per metric; {} without
+    overlap_evaluation), counted in the clock when it was owed."""
+    runs, metrics, evaluation = over_runs(lambda run, clock: iterate_run(spec, run, clock))(carry.runs, carry.clock)
+    flags = phase_flags(spec, carry.clock)
+
+    runs, skew_metrics = _phase_if("skew_refresh", flags["skew"], lambda r: skew_refresh(spec, r), runs)
+    # After a VAE phase the cached weights are p̂^alpha exactly when that phase's refresh skewed.
+    ready = jnp.where(flags["vae"], flags["skew"], runs.skew.ready)
+    runs = runs.replace(skew=runs.skew.replace(ready=ready))
+    clock = advance_clock(spec, carry.clock)
+    if spec.config.overlap_evaluation:  # the evaluation that ran, and the one this iteration's end owes
+        clock = clock.replace(evaluations=clock.evaluations + carry.clock.evaluation_owed.astype(jnp.int32),
+                              evaluation_owed=jnp.asarray(evaluation_due(spec.config, clock.env_steps)))
+    return LearnerCarry(runs=runs, clock=clock), ({**metrics, **skew_metrics}, flags, evaluation)
