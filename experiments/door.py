@@ -6,10 +6,10 @@
 Reset-free door opening from 48×48 images: latent dim 16, beta 20, alpha -0.5, VAE
 schedule 1, exploration goals from the skewed replay buffer, 170 epochs of 500 steps,
 headline metric: final door-angle difference (rad) on presampled goals.
-Settings and presets: `experiments.presets`; outputs: `experiments.host_loop`.
+Settings and presets: `experiments.runner.presets`; outputs: `experiments.runner.host_loop`.
 """
 
-from experiments import presets
+from experiments.runner import presets
 
 SETTINGS = presets.IMAGE_TASKS["door"]
 

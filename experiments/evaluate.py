@@ -25,7 +25,7 @@ trained on a GPU evaluates on a CPU) and the task's settings from RUN_DIR/args.j
   outside the valid set) and heatmap.png draws its mean over seeds per alpha (paper Fig. 9b).
 
 Writes metrics.json (means and per-episode values per run) and, with --video, one video
-per run (`experiments.videos`) to --out (default RUN_DIR/evaluations/<chunk>_<goals>_<N>).
+per run (`experiments.runner.videos`) to --out (default RUN_DIR/evaluations/<chunk>_<goals>_<N>).
 """
 
 from __future__ import annotations
@@ -123,7 +123,7 @@ def main(argv=None) -> dict:
     """Parse, then evaluate; SIGINT / SIGTERM end the process at once (exit 128 + signal) with
     one line, and an output folder this evaluation created is removed (`run_folder.StopSignals`)."""
     args, saved = parse_args(argv)
-    from experiments.run_folder import StopSignals
+    from experiments.runner.run_folder import StopSignals
 
     with StopSignals(report=lambda line: print(f"[evaluate {saved.task}] {line}", flush=True)) as stop:
         stop.at_once(lambda name: f"stopped by {name} while loading the run; nothing was written")
@@ -137,8 +137,8 @@ def evaluate(args: argparse.Namespace, saved: argparse.Namespace, stop) -> dict:
     import jax
     import numpy as np
 
-    from experiments import host_loop, plots, policy_export, videos
-    from experiments.run_folder import read_rows
+    from experiments.runner import host_loop, plots, policy_export, videos
+    from experiments.runner.run_folder import read_rows
     from envs_mjx.base import index_goal
     from skewfit_jax import runtime
 

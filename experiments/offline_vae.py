@@ -44,7 +44,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import cli, presets
+from experiments.runner import cli, presets
 from skewfit_jax import runtime, skew, vae_conv
 from skewfit_jax.eval_goals import make_eval_goal_set
 

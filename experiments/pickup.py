@@ -6,10 +6,10 @@
 Grasping and lifting a cube from 48×48 images: latent dim 16, beta 30, alpha -1, VAE
 schedule 2, exploration goals from the skewed replay buffer, 750 epochs of 500 steps,
 headline metric: final object distance (m) on presampled goals (75 % in the air).
-Settings and presets: `experiments.presets`; outputs: `experiments.host_loop`.
+Settings and presets: `experiments.runner.presets`; outputs: `experiments.runner.host_loop`.
 """
 
-from experiments import presets
+from experiments.runner import presets
 
 SETTINGS = presets.IMAGE_TASKS["pickup"]
 

@@ -138,7 +138,7 @@ def plot_goal_images(folder: str, out: str, name: str) -> list[str]:
     `<name>_reached_goals.png` from reached_goals.npz (goal over the last frame; Figs.
     11-13) and `<name>_heatmap.png` from heatmap.npz (`experiments.evaluate --goals grid`;
     Fig. 9b)."""
-    from experiments import plots
+    from experiments.runner import plots
 
     figures = []
     if os.path.isfile(os.path.join(folder, "goal_samples.npz")):

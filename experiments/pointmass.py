@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from experiments import cli
+from experiments.runner import cli
 
 TASK = "pointmass"
 DEFAULT_ALPHAS = [-0.5, 0.0]
@@ -48,7 +48,7 @@ def plot_goal_samples(path: str, samples, alphas) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from experiments.plots import alpha_label
+    from experiments.runner.plots import alpha_label
 
     fig, axes = plt.subplots(1, len(alphas), figsize=(3.2 * len(alphas), 3.3), squeeze=False)
     for a, alpha in enumerate(alphas):
@@ -103,7 +103,7 @@ def build_task(args):
 
     from envs_mjx import pointmass
     from envs_mjx.pointmass_env import PointMassConfig, PointMassEnv
-    from experiments.host_loop import Task, jsonable, override_learner_config
+    from experiments.runner.host_loop import Task, jsonable, override_learner_config
     from skewfit_jax import observation_models
     from skewfit_jax.eval_goals import make_eval_goal_set
 
@@ -124,7 +124,7 @@ def build_task(args):
 
 def main(argv=None):
     args = cli.parse_args(cli.build_parser(TASK, __doc__, DEFAULT_ALPHAS), argv)
-    from experiments import host_loop
+    from experiments.runner import host_loop
 
     return host_loop.main(build_task, args)
 

@@ -98,7 +98,7 @@ def build_config(args) -> oracle.OracleConfig:
 
 
 def run(args) -> dict:
-    from experiments.run_folder import StopSignals, Stopped
+    from experiments.runner.run_folder import StopSignals, Stopped
 
     with StopSignals(report=lambda line: print(f"[pointmass_oracle] {line}", flush=True)) as stop:
         stop.at_once(lambda name: f"stopped by {name} while compiling; nothing was written")
@@ -109,7 +109,7 @@ def run(args) -> dict:
 
 
 def _run(args, stop) -> dict:
-    from experiments.run_folder import Stopped, signal_name
+    from experiments.runner.run_folder import Stopped, signal_name
 
     os.makedirs(args.out, exist_ok=True)
     settings = runtime.configure_jax(args.matmul_precision)

@@ -6,10 +6,10 @@
 Puck pushing from 48×48 images: latent dim 4, beta 20, alpha -1, VAE schedule 2,
 exploration goals from the VAE prior N(0, I), 1,000 epochs of 500 steps, headline
 metric: final puck distance (m) on goals uniform in the goal box.
-Settings and presets: `experiments.presets`; outputs: `experiments.host_loop`.
+Settings and presets: `experiments.runner.presets`; outputs: `experiments.runner.host_loop`.
 """
 
-from experiments import presets
+from experiments.runner import presets
 
 SETTINGS = presets.IMAGE_TASKS["pusher"]
 

@@ -30,7 +30,7 @@ import numpy as np
 
 from envs_mjx import base, scene
 from envs_mjx.render import Camera
-from experiments import presets
+from experiments.runner import presets
 
 LINK_LENGTH = 0.1
 JOINT_LOW = np.array([-np.pi, -2.6], np.float32)

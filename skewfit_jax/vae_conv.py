@@ -22,7 +22,7 @@ ConvTranspose sizes. flax's `nn.ConvTranspose(padding="VALID")` (lax.conv_transp
 Decoder output. `decoder_output="sigmoid"` (default) squashes the last deconv's output
 into (0, 1). `decoder_output="clamp"` is the release's `gaussian_identity_variance`
 decoder: a linear last deconv clipped to [0, 1] (`jnp.clip`: zero gradient outside the
-interval, as `torch.clamp`). Measured on Pusher frames (`experiments.vae_check`, CPU, 300
+interval, as `torch.clamp`). Measured on Pusher frames (`experiments.diagnostics.vae_check`, CPU, 300
 and 2,000 batches of 128): with the clamp, output pixels whose raw value leaves [0, 1]
 get no gradient and stay dead, a dot pattern over the table, and the reconstruction error
 stayed above that of the mean image (0.0080 vs 0.0044 after 2,000 batches); with the
@@ -47,7 +47,7 @@ swapped arguments). Per image that is SSE + (beta / B) · KL: with beta = 20 and
 0.156 · KL, i.e. a Gaussian decoder with σ² = beta / (2B) = 0.078 at unit KL weight.
 "per_pixel_mean" with beta = 20 weighs the KL 6912 · 128 ≈ 885,000 times more: measured
 on env frames it collapses the posterior (KL < 0.05 nats, every prior sample the same
-image; `python -m experiments.vae_check`, BENCHMARKS.md), so it is offered only to
+image; `python -m experiments.diagnostics.vae_check`, BENCHMARKS.md), so it is offered only to
 reproduce the code as it reads.
 The three are the same objective up to a positive factor and a constant
 (`equivalent_gaussian_sum_beta`):
@@ -113,7 +113,7 @@ ConvImplementation = Literal["matmul", "lax"]
 CONV_IMPLEMENTATIONS: tuple[str, ...] = ("matmul", "lax")
 # The encoder and decoder arithmetic of the density pass (`image_log_density`): float32, or
 # bfloat16 parameters and activations (GPU tensor cores; the log-densities and importance
-# weights stay float32). `experiments.density_precision` measures what bfloat16 changes.
+# weights stay float32). `experiments.diagnostics.density_precision` measures what bfloat16 changes.
 DENSITY_DTYPES: tuple[str, ...] = ("float32", "bfloat16")
 
 Params = Any  # flax parameter pytree: {"params": {...}}

@@ -6,7 +6,7 @@ import sys
 
 import pytest
 
-from experiments import cli, presets, protocol
+from experiments.runner import cli, presets, protocol
 
 
 def test_choice_lists_agree_with_the_library():

@@ -1,11 +1,11 @@
-"""`experiments.density_precision`: bfloat16 against float32 in the density pass, as a user runs it."""
+"""`experiments.diagnostics.density_precision`: bfloat16 against float32 in the density pass, as a user runs it."""
 
 import json
 
 import numpy as np
 import pytest
 
-from experiments import density_precision
+from experiments.diagnostics import density_precision
 
 
 def test_spearman_and_weight_comparison():

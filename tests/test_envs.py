@@ -352,7 +352,7 @@ def test_goal_set_source_draws_only_and_every_goal_of_the_set():
 def test_brax_ppo_runs_on_pusher_state_observations():
     """A short brax.training.agents.ppo run (3,200 steps, ~1 min on CPU) completes through
     wrap_for_brax_training and reports finite eval rewards."""
-    from experiments import brax_sanity
+    from experiments.diagnostics import brax_sanity
 
     result = brax_sanity.run(num_timesteps=3200, num_envs=8)
     reward = result["final_metrics"]["eval/episode_reward"]

@@ -8,7 +8,7 @@ import os
 import jax.numpy as jnp
 import pytest
 
-from experiments import host_loop
+from experiments.runner import host_loop
 from skewfit_jax import checkpoint
 
 

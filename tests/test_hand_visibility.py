@@ -1,11 +1,11 @@
-"""`python -m experiments.hand_visibility`: the hand's pixels and latents, plain scene against the arm."""
+"""`python -m experiments.diagnostics.hand_visibility`: the hand's pixels and latents, plain scene against the arm."""
 
 import json
 
 import numpy as np
 import pytest
 
-from experiments import hand_visibility
+from experiments.diagnostics import hand_visibility
 
 
 def test_moves_shift_one_coordinate_each_within_its_range():

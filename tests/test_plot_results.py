@@ -61,7 +61,7 @@ def test_an_empty_directory_is_refused(tmp_path):
 def test_goal_images_survive_compact_run_and_are_redrawn(tmp_path):
     """Figs. 11-13: a run's decoded goal samples and its final evaluation's goals / last
     frames go through compact_run into docs/results and come back as figures."""
-    from experiments import plots
+    from experiments.runner import plots
 
     run = tmp_path / "raw_run"
     write_run(run, door_rows())
@@ -90,7 +90,7 @@ def test_goal_images_survive_compact_run_and_are_redrawn(tmp_path):
 
 
 def test_reached_goals_are_validated(tmp_path):
-    from experiments import plots
+    from experiments.runner import plots
 
     goals = np.zeros((1, 2, 3, 48, 48, 3), np.uint8)
     with pytest.raises(ValueError, match="final_frames"):
@@ -107,7 +107,7 @@ def test_reached_goals_are_validated(tmp_path):
 def test_a_goal_heatmap_puts_each_value_in_its_cell_and_is_redrawn(tmp_path):
     """Fig. 9b: `experiments.evaluate --goals grid` writes heatmap.npz; compact_run keeps the
     newest of the run's grid evaluations and plot_results draws it."""
-    from experiments import plots
+    from experiments.runner import plots
 
     run = tmp_path / "raw"
     write_run(run, [{"env_steps": 0, "alpha": -0.5, "seed": 0, "final_distance": 0.5}])

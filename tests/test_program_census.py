@@ -1,4 +1,4 @@
-"""`experiments.program_census`: loops, branches, calls and size of a traced program."""
+"""`experiments.diagnostics.program_census`: loops, branches, calls and size of a traced program."""
 
 import json
 
@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import pytest
 
-from experiments import program_census
+from experiments.diagnostics import program_census
 
 
 @jax.jit

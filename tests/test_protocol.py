@@ -1,4 +1,4 @@
-"""The paper's text against the release (`experiments.protocol`): each setting reaches the
+"""The paper's text against the release (`experiments.runner.protocol`): each setting reaches the
 configuration, and each changes in the learner what it should.
 
 The learner checks use the point-mass learner with a marker model: the identity encoder
@@ -18,7 +18,8 @@ import numpy as np
 import pytest
 
 from envs_mjx.pointmass_env import PointMassEnv
-from experiments import cli, door, pickup, presets, protocol, pusher
+from experiments import door, pickup, pusher
+from experiments.runner import cli, presets, protocol
 from skewfit_jax import learner, observation_models, replay
 from skewfit_jax import learner_config as lc
 from skewfit_jax.sac import SACConfig
@@ -79,7 +80,7 @@ def test_density_dtype_reaches_the_model_density_pass():
 
 
 def test_the_evaluation_overlaps_the_next_rollout_where_the_settings_allow():
-    from experiments import host_loop
+    from experiments.runner import host_loop
 
     def overlap(protocol_name: str, num_envs: int, *flags: str) -> bool:
         settings = protocol.RELEASE if protocol_name == "release" else protocol.PAPER

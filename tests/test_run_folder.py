@@ -19,7 +19,8 @@ import time
 
 import pytest
 
-from experiments import pointmass, run_folder
+from experiments import pointmass
+from experiments.runner import run_folder
 
 ARGS = ["--preset", "quick", "--seeds", "1", "--alpha", "-0.5", "0", "--env-steps", "4000", "--checkpoint-every", "1"]
 
@@ -41,7 +42,7 @@ def reference(tmp_path_factory):
 def after_two_chunks(tmp_path_factory):
     """A run stopped (SIGTERM, from inside) right after its second chunk's checkpoint."""
     folder = str(tmp_path_factory.mktemp("stopped") / "run")
-    from experiments import host_loop
+    from experiments.runner import host_loop
 
     real_save = host_loop.checkpoint.save_checkpoint
 
@@ -305,7 +306,7 @@ def test_signals_while_deferred_are_noted_and_said_never_raised():
 
 STOP_SCRIPT = """
 import os, signal, sys, time
-from experiments.run_folder import StopSignals
+from experiments.runner.run_folder import StopSignals
 with StopSignals(report=lambda line: print(line, flush=True), before_exit=lambda: print("released", flush=True)) as stop:
     if sys.argv[1] == "at_once":
         stop.at_once(lambda name: f"stopped by {name} while compiling")

@@ -8,7 +8,8 @@ import imageio.v2 as imageio
 import numpy as np
 import pytest
 
-from experiments import evaluate, host_loop, tensorboard_log, videos
+from experiments import evaluate
+from experiments.runner import host_loop, tensorboard_log, videos
 from tree_compare import assert_rows_close
 
 
@@ -141,7 +142,8 @@ def test_an_export_loads_back_bit_identical_and_acts_identically(tmp_path):
     import jax
     import jax.numpy as jnp
 
-    from experiments import cli, pointmass, policy_export
+    from experiments import pointmass
+    from experiments.runner import cli, policy_export
     from skewfit_jax import learner
     from skewfit_jax.sac import policy_action
 
@@ -205,7 +207,8 @@ def test_the_custom_environment_example_is_an_image_task_whose_state_follows_its
     import jax
     import jax.numpy as jnp
 
-    from experiments import presets, reacher
+    from experiments import reacher
+    from experiments.runner import presets
 
     assert presets.IMAGE_TASKS["reacher"] is reacher.SETTINGS
     env = presets._make_env("reacher", 20)
@@ -231,7 +234,8 @@ def test_evaluations_inside_the_next_rollout_write_the_same_rows_and_repeat(tmp_
     run with --overlap-evaluation off to float32 rounding (two programs), and
     experiments.evaluate repeats chunk 2's evaluation (one that ran inside chunk 3) to
     evaluate.REPEAT_RTOL."""
-    from experiments import door, run_folder
+    from experiments import door
+    from experiments.runner import run_folder
 
     rows = {}
     for mode in ("on", "off"):

@@ -54,7 +54,7 @@ def test_environment_record_is_what_configure_jax_adds_to_its_settings(tmp_path)
 
 @pytest.mark.slow
 def test_bench_envs_json_carries_the_runtime_record(tmp_path):
-    from experiments import bench_envs
+    from experiments.diagnostics import bench_envs
 
     old_precision = jax.config.jax_default_matmul_precision
     try:

@@ -33,7 +33,8 @@ SCRIPT = textwrap.dedent("""
     import jax
     import numpy as np
     assert len(jax.devices()) == 4, jax.devices()
-    from experiments import cli, evaluate, host_loop, pointmass
+    from experiments import evaluate, pointmass
+    from experiments.runner import cli, host_loop
     out = sys.argv[1]
     base = ["--preset", "quick", "--seeds", "2", "--alpha", "-0.5", "0", "--env-steps", "2000"]
     one = pointmass.main(base + ["--devices", "1", "--out", os.path.join(out, "one")])
@@ -107,7 +108,7 @@ def test_too_many_devices_is_refused_before_any_work(tmp_path):
 LAYOUT_SCRIPT = textwrap.dedent("""
     import json, sys
     import jax
-    from experiments import cli, host_loop, presets
+    from experiments.runner import cli, host_loop, presets
     from skewfit_jax import learner, sharding
     result = {}
     for name in ("door", "pusher", "pickup"):

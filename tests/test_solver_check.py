@@ -1,4 +1,4 @@
-"""experiments.solver_check: the setting parser, its refusals, and a tiny run's report."""
+"""experiments.diagnostics.solver_check: the setting parser, its refusals, and a tiny run's report."""
 
 import argparse
 import re
@@ -7,7 +7,7 @@ import os
 
 import pytest
 
-from experiments import solver_check
+from experiments.diagnostics import solver_check
 
 
 def test_parse_setting_reads_two_ints_and_refuses_the_rest():

@@ -16,7 +16,8 @@ import numpy as np
 import pytest
 
 from envs_mjx import door as door_env
-from experiments import cli, door, presets
+from experiments import door
+from experiments.runner import cli, presets
 
 
 def _rollout(env, actions):

@@ -1,10 +1,10 @@
-"""`experiments.trace_summary`: kernels summed by trace line and name, and a real trace on CPU."""
+"""`experiments.diagnostics.trace_summary`: kernels summed by trace line and name, and a real trace on CPU."""
 
 import jax
 import jax.numpy as jnp
 import pytest
 
-from experiments import trace_summary
+from experiments.diagnostics import trace_summary
 
 
 def gpu_like_events():

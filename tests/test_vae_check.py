@@ -1,13 +1,13 @@
 """The conv VAE must carry information on task frames under the default loss convention,
 and the release's code read literally (per-pixel mean, beta 20) must be seen to collapse
-(`experiments.vae_check`; skewfit_jax/vae_conv.py docstring)."""
+(`experiments.diagnostics.vae_check`; skewfit_jax/vae_conv.py docstring)."""
 
 import jax
 import numpy as np
 import pytest
 
 from envs_mjx.pusher import PusherEnv
-from experiments import vae_check
+from experiments.diagnostics import vae_check
 from skewfit_jax.eval_goals import make_eval_goal_set
 
 

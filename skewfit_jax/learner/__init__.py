@@ -14,7 +14,7 @@ and returns pure functions of ONE carry pytree (`LearnerCarry`):
 
 Training and evaluation are two programs, not one: the evaluation is compiled once for the
 untrained policy's evaluation and every later one, instead of a second time inside the
-chunk (`experiments.program_census` counts both). With `overlap_evaluation` the chunk's
+chunk (`experiments.diagnostics.program_census` counts both). With `overlap_evaluation` the chunk's
 rollout also runs the evaluation the previous chunk owes (the policy it evaluates is the one
 the rollout acts with), batched with the exploration's env steps: an evaluation is 100
 sequential env steps of a few envs, latency on a GPU, and beside the rollout it costs no

@@ -267,7 +267,7 @@ def make_train(
 
 def phase_alone(spec: LearnerSpec, name: str):
     """One phase of an iteration for every run, outside the schedule, for profiling
-    (`experiments.bench_learner --phases`): "rollout" (E envs × episodes × H steps and
+    (`experiments.diagnostics.bench_learner --phases`): "rollout" (E envs × episodes × H steps and
     the replay writes), "sac" (`sac_updates_per_iteration` updates), "vae" (`skew_batches`
     VAE batches and the latent refresh of every run, then the density pass and weights of
     the alpha != 0 runs), "refresh" (its last part: latent refresh, density pass and

@@ -99,7 +99,7 @@ def _phase_if(name: str, pred, phase, state, *args):
     """`lax.cond(pred, phase, skip, state, *args)` for phase(state, *args) -> (state, metrics),
     where skip keeps the state and gives zero metrics of phase's structure. `name` names the
     phase's program (`jit(name)` in the HLO's op names, so profiles and
-    `experiments.program_census` attribute its operations).
+    `experiments.diagnostics.program_census` attribute its operations).
 
     The phase is traced once: it is wrapped in `jax.jit`, whose trace cache serves both the
     shape query for skip's zeros and the branch itself (a plain `jax.eval_shape` would trace

@@ -1,6 +1,6 @@
 """Throughput of the MJX tasks: env steps per second, physics only and physics + rendering.
 
-    python -m experiments.bench_envs --out DIR [--tasks pusher door pickup]
+    python -m experiments.diagnostics.bench_envs --out DIR [--tasks pusher door pickup]
         [--batch-sizes 1 64 1024 4096] [--steps 50] [--repeats 3] [--matmul-precision highest]
         [--line-search-iterations 8 4]
 

@@ -18,7 +18,7 @@ import shutil
 
 import numpy as np
 
-from experiments.videos import run_name
+from experiments.runner.videos import run_name
 
 SKIPPED_FIELDS = ("chunk", "env_steps", "seed", "alpha", "evaluated")
 

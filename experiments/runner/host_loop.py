@@ -1,7 +1,7 @@
 """The host loop every RL experiment shares: init or resume, compile, chunks, progress,
 checkpoints and the run folder (`experiments/README` of the outputs: module docstring).
 
-A task (`experiments.presets` for the image tasks, `experiments.pointmass`) builds a `Task`
+A task (`experiments.runner.presets` for the image tasks, `experiments.pointmass`) builds a `Task`
 (env, observation model, learner / SAC configs, evaluation goals, plots) from the parsed
 arguments, and `run(task, args, settings)` trains every (alpha, seed) run in ONE jitted
 program (`skewfit_jax.learner`), calling it once per evaluation period ("chunk"); between
@@ -16,15 +16,15 @@ chunks the host only logs, plots and checkpoints. Writes to --out DIR:
                        the protocol's settings, the runtime (precision, devices, versions)
     learning_curve.png, eval_metrics.png, goal_samples.png (+ .npy), exploration_pickups.png,
                        reached_goals.png (+ .npz: image tasks, the final evaluation's goals and
-                       the frames its episodes ended in) (`experiments.plots`)
+                       the frames its episodes ended in) (`experiments.runner.plots`)
     videos/            image tasks: `<chunk>/alpha=<a>_seed=<s>.mp4`, the first --video-episodes
                        episodes of that evaluation (goal | observation), every --video-every
-                       evaluations, and `final/` (`experiments.videos`)
+                       evaluations, and `final/` (`experiments.runner.videos`)
     tensorboard/       every metrics row as scalars, one subfolder per run, plus images of the
-                       videos' episodes and the goal samples (`experiments.tensorboard_log`;
+                       videos' episodes and the goal samples (`experiments.runner.tensorboard_log`;
                        a resumed run rewrites the scalars from metrics.jsonl, not the images)
     exports/           policy + VAE of every run before each evaluation, the newest
-                       --keep-exports (`experiments.policy_export`, `experiments.evaluate`)
+                       --keep-exports (`experiments.runner.policy_export`, `experiments.evaluate`)
     checkpoints/       the whole carry (orbax), every --checkpoint-every chunks, at the
                        end and on SIGINT / SIGTERM (after the chunk in flight, `run`);
                        `--resume DIR` continues bit-identically
@@ -43,9 +43,9 @@ from typing import Any, Callable
 import jax
 import numpy as np
 
-from experiments import plots, policy_export, videos
-from experiments.run_folder import (RunLock, StopSignals, Stopped, append_rows, read_rows, signal_name, write_json,
-                                    write_rows)
+from experiments.runner import plots, policy_export, videos
+from experiments.runner.run_folder import (RunLock, StopSignals, Stopped, append_rows, read_rows, signal_name,
+                                           write_json, write_rows)
 from skewfit_jax import checkpoint, learner, learner_config, replay, runtime
 from skewfit_jax.learner_config import LearnerConfig
 from skewfit_jax.observation_models import ObservationModel
@@ -347,7 +347,7 @@ def _run(task: Task, args, settings: dict, stop: StopSignals, compile_log: runti
     compile_seconds = time.perf_counter() - t_compile
     print(f"{tag} compiled in {compile_seconds:.1f}s", flush=True)
 
-    from experiments.tensorboard_log import RunWriters
+    from experiments.runner.tensorboard_log import RunWriters
 
     writers = RunWriters(os.path.join(out, "tensorboard"), alphas, num_seeds)
     if resuming:

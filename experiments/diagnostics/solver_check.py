@@ -1,6 +1,6 @@
 """How much the MJX solver's iteration limits change a task's physics.
 
-    python -m experiments.solver_check --out DIR [--tasks door pusher pickup] [--envs 30]
+    python -m experiments.diagnostics.solver_check --out DIR [--tasks door pusher pickup] [--envs 30]
         [--steps 100] [--reference 4,8] [--settings 4,4 4,3 4,2 8,8]
 
 Each setting is `ITERATIONS,LINE_SEARCH` (EnvConfig.solver_iterations,
@@ -26,7 +26,7 @@ import jax
 import numpy as np
 
 from envs_mjx.base import SOLVER_LIMIT_RANGE
-from experiments import cli
+from experiments.runner import cli
 from skewfit_jax import runtime
 
 TASKS = ("door", "pusher", "pickup")
@@ -90,7 +90,7 @@ def check_task(task: str, reference: tuple[int, int], settings: list[tuple[int, 
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m experiments.solver_check", description=__doc__,
+    parser = argparse.ArgumentParser(prog="python -m experiments.diagnostics.solver_check", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter, allow_abbrev=False)
     parser.add_argument("--out", required=True)
     parser.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS)

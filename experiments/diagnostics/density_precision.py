@@ -1,6 +1,6 @@
 """What the density pass in bfloat16 changes: log p̂(x) and the skew weights, against float32.
 
-    python -m experiments.density_precision --out DIR [--envs 20] [--steps 100]
+    python -m experiments.diagnostics.density_precision --out DIR [--envs 20] [--steps 100]
         [--goal-frames 1000] [--batches 1500] [--latent-samples 10] [--seed 0]
 
 Images: Visual Door under uniformly random actions (`--envs` envs × `--steps` steps from the
@@ -35,7 +35,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import cli, offline_vae, presets
+from experiments import offline_vae
+from experiments.runner import cli, presets
 from skewfit_jax import runtime, skew, vae_conv
 from skewfit_jax.eval_goals import make_eval_goal_set
 
@@ -147,7 +148,7 @@ def run(args) -> dict:
 
 
 def main(argv=None) -> dict:
-    parser = argparse.ArgumentParser(prog="python -m experiments.density_precision", description=__doc__,
+    parser = argparse.ArgumentParser(prog="python -m experiments.diagnostics.density_precision", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter, allow_abbrev=False)
     parser.add_argument("--out", required=True)
     parser.add_argument("--envs", type=int, default=20, help="random-policy envs (20)")

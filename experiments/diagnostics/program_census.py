@@ -1,6 +1,6 @@
 """What the fused learner's chunk programs are made of: loops, branches, calls and their size.
 
-    python -m experiments.program_census --out DIR [--task door|pusher|pickup]
+    python -m experiments.diagnostics.program_census --out DIR [--task door|pusher|pickup]
         [--seeds 3] [--alpha -0.5 0] [--num-envs 5] [--compile] [--overlap-evaluation auto|on|off]
 
 Traces and lowers the two programs a chunk of training runs, `Trainer.train_chunk` and
@@ -167,7 +167,7 @@ def census_of_chunk(task_name: str, num_seeds: int, alphas: list[float], num_env
                     compile_program: bool, overlap_evaluation: bool | None = None) -> dict:
     """The census of each of the chunk's programs (`learner.chunk_programs`), traced in that order
     (the evaluation reuses the traces of the env step the chunk made)."""
-    from experiments import bench_learner  # imports this module
+    from experiments.diagnostics import bench_learner  # imports this module
     from skewfit_jax import learner
 
     task = bench_learner.paper_task(task_name, num_envs)
@@ -206,10 +206,10 @@ def summary_line(name: str, result: dict, backend: str | None = None) -> str:
 
 
 def main(argv=None) -> dict:
-    from experiments import bench_learner
+    from experiments.diagnostics import bench_learner
     from skewfit_jax import runtime
 
-    parser = argparse.ArgumentParser(prog="python -m experiments.program_census", description=__doc__,
+    parser = argparse.ArgumentParser(prog="python -m experiments.diagnostics.program_census", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter, allow_abbrev=False)
     parser.add_argument("--out", required=True)
     parser.add_argument("--task", choices=bench_learner.TASKS, default="door")

@@ -1,6 +1,6 @@
 """Picture gallery of the MJX tasks: what the 48x48 camera sees across each state space.
 
-    python -m experiments.envs_gallery --out DIR [--tasks pusher door pickup] [--num-goals 16]
+    python -m experiments.diagnostics.envs_gallery --out DIR [--tasks pusher door pickup] [--num-goals 16]
 
 Per task, DIR/gallery_<task>.png shows (upscaled, nearest-neighbour):
   - the evaluation goal images (settled states from make_eval_goal_set), titled with

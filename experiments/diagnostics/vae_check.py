@@ -1,6 +1,6 @@
 """Does the conv VAE carry information on a task's frames? Loss conventions side by side.
 
-    python -m experiments.vae_check --out DIR [--task pusher|door|pickup]
+    python -m experiments.diagnostics.vae_check --out DIR [--task pusher|door|pickup]
         [--conventions release_as_run per_pixel_mean] [--decoder-outputs clamp sigmoid]
         [--beta B] [--batches 1000]
         [--batch-size 128] [--images 2000] [--alpha A]
@@ -151,7 +151,7 @@ def plot(path: str, figures: dict[str, dict], title: str) -> None:
 
 
 def main(argv=None) -> dict:
-    parser = argparse.ArgumentParser(prog="python -m experiments.vae_check", description=__doc__,
+    parser = argparse.ArgumentParser(prog="python -m experiments.diagnostics.vae_check", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter, allow_abbrev=False)
     parser.add_argument("--out", required=True)
     parser.add_argument("--task", choices=list(TASK_SETTINGS), default="pusher")

@@ -19,7 +19,7 @@ DENSITY_DTYPES = ("float32", "bfloat16")  # skewfit_jax.vae_conv.DENSITY_DTYPES
 
 
 OVERLAP_EVALUATION = ("auto", "on", "off")
-OBSERVATIONS = ("image", "state")  # what the image tasks' learner sees (experiments.presets)
+OBSERVATIONS = ("image", "state")  # what the image tasks' learner sees (experiments.runner.presets)
 CONV_VAE_OPTIONS = ("beta", "vae_loss", "vae_conv_implementation", "density_dtype")  # the conv VAE's only
 
 
@@ -66,7 +66,7 @@ def build_parser(task_name: str, description: str, default_alphas: list[float]) 
 
 def add_image_task_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """The conv-VAE options and the protocol switch of the image tasks (door, pusher, pickup)."""
-    from experiments import protocol
+    from experiments.runner import protocol
 
     parser.add_argument("--observation", default="image", choices=OBSERVATIONS,
                         help="image (default): 48 x 48 frames through the conv VAE, as in the paper; state: "
@@ -85,8 +85,8 @@ def add_image_task_arguments(parser: argparse.ArgumentParser) -> argparse.Argume
                              "the same function and parameters")
     parser.add_argument("--density-dtype", default="float32", choices=DENSITY_DTYPES,
                         help="the density pass's encoder and decoder arithmetic: float32 (default) or bfloat16 "
-                             "(GPU tensor cores; log p̂ stays float32; `python -m experiments.density_precision` "
-                             "measures what it changes)")
+                             "(GPU tensor cores; log p̂ stays float32; `python -m "
+                             "experiments.diagnostics.density_precision` measures what it changes)")
     return parser
 
 

@@ -1,6 +1,6 @@
 """How much of Door's hand the images and the VAE see: the scene as it is against `--door-arm`.
 
-    python -m experiments.hand_visibility --out DIR [--goals 3000] [--batches 1500] [--probes 64]
+    python -m experiments.diagnostics.hand_visibility --out DIR [--goals 3000] [--batches 1500] [--probes 64]
 
 For each scene (`plain`: hand sphere, hook and table marker; `arm`: the same with the drawn
 forearm, `envs_mjx.door.DoorConfig.draw_arm`), on `--probes` evaluation-goal states:
@@ -31,7 +31,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import cli, offline_vae, presets
+from experiments import offline_vae
+from experiments.runner import cli, presets
 from skewfit_jax import runtime, vae_conv
 
 HAND_GEOMS = ("hand", "hook", "hand_marker", "forearm")
@@ -104,7 +105,7 @@ def measure_scene(env, goals, probes: int, batches: int, seed: int) -> dict:
 
 
 def main(argv=None) -> dict:
-    parser = argparse.ArgumentParser(prog="python -m experiments.hand_visibility", description=__doc__,
+    parser = argparse.ArgumentParser(prog="python -m experiments.diagnostics.hand_visibility", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter, allow_abbrev=False)
     parser.add_argument("--out", required=True)
     parser.add_argument("--goals", type=int, default=3000, help="settled goal frames the VAE trains on (3000)")
@@ -132,7 +133,8 @@ def main(argv=None) -> dict:
               + ", ".join(f"{k} {v:.2f}" for k, v in r["latent_distance"].items())
               + f"; reconstruction mse hand {r['reconstruction_mse']['hand']:.3f} door "
                 f"{r['reconstruction_mse']['door']:.3f} rest {r['reconstruction_mse']['rest']:.4f}", flush=True)
-    summary = {"command": "python -m experiments.hand_visibility " + " ".join(argv if argv is not None else sys.argv[1:]),
+    summary = {"command": "python -m experiments.diagnostics.hand_visibility "
+               + " ".join(argv if argv is not None else sys.argv[1:]),
                "runtime": settings, "goals": args.goals, "batches": args.batches, "probes": args.probes,
                "hand_step_m": HAND_STEP_M, "angle_step_rad": ANGLE_STEP_RAD, "scenes": results}
     with open(os.path.join(args.out, "hand_visibility.json"), "w") as f:

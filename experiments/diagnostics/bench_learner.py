@@ -1,6 +1,6 @@
 """Throughput of the fused learner at the paper's update ratio, chunk by chunk and phase by phase.
 
-    python -m experiments.bench_learner --out DIR [--task door|pusher|pickup]
+    python -m experiments.diagnostics.bench_learner --out DIR [--task door|pusher|pickup]
         [--seeds 1 8] [--alpha -0.5 [0]] [--chunks 3] [--num-envs 1] [--phases]
         [--matmul-precision highest] [--vae-conv-implementation matmul lax] [--density-dtype float32 bfloat16]
         [--overlap-evaluation on off] [--trace]
@@ -19,7 +19,7 @@ One chunk = one iteration + one evaluation (10 deterministic episodes), as in tr
 with `--overlap-evaluation on` (what the experiments do where it fits) a chunk is a step of
 `learner.ChunkPipeline`, whose rollout also runs the previous chunk's evaluation; `off`
 runs each evaluation after its chunk (`Trainer.evaluate`).
-Reports the compiled programs' size by phase (`experiments.program_census`: `train_chunk` and `evaluate`), their compile time (lower + compile of both, the two compiles side by side; `trace_and_lower_s` is its first part, the
+Reports the compiled programs' size by phase (`experiments.diagnostics.program_census`: `train_chunk` and `evaluate`), their compile time (lower + compile of both, the two compiles side by side; `trace_and_lower_s` is its first part, the
 Python tracing and lowering to StableHLO, which a warm compilation cache does not save), the median of `--chunks` timed chunks
 after one warm-up chunk, env steps/s = 500 · A · S / t and SAC updates/s = 1000 · A · S / t
 (summed over the A · S runs; the density pass runs for the alpha != 0 runs only). `--phases` then times each phase alone (`Trainer.phases`:
@@ -28,7 +28,7 @@ rollout, sac, vae, refresh, density, evaluate; refresh and density are parts of 
 `--vae-conv-implementation matmul lax` repeats everything for each conv implementation,
 `--density-dtype float32 bfloat16` for each density-pass dtype, `--overlap-evaluation on off`
 for each way of running the evaluation.
-`--trace` profiles one more chunk (`experiments.trace_summary`): kernels summed by name.
+`--trace` profiles one more chunk (`experiments.diagnostics.trace_summary`): kernels summed by name.
 Writes DIR/bench_learner.json and prints one line per configuration (and phase).
 """
 
@@ -44,7 +44,7 @@ import time
 import jax
 import jax.numpy as jnp
 
-from experiments import program_census, trace_summary
+from experiments.diagnostics import program_census, trace_summary
 from skewfit_jax import learner, runtime, vae_conv
 
 TASKS = ("door", "pusher", "pickup")
@@ -155,7 +155,7 @@ def time_phases(trainer, carry, num_repeats: int) -> dict:
 
 
 def main(argv=None) -> dict:
-    parser = argparse.ArgumentParser(prog="python -m experiments.bench_learner", description=__doc__,
+    parser = argparse.ArgumentParser(prog="python -m experiments.diagnostics.bench_learner", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter, allow_abbrev=False)
     parser.add_argument("--out", required=True)
     parser.add_argument("--task", choices=TASKS, default="door")

@@ -15,7 +15,7 @@ import dataclasses
 import functools
 import math
 
-from experiments import cli
+from experiments.runner import cli
 
 
 @dataclasses.dataclass(frozen=True)
@@ -129,7 +129,7 @@ def image_task_configs(settings: ImageTaskSettings, preset: str, num_envs: int |
     turn; "release": the task's release protocol (`ImageTaskSettings.release_eval_*`), on
     the exploration envs for a reset-free task.
     """
-    from experiments import protocol as protocol_lib
+    from experiments.runner import protocol as protocol_lib
     from skewfit_jax import learner_config
     from skewfit_jax.learner_config import LearnerConfig
     from skewfit_jax.sac import SACConfig
@@ -220,9 +220,9 @@ def build_image_task(name: str, args):
     """The `host_loop.Task` of image task `name` for the parsed arguments."""
     import jax
 
-    from experiments import protocol as protocol_lib
-    from experiments.host_loop import Task, override_learner_config, jsonable
-    from experiments.plots import plot_image_goal_samples, plot_state_goal_samples
+    from experiments.runner import protocol as protocol_lib
+    from experiments.runner.host_loop import Task, override_learner_config, jsonable
+    from experiments.runner.plots import plot_image_goal_samples, plot_state_goal_samples
     from skewfit_jax.eval_goals import make_eval_goal_set
 
     settings = IMAGE_TASKS[name]
@@ -287,6 +287,6 @@ def main(name: str, description: str, argv=None) -> dict:
     task_parser = parser(name, description)
     args = cli.parse_args(task_parser, argv)
     cli.refuse_conv_vae_options_for_states(task_parser, args)
-    from experiments import host_loop
+    from experiments.runner import host_loop
 
     return host_loop.main(lambda a: build_image_task(name, a), args)

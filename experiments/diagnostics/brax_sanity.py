@@ -1,6 +1,6 @@
 """Brax compatibility check: a short brax PPO run on Visual Pusher's STATE observations.
 
-    python -m experiments.brax_sanity [--out DIR] [--num-timesteps 3200] [--num-envs 8]
+    python -m experiments.diagnostics.brax_sanity [--out DIR] [--num-timesteps 3200] [--num-envs 8]
 
 The env is the same MJX Pusher (rendering off, observation = hand/puck state ++ goal
 state), handed to `brax.training.agents.ppo.train` with `wrap_env_fn=
