@@ -45,24 +45,8 @@ import jax
 import jax.numpy as jnp
 
 from experiments.diagnostics import program_census, trace_summary
+from experiments.diagnostics.paper_task import TASKS, paper_task
 from skewfit_jax import learner, runtime, vae_conv
-
-TASKS = ("door", "pusher", "pickup")
-
-
-def task_module(name: str):
-    import importlib
-
-    return importlib.import_module(f"experiments.{name}")
-
-
-def paper_task(task_name: str, num_envs: int | None, conv_implementation: str = "matmul",
-               density_dtype: str = "float32"):
-    """The task's `--preset paper --protocol paper` Task, as its command line builds it."""
-    args = argparse.Namespace(preset="paper", num_envs=num_envs, iterations_per_eval=None, seed=0, env_steps=None,
-                              vae_loss="release_as_run", beta=None, vae_conv_implementation=conv_implementation,
-                              protocol="paper", density_dtype=density_dtype)
-    return task_module(task_name).build_task(args)
 
 
 def bench_one(task_name: str, num_seeds: int, num_chunks: int, num_envs: int | None, alphas: list[float],

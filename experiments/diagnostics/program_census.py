@@ -33,6 +33,8 @@ import time
 import jax
 from jax.extend import core as jax_core
 
+from experiments.diagnostics.paper_task import TASKS, paper_task
+
 LOOP_PRIMITIVES = ("scan", "while")
 
 
@@ -167,10 +169,9 @@ def census_of_chunk(task_name: str, num_seeds: int, alphas: list[float], num_env
                     compile_program: bool, overlap_evaluation: bool | None = None) -> dict:
     """The census of each of the chunk's programs (`learner.chunk_programs`), traced in that order
     (the evaluation reuses the traces of the env step the chunk made)."""
-    from experiments.diagnostics import bench_learner  # imports this module
     from skewfit_jax import learner
 
-    task = bench_learner.paper_task(task_name, num_envs)
+    task = paper_task(task_name, num_envs)
     config = task.learner_config  # overlap_evaluation as the experiment sets it, unless given
     if overlap_evaluation is not None:
         config = dataclasses.replace(config, overlap_evaluation=overlap_evaluation)
@@ -206,13 +207,12 @@ def summary_line(name: str, result: dict, backend: str | None = None) -> str:
 
 
 def main(argv=None) -> dict:
-    from experiments.diagnostics import bench_learner
     from skewfit_jax import runtime
 
     parser = argparse.ArgumentParser(prog="python -m experiments.diagnostics.program_census", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter, allow_abbrev=False)
     parser.add_argument("--out", required=True)
-    parser.add_argument("--task", choices=bench_learner.TASKS, default="door")
+    parser.add_argument("--task", choices=TASKS, default="door")
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--alpha", type=float, nargs="+", default=[-0.5, 0.0],
                         help="the alpha axis (default -0.5 0: Skew-Fit and RIG, the experiments' program shape)")
