@@ -138,6 +138,7 @@ def evaluate(args: argparse.Namespace, saved: argparse.Namespace, stop) -> dict:
     import numpy as np
 
     from experiments.runner import host_loop, plots, policy_export, videos
+    from experiments.runner.task import jsonable
     from experiments.runner.run_folder import read_rows
     from envs_mjx.base import index_goal
     from skewfit_jax import runtime
@@ -209,7 +210,7 @@ def evaluate(args: argparse.Namespace, saved: argparse.Namespace, stop) -> dict:
                         for name, values in per_episode.items()},
     }
     with open(os.path.join(out, "metrics.json"), "w") as f:
-        json.dump(host_loop.jsonable(result), f, indent=2)
+        json.dump(jsonable(result), f, indent=2)
     for a, alpha in enumerate(alphas):
         values = np.asarray(means[headline])[a]
         print(f"{tag} α={alpha:g}: {headline} {values.mean():.4f}±{values.std():.4f} over {saved.seeds} seeds", flush=True)

@@ -103,7 +103,7 @@ def build_task(args):
 
     from envs_mjx import pointmass
     from envs_mjx.pointmass_env import PointMassConfig, PointMassEnv
-    from experiments.runner.host_loop import Task, jsonable, override_learner_config
+    from experiments.runner.task import Task, jsonable, override_learner_config
     from skewfit_jax import observation_models
     from skewfit_jax.eval_goals import make_eval_goal_set
 

@@ -80,13 +80,13 @@ def test_density_dtype_reaches_the_model_density_pass():
 
 
 def test_the_evaluation_overlaps_the_next_rollout_where_the_settings_allow():
-    from experiments.runner import host_loop
+    from experiments.runner import task as task_settings
 
     def overlap(protocol_name: str, num_envs: int, *flags: str) -> bool:
         settings = protocol.RELEASE if protocol_name == "release" else protocol.PAPER
         config = presets.image_task_configs(door.SETTINGS, "paper", num_envs, settings)[0]
         args = parse("--protocol", protocol_name, "--num-envs", str(num_envs), *flags)
-        return host_loop.override_learner_config(config, args).overlap_evaluation
+        return task_settings.override_learner_config(config, args).overlap_evaluation
 
     assert overlap("paper", 5) and overlap("paper", 1)  # 10 evaluation episodes: 10 or 2 beside each episode
     assert not overlap("paper", 5, "--overlap-evaluation", "off")

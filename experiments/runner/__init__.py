@@ -3,7 +3,10 @@
     cli.py              the command line: one parser, validated before anything heavy is imported
     presets.py          the image tasks' settings and presets as data, and `main(name, argv)` of a task
     protocol.py         the paper's text against the authors' release: one switch, each setting on its own
+    task.py             what a task is (Task) and how --num-envs / --iterations-per-eval / --overlap-evaluation
+                        reach its learner config, with their refusals
     host_loop.py        init or resume, compile, chunks, progress, checkpoints: the run of every RL experiment
+    records.py          metrics.jsonl rows of a chunk, the checks on them (non-finite losses), summary.json
     run_folder.py       one writer at a time, rows written whole, signals that wait for a checkpoint
     plots.py            the figures every RL experiment writes into its run folder
     videos.py           videos of evaluation episodes: the goal image beside the frames the policy saw

@@ -33,126 +33,21 @@ chunks the host only logs, plots and checkpoints. Writes to --out DIR:
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
-import math
 import os
 import time
-from typing import Any, Callable
+from typing import Callable
 
 import jax
 import numpy as np
 
 from experiments.runner import plots, policy_export, videos
+from experiments.runner.records import check_finite, chunk_rows, format_evaluation, make_summary
 from experiments.runner.run_folder import (RunLock, StopSignals, Stopped, append_rows, read_rows, signal_name,
                                            write_json, write_rows)
-from skewfit_jax import checkpoint, learner, learner_config, replay, runtime
-from skewfit_jax.learner_config import LearnerConfig
+from experiments.runner.task import Task, checkpoint_every_of, overlap_evaluation_refusal
+from skewfit_jax import checkpoint, learner, replay, runtime
 from skewfit_jax.observation_models import ObservationModel
-from skewfit_jax.sac import SACConfig
-
-
-@dataclasses.dataclass
-class Task:
-    """What a task module provides. total_env_steps: per run; a multiple of the env steps
-    of one chunk. headline_metric: an evaluation metric name (e.g. "final_puck_distance")."""
-
-    name: str
-    env: Any
-    model: ObservationModel
-    learner_config: LearnerConfig
-    sac_config: SACConfig
-    eval_goals: Any
-    total_env_steps: int
-    headline_metric: str
-    plot_goal_samples: Callable[[str, np.ndarray, list[float]], None]
-    buffer_metrics: Callable | None = None
-    eval_goal_sampler: Callable | None = None
-    num_goal_samples: int = 16
-    protocol: dict | None = None
-    notes: dict = dataclasses.field(default_factory=dict)
-
-
-def checkpoint_every_of(args) -> int | None:
-    """Chunks between checkpoints: --checkpoint-every, 1 for quick presets, else None (by time)."""
-    return getattr(args, "checkpoint_every", None) or (1 if args.preset == "quick" else None)
-
-
-def overlap_evaluation_refusal(config: LearnerConfig, args) -> str | None:
-    """Why --overlap-evaluation auto leaves the evaluations after their chunks, or None: the
-    settings do not allow it (`learner_config.overlap_evaluation_misfit`), or a checkpoint
-    after every chunk (a checkpoint holds a carry that owes no evaluation) leaves none to run
-    in the next chunk."""
-    misfit = learner_config.overlap_evaluation_misfit(config)
-    if misfit is None and checkpoint_every_of(args) == 1:
-        return "a checkpoint after every chunk (--checkpoint-every 1) leaves none to run in the next"
-    return misfit
-
-
-def override_learner_config(config: LearnerConfig, args) -> LearnerConfig:
-    """Apply --num-envs / --iterations-per-eval, then --overlap-evaluation (auto: unless
-    `overlap_evaluation_refusal` says why not); validated again by LearnerConfig."""
-    changes = {}
-    if args.num_envs is not None:
-        changes["num_envs"] = args.num_envs
-    if args.iterations_per_eval is not None:
-        changes["iterations_per_evaluation"] = args.iterations_per_eval
-    try:
-        config = dataclasses.replace(config, **changes)
-        mode = getattr(args, "overlap_evaluation", "auto")
-        misfit = learner_config.overlap_evaluation_misfit(config)
-        if mode == "on" and misfit:
-            raise SystemExit(f"--overlap-evaluation on: {misfit}")
-        overlap = mode == "on" or (mode == "auto" and overlap_evaluation_refusal(config, args) is None)
-        return dataclasses.replace(config, overlap_evaluation=overlap)
-    except ValueError as error:
-        raise SystemExit(f"invalid configuration: {error}") from None
-
-
-def jsonable(value):
-    if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        return {f.name: jsonable(getattr(value, f.name)) for f in dataclasses.fields(value)}
-    if isinstance(value, dict):
-        return {str(k): jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [jsonable(v) for v in value]
-    if isinstance(value, (np.floating, float)):
-        return None if not math.isfinite(float(value)) else float(value)
-    if isinstance(value, (np.integer, int, bool, str)) or value is None:
-        return value.item() if isinstance(value, np.generic) else value
-    return repr(value)
-
-
-def _rows(chunk: int, env_steps: int, alphas, num_seeds: int, evaluation: dict | None, train: dict) -> list[dict]:
-    """One row per run; `evaluated` False (and no evaluation fields) for a pre-collection chunk."""
-    rows = []
-    for a, alpha in enumerate(alphas):
-        for s in range(num_seeds):
-            row = {"chunk": chunk, "env_steps": env_steps, "seed": s, "alpha": alpha,
-                   "evaluated": evaluation is not None}
-            row.update({name: jsonable(float(v[a, s])) for name, v in sorted((evaluation or {}).items())})
-            row.update({f"train/{name}": jsonable(float(v[a, s])) for name, v in sorted(train.items())})
-            rows.append(row)
-    return rows
-
-
-def _check_finite(train: dict, chunk: int, fewest_valid_slots: float | None = None) -> None:
-    if fewest_valid_slots is not None and fewest_valid_slots < 1:
-        raise FloatingPointError(f"chunk {chunk}: a skew refresh found no valid slot (the skewed distribution "
-                                 "is empty); its weights must not be used")
-    bad = train.get("skew_nonfinite_log_density")
-    if bad is not None and np.nan_to_num(bad).max() > 0:
-        raise FloatingPointError(f"chunk {chunk}: {np.nan_to_num(bad).max():.0f} non-finite log-densities in the "
-                                 "skew refresh: the VAE diverged")
-    for name in ("sac_q_loss", "vae_loss"):
-        values = train.get(name)
-        if values is not None and np.any(np.isinf(values)):
-            raise FloatingPointError(f"chunk {chunk}: {name} is infinite: {values.tolist()}")
-
-
-def _format_eval(evaluation: dict, name: str, alphas) -> str:
-    values = evaluation[name]
-    return ", ".join(f"α={alpha:g} {values[a].mean():.4f}±{values[a].std():.4f}" for a, alpha in enumerate(alphas))
 
 
 DEFAULT_CHECKPOINT_MINUTES = 10.0  # paper presets: a checkpoint every 10 minutes of training
@@ -376,10 +271,10 @@ def _run(task: Task, args, settings: dict, stop: StopSignals, compile_log: runti
         start_up("evaluating the untrained policy")
         carry, evaluation = evaluate(carry)
         evaluation = {k: np.asarray(v) for k, v in jax.device_get(evaluation).items()}
-        untrained_rows = _rows(0, 0, alphas, num_seeds, evaluation, {})
+        untrained_rows = chunk_rows(0, 0, alphas, num_seeds, evaluation, {})
         append_rows(metrics_path, untrained_rows)
         writers.scalars(untrained_rows)
-        print(f"{tag} untrained policy: {task.headline_metric} {_format_eval(evaluation, task.headline_metric, alphas)}",
+        print(f"{tag} untrained policy: {task.headline_metric} {format_evaluation(evaluation, task.headline_metric, alphas)}",
               flush=True)
 
     checkpoint_bytes = sum(leaf.size * leaf.dtype.itemsize for leaf in jax.tree.leaves(carry)
@@ -416,9 +311,9 @@ def _run(task: Task, args, settings: dict, stop: StopSignals, compile_log: runti
         valid_slots = np.asarray(jax.device_get(outputs.iteration_metrics["skew_valid_slots"]))
         skewed = np.asarray(jax.device_get(outputs.phase_flags["skew"]), bool)
         measured = valid_slots[skewed][np.isfinite(valid_slots[skewed])]
-        _check_finite(train, chunk_index + 1, float(measured.min()) if measured.size else None)
+        check_finite(train, chunk_index + 1, float(measured.min()) if measured.size else None)
         env_steps = int(outputs.clock.env_steps)
-        rows = _rows(chunk_index + 1, env_steps, alphas, num_seeds, evaluation, train)
+        rows = chunk_rows(chunk_index + 1, env_steps, alphas, num_seeds, evaluation, train)
         append_rows(metrics_path, rows)
         writers.scalars(rows)
         return evaluation, int(np.sum(jax.device_get(outputs.phase_flags["sac"]))) * config.sac_updates_per_iteration
@@ -450,7 +345,7 @@ def _run(task: Task, args, settings: dict, stop: StopSignals, compile_log: runti
         eta = elapsed / done_here * (num_chunks - trained)
         throughput = steps_per_chunk * num_runs / chunk_seconds
         headline = ("pre-collection (no training, no evaluation)" if evaluation is None else
-                    f"{task.headline_metric}: {_format_eval(evaluation, task.headline_metric, alphas)}")
+                    f"{task.headline_metric}: {format_evaluation(evaluation, task.headline_metric, alphas)}")
         print(f"{tag} chunk {chunk}/{num_chunks} env steps {chunk * steps_per_chunk}/{task.total_env_steps}"
               f" | {headline}"
               f" | {throughput:,.0f} env steps/s ({num_runs} runs), "
@@ -542,46 +437,6 @@ def _run(task: Task, args, settings: dict, stop: StopSignals, compile_log: runti
           + ", ".join(f"α={k} {v['mean']:.4f}±{v['std']:.4f}" for k, v in summary["final_headline"].items())
           + f" | wall {wall_seconds:.1f}s + compile {compile_seconds:.1f}s | wrote {out}", flush=True)
     return summary
-
-
-def make_summary(task: Task, args, rows, alphas, num_seeds, wall_seconds, compile_seconds, settings, buffer_bytes,
-                 trainer) -> dict:
-    last_chunk = max(row["chunk"] for row in rows if row.get("evaluated", True))
-    final = [row for row in rows if row["chunk"] == last_chunk]
-    eval_names = sorted(k for k in final[0] if k.startswith("final_") or k.startswith("buffer_"))
-    per_run = {}
-    for row in final:
-        per_run.setdefault(f"{row['alpha']:g}", {})[str(row["seed"])] = {k: row[k] for k in eval_names}
-    headline = {}
-    for alpha in alphas:
-        values = np.array([row[task.headline_metric] for row in final if row["alpha"] == alpha], np.float64)
-        headline[f"{alpha:g}"] = {"mean": float(values.mean()), "std": float(values.std()), "per_seed": values.tolist()}
-    first_evaluated = min(row["chunk"] for row in rows if row.get("evaluated", True))
-    untrained = [row for row in rows if row["chunk"] == first_evaluated]
-    return {
-        "task": task.name,
-        "preset": args.preset,
-        "headline_metric": task.headline_metric,
-        "env_steps_per_run": final[0]["env_steps"],
-        "final_headline": headline,
-        "untrained_headline": {f"{alpha:g}": float(np.mean([r[task.headline_metric] for r in untrained
-                                                            if r["alpha"] == alpha])) for alpha in alphas}
-        if untrained else None,
-        "final_metrics": per_run,
-        "alphas": alphas,
-        "seeds": num_seeds,
-        "wall_seconds": wall_seconds,
-        "compile_seconds": compile_seconds,
-        "replay_bytes_per_run": buffer_bytes,
-        "runtime": {**settings, "devices_used": len(trainer.spec.devices or (None,))},
-        "args": vars(args),
-        "learner_config": jsonable(task.learner_config),
-        "sac_config": jsonable(task.sac_config),
-        "observation_model": task.model.name,
-        "protocol": task.protocol,
-        "env_config": jsonable(task.env.config),
-        "notes": task.notes,
-    }
 
 
 def main(build_task: Callable[[argparse.Namespace], Task], args: argparse.Namespace) -> dict:

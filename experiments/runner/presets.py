@@ -4,7 +4,7 @@
     image_task_configs(settings, preset, num_envs, protocol)   -> learner / SAC / density configs
     image_model / state_model                    the model the learner sees the task through
                                                  (`--observation image | state`)
-    build_image_task(name, args)                 -> host_loop.Task (env, model, goals, configs)
+    build_image_task(name, args)                 -> task.Task (env, model, goals, configs)
     main(name, argv)                             `python -m experiments.<name>`
 """
 
@@ -217,11 +217,11 @@ def state_model(env, density: dict):
 
 
 def build_image_task(name: str, args):
-    """The `host_loop.Task` of image task `name` for the parsed arguments."""
+    """The `task.Task` of image task `name` for the parsed arguments."""
     import jax
 
     from experiments.runner import protocol as protocol_lib
-    from experiments.runner.host_loop import Task, override_learner_config, jsonable
+    from experiments.runner.task import Task, jsonable, override_learner_config
     from experiments.runner.plots import plot_image_goal_samples, plot_state_goal_samples
     from skewfit_jax.eval_goals import make_eval_goal_set
 

@@ -1,0 +1,79 @@
+"""What a run writes of its chunks: metrics.jsonl rows, the checks on them, summary.json."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from experiments.runner.task import Task, jsonable
+
+
+def chunk_rows(chunk: int, env_steps: int, alphas, num_seeds: int, evaluation: dict | None, train: dict) -> list[dict]:
+    """One row per run; `evaluated` False (and no evaluation fields) for a pre-collection chunk."""
+    rows = []
+    for a, alpha in enumerate(alphas):
+        for s in range(num_seeds):
+            row = {"chunk": chunk, "env_steps": env_steps, "seed": s, "alpha": alpha,
+                   "evaluated": evaluation is not None}
+            row.update({name: jsonable(float(v[a, s])) for name, v in sorted((evaluation or {}).items())})
+            row.update({f"train/{name}": jsonable(float(v[a, s])) for name, v in sorted(train.items())})
+            rows.append(row)
+    return rows
+
+
+def check_finite(train: dict, chunk: int, fewest_valid_slots: float | None = None) -> None:
+    if fewest_valid_slots is not None and fewest_valid_slots < 1:
+        raise FloatingPointError(f"chunk {chunk}: a skew refresh found no valid slot (the skewed distribution "
+                                 "is empty); its weights must not be used")
+    bad = train.get("skew_nonfinite_log_density")
+    if bad is not None and np.nan_to_num(bad).max() > 0:
+        raise FloatingPointError(f"chunk {chunk}: {np.nan_to_num(bad).max():.0f} non-finite log-densities in the "
+                                 "skew refresh: the VAE diverged")
+    for name in ("sac_q_loss", "vae_loss"):
+        values = train.get(name)
+        if values is not None and np.any(np.isinf(values)):
+            raise FloatingPointError(f"chunk {chunk}: {name} is infinite: {values.tolist()}")
+
+
+def format_evaluation(evaluation: dict, name: str, alphas) -> str:
+    values = evaluation[name]
+    return ", ".join(f"α={alpha:g} {values[a].mean():.4f}±{values[a].std():.4f}" for a, alpha in enumerate(alphas))
+
+
+def make_summary(task: Task, args, rows, alphas, num_seeds, wall_seconds, compile_seconds, settings, buffer_bytes,
+                 trainer) -> dict:
+    last_chunk = max(row["chunk"] for row in rows if row.get("evaluated", True))
+    final = [row for row in rows if row["chunk"] == last_chunk]
+    eval_names = sorted(k for k in final[0] if k.startswith("final_") or k.startswith("buffer_"))
+    per_run = {}
+    for row in final:
+        per_run.setdefault(f"{row['alpha']:g}", {})[str(row["seed"])] = {k: row[k] for k in eval_names}
+    headline = {}
+    for alpha in alphas:
+        values = np.array([row[task.headline_metric] for row in final if row["alpha"] == alpha], np.float64)
+        headline[f"{alpha:g}"] = {"mean": float(values.mean()), "std": float(values.std()), "per_seed": values.tolist()}
+    first_evaluated = min(row["chunk"] for row in rows if row.get("evaluated", True))
+    untrained = [row for row in rows if row["chunk"] == first_evaluated]
+    return {
+        "task": task.name,
+        "preset": args.preset,
+        "headline_metric": task.headline_metric,
+        "env_steps_per_run": final[0]["env_steps"],
+        "final_headline": headline,
+        "untrained_headline": {f"{alpha:g}": float(np.mean([r[task.headline_metric] for r in untrained
+                                                            if r["alpha"] == alpha])) for alpha in alphas}
+        if untrained else None,
+        "final_metrics": per_run,
+        "alphas": alphas,
+        "seeds": num_seeds,
+        "wall_seconds": wall_seconds,
+        "compile_seconds": compile_seconds,
+        "replay_bytes_per_run": buffer_bytes,
+        "runtime": {**settings, "devices_used": len(trainer.spec.devices or (None,))},
+        "args": vars(args),
+        "learner_config": jsonable(task.learner_config),
+        "sac_config": jsonable(task.sac_config),
+        "observation_model": task.model.name,
+        "protocol": task.protocol,
+        "env_config": jsonable(task.env.config),
+        "notes": task.notes,
+    }

@@ -1,0 +1,91 @@
+"""What a task is, and how the command line's settings reach its learner config.
+
+A task module (`experiments.runner.presets` for the image tasks, `experiments.pointmass`)
+builds a `Task` from the parsed arguments; the settings the command line can change in a
+task's `LearnerConfig` (--num-envs, --iterations-per-eval, --overlap-evaluation) are applied
+here, with the refusals that go with them, before the task reaches `host_loop.run`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Callable
+
+import numpy as np
+
+from skewfit_jax import learner_config
+from skewfit_jax.learner_config import LearnerConfig
+from skewfit_jax.observation_models import ObservationModel
+from skewfit_jax.sac import SACConfig
+
+
+@dataclasses.dataclass
+class Task:
+    """What a task module provides. total_env_steps: per run; a multiple of the env steps
+    of one chunk. headline_metric: an evaluation metric name (e.g. "final_puck_distance")."""
+
+    name: str
+    env: Any
+    model: ObservationModel
+    learner_config: LearnerConfig
+    sac_config: SACConfig
+    eval_goals: Any
+    total_env_steps: int
+    headline_metric: str
+    plot_goal_samples: Callable[[str, np.ndarray, list[float]], None]
+    buffer_metrics: Callable | None = None
+    eval_goal_sampler: Callable | None = None
+    num_goal_samples: int = 16
+    protocol: dict | None = None
+    notes: dict = dataclasses.field(default_factory=dict)
+
+
+def checkpoint_every_of(args) -> int | None:
+    """Chunks between checkpoints: --checkpoint-every, 1 for quick presets, else None (by time)."""
+    return getattr(args, "checkpoint_every", None) or (1 if args.preset == "quick" else None)
+
+
+def overlap_evaluation_refusal(config: LearnerConfig, args) -> str | None:
+    """Why --overlap-evaluation auto leaves the evaluations after their chunks, or None: the
+    settings do not allow it (`learner_config.overlap_evaluation_misfit`), or a checkpoint
+    after every chunk (a checkpoint holds a carry that owes no evaluation) leaves none to run
+    in the next chunk."""
+    misfit = learner_config.overlap_evaluation_misfit(config)
+    if misfit is None and checkpoint_every_of(args) == 1:
+        return "a checkpoint after every chunk (--checkpoint-every 1) leaves none to run in the next"
+    return misfit
+
+
+def override_learner_config(config: LearnerConfig, args) -> LearnerConfig:
+    """Apply --num-envs / --iterations-per-eval, then --overlap-evaluation (auto: unless
+    `overlap_evaluation_refusal` says why not); validated again by LearnerConfig."""
+    changes = {}
+    if args.num_envs is not None:
+        changes["num_envs"] = args.num_envs
+    if args.iterations_per_eval is not None:
+        changes["iterations_per_evaluation"] = args.iterations_per_eval
+    try:
+        config = dataclasses.replace(config, **changes)
+        mode = getattr(args, "overlap_evaluation", "auto")
+        misfit = learner_config.overlap_evaluation_misfit(config)
+        if mode == "on" and misfit:
+            raise SystemExit(f"--overlap-evaluation on: {misfit}")
+        overlap = mode == "on" or (mode == "auto" and overlap_evaluation_refusal(config, args) is None)
+        return dataclasses.replace(config, overlap_evaluation=overlap)
+    except ValueError as error:
+        raise SystemExit(f"invalid configuration: {error}") from None
+
+
+def jsonable(value):
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: jsonable(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, dict):
+        return {str(k): jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [jsonable(v) for v in value]
+    if isinstance(value, (np.floating, float)):
+        return None if not math.isfinite(float(value)) else float(value)
+    if isinstance(value, (np.integer, int, bool, str)) or value is None:
+        return value.item() if isinstance(value, np.generic) else value
+    return repr(value)
