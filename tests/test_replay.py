@@ -348,3 +348,17 @@ def test_transitions_and_future_goals_are_uniform():
         assert abs(np.mean(goal_times == t) - 0.25) < 0.07
     # The last transition (t = 3) can only take the last frame as a future goal.
     assert (goals[obs[:, 2] == 3, 2] == 4).all()
+
+
+def test_her_fractions_relabel_four_fifths_of_a_batch_with_later_states_of_the_same_episode():
+    """RIG + HER's fractions (experiments/runner/methods.py, k = 4): of a batch of 1024, 205
+    keep the rollout goal, none is sampled, 819 (⌊0.8 · 1024⌋) carry a later state of their
+    own episode."""
+    from experiments.runner import methods
+
+    fractions = methods.DEFINITIONS["her"].changes["relabel_fractions"]
+    n_rollout, n_sampled, n_future = relabel_counts(1024, fractions)
+    assert (n_rollout, n_sampled, n_future) == (205, 0, 819)
+    buffer, schedules = fill([[3, 5], [4]], ROWS + 5)
+    batch = sample(buffer, jax.random.key(5), 1024, sampled_goal_rows(1024), fractions=fractions)
+    check_batch_against_ring(batch, schedules, ROWS + 5, n_rollout, n_sampled)

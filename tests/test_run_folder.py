@@ -290,6 +290,8 @@ def wait_for(condition, seconds=5.0):
 
 def test_signals_while_deferred_are_noted_and_said_never_raised():
     said = []
+    # The handlers before (a pytest-xdist worker ignores SIGINT): put back on leaving.
+    before = {signum: signal.getsignal(signum) for signum in (signal.SIGTERM, signal.SIGINT)}
     with run_folder.StopSignals(report=said.append) as stop:
         stop.deferred(lambda: "chunk 3/9 is running", lambda: "checkpoint 2 is on disk")
         os.kill(os.getpid(), signal.SIGTERM)
@@ -300,8 +302,7 @@ def test_signals_while_deferred_are_noted_and_said_never_raised():
     assert said[0].startswith("SIGTERM: chunk 3/9 is running; once it is done its results and a checkpoint are "
                               "written and the process exits with 143")
     assert said[1].startswith("SIGINT again: still finishing (chunk 3/9 is running)")
-    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert {signum: signal.getsignal(signum) for signum in before} == before
 
 
 STOP_SCRIPT = """

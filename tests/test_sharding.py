@@ -173,7 +173,7 @@ DOOR_SCRIPT = textwrap.dedent("""
     import jax
     from experiments import door
     out, flags = sys.argv[1], sys.argv[2:]
-    base = ["--preset", "quick", "--env-steps", "1500", "--video-every", "0"] + flags
+    base = ["--preset", "quick", "--env-steps", "1000", "--video-every", "0"] + flags
     summary = door.main(base + ["--out", out])
     print("RESULT", json.dumps({"devices": summary["runtime"]["devices_used"], "visible": len(jax.devices())}))
 """)
@@ -193,16 +193,16 @@ def run_door(folder, device_count, flags=()):
 @pytest.mark.slow
 def test_door_quick_on_two_devices_by_default_matches_one_device(tmp_path):
     """`python -m experiments.door --preset quick --seeds 1` on a host of 2 devices shards its
-    2 runs over both by default (it crashed after compiling before) and, to 1,500 env steps
-    (every phase: SAC from 1,000, skewed weights from 1,000), computes what one device
-    computes. The partitioned program's kernels round differently, and training amplifies
-    that: the untrained evaluation (chunk 0) to relative 1e-5, chunk 1 (rollout, VAE of MLE
-    batches, refresh) to 5e-3, the chunks after SAC updates to 20 % (measured on a 2-core
-    AMD EPYC: 0, 5e-4 and at most 4 %)."""
+    2 runs over both by default (it crashed after compiling before) and, to 1,000 env steps
+    (rollout, MLE VAE batches, refresh, density pass and skew weights from 1,000, SAC in the
+    last iteration), computes what one device computes. The partitioned program's kernels
+    round differently, and training amplifies that: the untrained evaluation (chunk 0) to
+    relative 1e-5, chunk 1 to 5e-3, chunk 2 (after SAC updates) to 20 % (measured on a 2-core
+    AMD EPYC: 0, 5e-4 and 2 %). Each phase's own agreement: the point-mass test above."""
     two, rows_two = run_door(tmp_path / "two", 2, ["--seeds", "1"])
     one, rows_one = run_door(tmp_path / "one", 2, ["--seeds", "1", "--devices", "1"])
     assert (two["devices"], two["visible"], one["devices"]) == (2, 2, 1)
-    assert len(rows_one) == len(rows_two) == 4 * 2
+    assert len(rows_one) == len(rows_two) == 3 * 2
     tolerance = {0: 1e-5, 1: 5e-3}
     for a, b in zip(rows_one, rows_two):
         assert a.keys() == b.keys() and (a["chunk"], a["seed"], a["alpha"]) == (b["chunk"], b["seed"], b["alpha"])

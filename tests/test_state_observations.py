@@ -111,12 +111,12 @@ def test_registered_image_tasks_have_no_state_observations():
 def test_door_on_states_runs_and_records_its_observation(tmp_path):
     out = str(tmp_path / "run")
     door.main(["--preset", "quick", "--observation", "state", "--seeds", "1", "--alpha", "-0.5", "0",
-               "--env-steps", "1500", "--out", out])
+               "--env-steps", "1000", "--out", out])
     with open(os.path.join(out, "summary.json")) as f:
         summary = json.load(f)
     assert summary["notes"]["observation"] == "state"
     rows = [json.loads(line) for line in open(os.path.join(out, "metrics.jsonl"))]
-    final = [row for row in rows if row["chunk"] == 3 and row.get("evaluated")]
+    final = [row for row in rows if row["chunk"] == 2 and row.get("evaluated")]
     assert len(final) == 2 and all(np.isfinite(row["final_hand_distance"]) for row in final)
     skewed = [row["train/skew_valid_slots"] for row in rows if row.get("train/skew_valid_slots") is not None]
     assert skewed and max(skewed) > 0  # the density pass ran on the states

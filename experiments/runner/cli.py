@@ -66,8 +66,13 @@ def build_parser(task_name: str, description: str, default_alphas: list[float]) 
 
 def add_image_task_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """The conv-VAE options and the protocol switch of the image tasks (door, pusher, pickup)."""
-    from experiments.runner import protocol
+    from experiments.runner import methods, protocol
 
+    parser.add_argument("--method", default="skewfit", choices=methods.METHODS,
+                        help="skewfit (default): Skew-Fit at every --alpha < 0 and RIG at 0, in one program; "
+                             "her: RIG + HER (goals from the VAE prior, 80 %% of each batch relabelled with a "
+                             "later state of its episode; α = 0 only). experiments/runner/methods.py: the settings "
+                             "and their sources, recorded in summary.json")
     parser.add_argument("--observation", default="image", choices=OBSERVATIONS,
                         help="image (default): 48 x 48 frames through the conv VAE, as in the paper; state: "
                              "the simulator state itself (Door hand xyz and angle, Pusher hand and puck xy, "

@@ -14,8 +14,9 @@ import argparse
 import dataclasses
 import functools
 import math
+import sys
 
-from experiments.runner import cli
+from experiments.runner import cli, methods
 
 
 @dataclasses.dataclass(frozen=True)
@@ -232,7 +233,7 @@ def build_image_task(name: str, args):
     if getattr(args, "pre_collection_steps", None) is not None:  # an explicit flag wins over the preset's scaling
         total_env_steps += args.pre_collection_steps - config.pre_collection_env_steps
         config = dataclasses.replace(config, pre_collection_env_steps=args.pre_collection_steps)
-    config = override_learner_config(config, args)
+    config = override_learner_config(methods.apply(config, args), args)
     env = _make_env(name, config.episode_length, args)
     if observes_states(args):
         model, state_config = state_model(env, density)
@@ -268,7 +269,8 @@ def build_image_task(name: str, args):
         eval_goal_sampler=eval_goal_sampler, **task_options,
         protocol={**protocol_lib.as_record(protocol_settings, args),
                   "pre_collection_steps": config.pre_collection_env_steps},
-        notes={"paper_settings": jsonable(settings), **model_notes, "eval_goals": eval_note},
+        notes={"paper_settings": jsonable(settings), "method": methods.record(args), **model_notes,
+               "eval_goals": eval_note},
     )
 
 
@@ -287,6 +289,7 @@ def main(name: str, description: str, argv=None) -> dict:
     task_parser = parser(name, description)
     args = cli.parse_args(task_parser, argv)
     cli.refuse_conv_vae_options_for_states(task_parser, args)
+    methods.settle_alphas(task_parser, args, sys.argv[1:] if argv is None else list(argv))
     from experiments.runner import host_loop
 
     return host_loop.main(lambda a: build_image_task(name, a), args)
