@@ -50,16 +50,6 @@ def assert_trees_close(actual, expected, *, rtol: float, atol: float, why: str) 
             np.testing.assert_allclose(a, b, rtol=rtol, atol=atol, err_msg=f"{name} ({why})")
 
 
-def largest_difference(actual, expected) -> float:
-    """The largest |a - b| over the float leaves of two trees of one structure (0.0 if none)."""
-    worst = 0.0
-    for a, b in zip(jax.tree.leaves(actual), jax.tree.leaves(expected), strict=True):
-        a, b = _raw(a), _raw(b)
-        if a.size and not _is_exact_kind(a):
-            worst = max(worst, float(np.nanmax(np.abs(a.astype(np.float64) - b.astype(np.float64)))))
-    return worst
-
-
 def assert_rows_close(got: list[dict], expected: list[dict], *, rtol: float, atol: float, why: str) -> None:
     """metrics.jsonl rows of two runs, row for row: the same keys, integers, strings and
     None exactly, floats within atol + rtol·|expected|. `why` says why they are two programs."""
