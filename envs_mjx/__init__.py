@@ -10,6 +10,11 @@ from __future__ import annotations
 
 import contextlib
 import io
+import os
+
+# MuJoCo's own renderer (envs_mjx.host) picks its OpenGL backend when mujoco is first imported:
+# EGL works without a display (Mesa's llvmpipe on a CPU); MUJOCO_GL=osmesa is the other choice.
+os.environ.setdefault("MUJOCO_GL", "egl")
 
 # mujoco.mjx prints "Failed to import warp" (an optional GPU backend this project does not
 # use) on stdout when first imported; import it once here, quietly.

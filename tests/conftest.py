@@ -19,6 +19,8 @@ if not os.environ.get("SKEWFIT_TEST_XLA_DEFAULTS"):
     if flag not in os.environ.get("XLA_FLAGS", ""):
         os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {flag}".strip()
 
+os.environ.setdefault("MUJOCO_GL", "egl")  # MuJoCo's renderer without a display (envs_mjx.host)
+
 import jax  # noqa: E402  (after XLA_FLAGS: the backend reads them when it starts)
 
 jax.config.update("jax_compilation_cache_dir", os.environ.get(

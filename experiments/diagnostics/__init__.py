@@ -13,6 +13,7 @@ Each runs as `python -m experiments.diagnostics.NAME --help`:
     vae_check          whether the conv VAE carries information on a task's frames; loss conventions
     brax_sanity        the envs under brax: a short brax PPO run on Visual Pusher's states
     envs_gallery       picture gallery of the MJX tasks: what the 48x48 camera sees
+    host_door_compare  Door on MuJoCo's C engine and renderer against MJX and the ray caster
 
 and, imported by bench_learner and program_census (no command line of its own):
 

@@ -153,9 +153,25 @@ def run(task: Task, args, settings: dict, stop: StopSignals | None = None) -> di
                 return _run(task, args, settings, stop, compile_log)
             except Stopped as stopped:
                 raise SystemExit(stopped.exit_status) from None
+            except Exception as error:
+                env_failure(task, out, error)
+                raise
     finally:
         stop.at_once(lambda name: f"stopped by {name}")
         leave_the_folder()
+
+
+def env_failure(task: Task, out: str, error: Exception) -> None:
+    """SystemExit saying what an env outside JAX raised (`envs_mjx.host.bridge.HostGoalEnv.failure`)
+    and what is on disk, when `error` came from it; else nothing (the caller raises `error`)."""
+    failure = getattr(task.env, "failure", None)
+    if failure is None:
+        return
+    checkpoint_dir = os.path.join(out, "checkpoints")
+    step = checkpoint.latest_step(checkpoint_dir)
+    kept = ("no checkpoint was written yet: start the run again" if step is None else
+            f"the newest checkpoint (after {step} chunks, {checkpoint_dir}) is intact: continue with --resume {out}")
+    raise SystemExit(f"[{task.name}] the env stopped the run: {failure}; {kept}") from error
 
 
 def _run(task: Task, args, settings: dict, stop: StopSignals, compile_log: runtime.CompileLog) -> dict:

@@ -1,0 +1,143 @@
+"""Skew-Fit on an env that steps outside JAX: MuJoCo's own simulator and renderer, or a robot.
+
+    python -m experiments.external --env mujoco-door --preset quick --out runs/mujoco_door
+    python -m experiments.external --env gymnasium --gymnasium-id FetchPush-v4 --preset quick --out runs/fetch
+    python -m experiments.external --env simulated-robot --preset quick --alpha -0.5 --seeds 1 \
+        --num-envs 1 --episode-length 20 --env-steps 1000 --out runs/robot
+
+--env mujoco-door: Visual Door (`envs_mjx.door`'s scene, settings and evaluation goals) on
+  `mujoco.mj_step` and `mujoco.Renderer` (`envs_mjx.host.mujoco_scene`), settable: the same
+  outputs and bit-identical --resume as `python -m experiments.door`.
+--env gymnasium --gymnasium-id ID: a Gymnasium goal env (`envs_mjx.host.gymnasium_env`), by
+  default Gymnasium-Robotics' FetchPush-v4 (`pip install -e ".[external]"`), with Pusher's
+  settings and its metric goal_distance (the object's distance to the goal).
+--env simulated-robot: that door behind a robot driver's interface (`envs_mjx.host.
+  simulated_robot`): no state access, stepped at --control-hz by `envs_mjx.host.control_loop.
+  FixedRateLoop`, with the injected latency, slow steps, dropped frames and fault below. One
+  robot (--robots): one alpha, one seed, one env, the evaluation on the exploration env.
+
+How a driver of your own plugs in: implement `envs_mjx.host.interface.HostEnv` (numpy in,
+numpy out), wrap it in `FixedRateLoop` if it is real hardware, and hand a factory to
+`envs_mjx.host.bridge.HostGoalEnv` in a task like `build_task` below. Every option of
+`python -m experiments.door` applies (presets, protocols, methods, checkpoints, videos).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+
+from experiments.runner import cli, methods
+
+ENVS = ("mujoco-door", "simulated-robot", "gymnasium")
+TASK_NAME = "external"
+
+
+def parser() -> argparse.ArgumentParser:
+    result = cli.add_image_task_arguments(cli.build_parser(TASK_NAME, __doc__, [-0.5, 0.0]))
+    result.add_argument("--env", choices=ENVS, help="the env outside JAX (module docstring); required")
+    result.add_argument("--episode-length", type=int, default=None,
+                        help="steps per episode (default: Door's 100; Gymnasium: 50, Fetch's)")
+    result.add_argument("--gymnasium-id", default="FetchPush-v4",
+                        help="--env gymnasium: the env id (default FetchPush-v4, from Gymnasium-Robotics)")
+    robot = result.add_argument_group("simulated-robot")
+    robot.add_argument("--control-hz", type=float, default=10.0, help="the control loop's rate (10 Hz)")
+    robot.add_argument("--robots", type=int, default=1, help="drivers that exist (one per env slot of the run)")
+    robot.add_argument("--robot-latency-ms", type=float, default=30.0, help="round trip of every step (30 ms)")
+    robot.add_argument("--robot-slow-steps", type=int, nargs="*", default=[], metavar="STEP",
+                       help="driver steps that take 250 ms (a stalled camera or network): late steps")
+    robot.add_argument("--robot-drop-frames", type=int, nargs="*", default=[], metavar="STEP",
+                       help="driver steps whose frame does not arrive")
+    robot.add_argument("--robot-fault-at", type=int, default=None, metavar="STEP",
+                       help="the driver faults at this step (once: see --robot-fault-file)")
+    robot.add_argument("--robot-fault-file", default=None, metavar="PATH",
+                       help="written at the fault; a driver that finds it does not fault again (a resumed run)")
+    return result
+
+
+def make_driver_factory(args):
+    """() -> HostEnv of --env, and the bridge's max_drivers."""
+    if args.env == "gymnasium":
+        from envs_mjx.host.gymnasium_env import GymnasiumGoalEnv
+        return (lambda: GymnasiumGoalEnv(args.gymnasium_id)), None
+    from envs_mjx.door import DoorConfig
+
+    config = DoorConfig(episode_length=args.episode_length, draw_arm=bool(getattr(args, "door_arm", False)))
+    if args.env == "mujoco-door":
+        from envs_mjx.host.mujoco_scene import MuJoCoDoor
+        return (lambda: MuJoCoDoor(config)), None
+    from envs_mjx.host.control_loop import FixedRateLoop
+    from envs_mjx.host.simulated_robot import SimulatedDoorRobot
+
+    def make():
+        robot = SimulatedDoorRobot(config, latency_s=args.robot_latency_ms / 1e3, slow_steps=tuple(args.robot_slow_steps),
+                                   drop_frames_at=tuple(args.robot_drop_frames), fault_at_step=args.robot_fault_at,
+                                   fault_file=args.robot_fault_file)
+        return FixedRateLoop(robot, period_s=1.0 / args.control_hz, report=lambda line: print(line, flush=True))
+
+    return make, args.robots
+
+
+def task_settings(args):
+    """Door's settings for the door envs; Pusher's (latent 4, alpha -1, prior goals) for a
+    Gymnasium env, with its metric `goal_distance` as the headline."""
+    from experiments.runner import presets
+
+    if args.env == "gymnasium":
+        return dataclasses.replace(presets.IMAGE_TASKS["pusher"], name=TASK_NAME, episode_length=args.episode_length,
+                                   headline_metric="final_goal_distance")
+    return dataclasses.replace(presets.IMAGE_TASKS["door"], name=TASK_NAME, episode_length=args.episode_length)
+
+
+def build_task(args):
+    """The Door task of `experiments.runner.presets` with the env outside JAX."""
+    from envs_mjx.host.bridge import HostGoalEnv
+    from experiments.runner import presets
+
+    settings = task_settings(args)
+    make_driver, max_drivers = make_driver_factory(args)
+    presets.register_image_task(settings, lambda episode_length: HostGoalEnv(make_driver, episode_length,
+                                                                             max_drivers=max_drivers))
+    task = presets.build_image_task(TASK_NAME, args)
+    if not task.env.settable:  # a robot: its evaluation episodes run on the exploration envs
+        config = task.learner_config
+        rounds = -(-config.num_eval_envs // config.num_envs)
+        task.learner_config = dataclasses.replace(config, eval_on_exploration_envs=True, overlap_evaluation=False,
+                                                  num_eval_envs=rounds * config.num_envs)
+    task.notes["external_env"] = {"env": args.env, "settable": task.env.settable,
+                                  "control_period_s": task.env.config.control_period_s}
+    if args.env == "gymnasium":
+        task.notes["external_env"]["gymnasium_id"] = args.gymnasium_id
+    return task
+
+
+def main(argv=None) -> dict:
+    task_parser = parser()
+    args = cli.parse_args(task_parser, argv)
+    if args.env is None:
+        task_parser.error(f"--env is required: one of {', '.join(ENVS)}")
+    argv_list = sys.argv[1:] if argv is None else list(argv)
+    if args.episode_length is None:
+        args.episode_length = 50 if args.env == "gymnasium" else 100
+    if args.env == "gymnasium" and not args.resume and "--alpha" not in argv_list:
+        args.alpha = [-1.0, 0.0]  # Pusher's alpha, as its other settings
+    cli.refuse_conv_vae_options_for_states(task_parser, args)
+    if getattr(args, "observation", "image") != "image":
+        task_parser.error("--observation state: an external env is seen through its frames only")
+    cli.require_at_least(task_parser, args, {"episode_length": 1, "robots": 1})
+    if args.env == "simulated-robot" and not args.resume:
+        args.num_envs = args.num_envs or 1
+        needed = len(args.alpha) * args.seeds * args.num_envs
+        if needed > args.robots:
+            task_parser.error(f"--robots {args.robots}: --alpha {len(args.alpha)} value(s) x --seeds {args.seeds} x "
+                              f"--num-envs {args.num_envs} = {needed} env slots, one robot each: train one alpha, "
+                              f"one seed and one env per robot")
+    methods.settle_alphas(task_parser, args, argv_list)
+    from experiments.runner import host_loop
+
+    return host_loop.main(build_task, args)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,347 @@
+"""Envs outside JAX (`envs_mjx.host`): the bridge's callbacks against the driver called directly,
+settable and stateful drivers, the fixed-rate loop's timing and dropped frames, Visual Door on
+MuJoCo's C simulator against MJX, and (slow) both external envs trained end to end."""
+
+import json
+import os
+import shutil
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from envs_mjx.host.bridge import HostGoalEnv
+from envs_mjx.host.control_loop import FixedRateLoop, TooManyDroppedFrames
+from envs_mjx.host.interface import FrameDropped, Observation, is_settable
+
+
+class CounterDriver:
+    """A numpy env: position [2] moved by the action; the frame draws the position's cell.
+    settable: get_state / set_state of its position (else a stateful driver)."""
+
+    observation_shape, observation_dtype = (4, 4, 3), np.uint8
+    action_size, sim_state_size = 2, 2
+    metric_names = ("distance", "steps_seen")
+    reset_free, control_period_s = False, None
+    made = 0
+
+    def __init__(self, settable=True, frame_shape=None):
+        CounterDriver.made += 1
+        self.position, self.steps = np.zeros(2), 0
+        if frame_shape is not None:
+            self.observation_shape = frame_shape
+        if not settable:
+            self.get_state = self.set_state = None
+
+    def observe(self):
+        frame = np.zeros((4, 4, 3), np.uint8)
+        cell = np.clip((self.position * 2 + 2).astype(int), 0, 3)
+        frame[cell[0], cell[1]] = 255
+        return Observation(frame=frame, sim_state=self.position.astype(np.float32))
+
+    def reset(self):
+        self.position = np.zeros(2)
+        return self.observe()
+
+    def begin_episode(self):
+        return self.reset()
+
+    def step(self, action):
+        self.position = self.position + 0.1 * np.asarray(action, np.float64)
+        self.steps += 1
+        return self.observe()
+
+    def metrics(self, sim_state, goal_sim_state):
+        return {"distance": float(np.linalg.norm(sim_state - goal_sim_state)), "steps_seen": float(self.steps)}
+
+    def goals(self, num_goals, seed):
+        states = np.random.default_rng(seed).uniform(-1, 1, (num_goals, 2)).astype(np.float32)
+        frames = np.zeros((num_goals, 4, 4, 3), np.uint8)
+        return states, frames
+
+    def get_state(self):
+        return self.position.copy()
+
+    def set_state(self, state):
+        self.position = np.asarray(state, np.float64).copy()
+
+    def close(self):
+        pass
+
+
+def _rollout(env, actions, num_envs=3):
+    """jit(vmap) reset then steps; returns the states after each step."""
+    state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), num_envs))
+    step = jax.jit(jax.vmap(env.step))
+    states = []
+    for action in actions:
+        state = step(state, jnp.asarray(action))
+        states.append(state)
+    return states
+
+
+def test_a_settable_driver_steps_as_a_pure_function_of_the_state_in_the_carry():
+    env = HostGoalEnv(CounterDriver, episode_length=5, goal_pool_size=4)
+    actions = np.random.default_rng(0).uniform(-1, 1, (4, 3, 2)).astype(np.float32)
+    states = _rollout(env, actions)
+    expected = np.cumsum(0.1 * actions.astype(np.float64), axis=0)  # [T, E, 2]
+    for t, state in enumerate(states):
+        np.testing.assert_allclose(np.asarray(state.sim_state), expected[t], rtol=0, atol=1e-6)
+        held = np.asarray(state.pipeline_state.state).view(np.float64).reshape(3, 2)
+        np.testing.assert_array_equal(held, np.float64(held))  # the driver's float64 state, word for word
+        np.testing.assert_allclose(held, expected[t], rtol=0, atol=1e-12)
+        assert np.asarray(state.step_count).tolist() == [t + 1] * 3
+    goal = np.asarray(states[-1].goal.sim_state)
+    np.testing.assert_allclose(np.asarray(states[-1].metrics["distance"]),
+                               np.linalg.norm(expected[-1].astype(np.float32) - goal, axis=-1), rtol=1e-6)
+    # The same state stepped again gives the same next state (a repeated evaluation, a resume).
+    again = jax.jit(jax.vmap(env.step))(states[1], jnp.asarray(actions[2]))
+    np.testing.assert_array_equal(np.asarray(again.pipeline_state.state), np.asarray(states[2].pipeline_state.state))
+
+
+def test_a_stateful_driver_gets_one_driver_per_env_slot_and_a_limit_is_said():
+    CounterDriver.made = 0
+    env = HostGoalEnv(lambda: CounterDriver(settable=False), episode_length=5, goal_pool_size=4)
+    assert not env.settable
+    actions = np.ones((3, 3, 2), np.float32) * np.array([1.0, 0.5, -1.0])[None, :, None]
+    states = _rollout(env, actions)
+    assert CounterDriver.made == 3  # the prototype serves the first slot
+    assert sorted(np.asarray(states[-1].pipeline_state.instance).tolist()) == [0, 1, 2]
+    np.testing.assert_allclose(np.asarray(states[-1].metrics["steps_seen"]), [3, 3, 3])
+    by_instance = np.asarray(states[-1].sim_state)[np.argsort(np.asarray(states[-1].pipeline_state.instance))]
+    assert len({tuple(np.round(row, 5)) for row in by_instance}) == 3  # three drivers, three positions
+    limited = HostGoalEnv(lambda: CounterDriver(settable=False), episode_length=5, goal_pool_size=4, max_drivers=1)
+    with pytest.raises(Exception, match="max_drivers=1"):
+        jax.block_until_ready(jax.jit(jax.vmap(limited.reset))(jax.random.split(jax.random.PRNGKey(0), 2)))
+    assert "max_drivers=1" in limited.failure and "reset" in limited.failure
+
+
+def test_a_driver_that_breaks_its_declared_shapes_is_refused_naming_the_field():
+    with pytest.raises(ValueError, match=r"goals\(4, 0\) gave states"):
+        class WrongGoals(CounterDriver):
+            def goals(self, num_goals, seed):
+                return np.zeros((num_goals, 3), np.float32), np.zeros((num_goals, 4, 4, 3), np.uint8)
+        HostGoalEnv(WrongGoals, episode_length=5, goal_pool_size=4)
+    env = HostGoalEnv(lambda: CounterDriver(frame_shape=(4, 4, 3)), episode_length=5, goal_pool_size=4)
+    env.prototype.observation_shape = (5, 5, 3)  # the driver now lies about its frames
+    env.observation_shape = (5, 5, 3)
+    with pytest.raises(Exception):
+        jax.block_until_ready(jax.jit(env.reset)(jax.random.PRNGKey(0)))
+    assert "Observation.frame is (4, 4, 3) uint8, declared (5, 5, 3)" in env.failure
+
+
+class FakeClock:
+    def __init__(self):
+        self.now, self.slept = 0.0, []
+
+    def __call__(self):
+        return self.now
+
+    def sleep(self, seconds):
+        self.slept.append(seconds)
+        self.now += seconds
+
+
+class FlakyDriver(CounterDriver):
+    def __init__(self, clock, work_s, drops=()):
+        super().__init__(settable=False)
+        self.clock, self.work_s, self.drops = clock, work_s, set(drops)
+        self.sent = []
+
+    def step(self, action):
+        self.sent.append(self.clock.now)  # when the loop sent this action
+        observation = super().step(action)
+        self.clock.now += self.work_s.get(self.steps, 0.01)
+        if self.steps in self.drops:
+            raise FrameDropped(f"camera timeout {self.steps}")
+        return observation
+
+
+def test_the_loop_keeps_its_period_counts_late_steps_and_holds_a_dropped_frame():
+    clock, said = FakeClock(), []
+    driver = FlakyDriver(clock, work_s={3: 0.35}, drops=(5,))
+    loop = FixedRateLoop(driver, period_s=0.1, clock=clock, sleep=clock.sleep, report=said.append)
+    assert not is_settable(FixedRateLoop(CounterDriver(), period_s=0.1))  # real time is never replayed
+    loop.begin_episode()
+    frames = [loop.step(np.ones(2)) for _ in range(7)]
+    periods = np.diff(driver.sent)
+    # 10 Hz held by sleeping, except after step 3's 350 ms: step 4 starts late, and is counted.
+    np.testing.assert_allclose(periods[[0, 1, 3, 4, 5]], 0.1, atol=1e-9)
+    assert periods[2] == pytest.approx(0.35, abs=1e-9)
+    metrics = loop.metrics(frames[-1].sim_state, np.zeros(2, np.float32))
+    assert metrics["late_steps"] == 1 and metrics["dropped_frames"] == 1
+    assert any(line.startswith("[control loop] step 4 started 250 ms late") for line in said)
+    assert frames[4] is frames[3]  # step 5's frame was dropped: step 4's is held
+    assert any("frame dropped" in line for line in said)
+    loop.begin_episode()  # a new episode: fresh counts, and training's pause is not late
+    clock.now += 30.0
+    loop.step(np.ones(2))
+    assert loop.metrics(frames[-1].sim_state, np.zeros(2, np.float32))["late_steps"] == 0
+
+
+def test_the_loop_stops_after_too_many_dropped_frames_in_a_row():
+    clock = FakeClock()
+    loop = FixedRateLoop(FlakyDriver(clock, {}, drops=(2, 3, 4)), period_s=0.1, max_consecutive_drops=2,
+                         clock=clock, sleep=clock.sleep, report=lambda line: None)
+    loop.reset()
+    loop.step(np.ones(2))
+    loop.step(np.ones(2))
+    loop.step(np.ones(2))
+    with pytest.raises(TooManyDroppedFrames, match="3 frames in a row"):
+        loop.step(np.ones(2))
+
+
+def test_mujoco_c_door_moves_the_hand_as_mjx_does_and_its_state_round_trips():
+    """Free space (the hand servo, substeps, integrator; the door untouched): MuJoCo's C engine
+    and MJX agree to 1e-6 m over 50 random steps (float32 rounding: ~6e-8 measured)."""
+    from envs_mjx.door import DoorConfig, DoorEnv
+    from envs_mjx.host.mujoco_scene import MuJoCoDoor
+
+    mjx_env = DoorEnv(DoorConfig(observation="sim_state", render_images=False))
+    c_door = MuJoCoDoor(render=False)
+    step = jax.jit(mjx_env.step)
+    state, observation = jax.jit(mjx_env.reset)(jax.random.PRNGKey(0)), c_door.reset()
+    rng = np.random.default_rng(1)
+    errors = []
+    for t in range(50):
+        action = np.array([rng.uniform(-1, 1), rng.uniform(-1, -0.2), rng.uniform(-1, 1)], np.float32)  # away from the door
+        if t == 20:
+            saved = c_door.get_state()
+        if t == 30:
+            at_30 = observation.sim_state.copy()
+        state, observation = step(state, jnp.asarray(action)), c_door.step(action)
+        errors.append(np.abs(np.asarray(state.sim_state) - observation.sim_state))
+    assert np.max(errors) < 1e-6
+    assert float(observation.sim_state[3]) == 0.0  # the door stayed shut
+    # set_state then the same actions: the same states, bit for bit.
+    rng = np.random.default_rng(1)
+    c_door.set_state(saved)
+    for t in range(50):
+        action = np.array([rng.uniform(-1, 1), rng.uniform(-1, -0.2), rng.uniform(-1, 1)], np.float32)
+        if t < 20:
+            continue
+        if t == 30:
+            np.testing.assert_array_equal(c_door.sim_state(), at_30)
+        c_door.step(action)
+    np.testing.assert_array_equal(c_door.sim_state(), observation.sim_state)
+
+
+def test_the_scripted_door_controller_opens_the_door_on_mujoco_c():
+    """Contacts work on the C engine: the hook pulls the handle bar (docs/scenes.md compares the
+    two engines' contact episodes)."""
+    from types import SimpleNamespace
+
+    from envs_mjx.door import scripted_door_action
+    from envs_mjx.host.mujoco_scene import MuJoCoDoor
+
+    c_door = MuJoCoDoor(render=False)
+    observation = c_door.reset()
+    goal = np.array([-0.05, 0.49, 0.15, 0.6], np.float32)
+    act = jax.jit(lambda s, g: scripted_door_action(SimpleNamespace(sim_state=s, goal=SimpleNamespace(sim_state=g))))
+    for _ in range(100):
+        observation = c_door.step(np.asarray(act(jnp.asarray(observation.sim_state), jnp.asarray(goal))))
+    assert abs(float(observation.sim_state[3]) - 0.6) < 0.05
+
+
+def _rows(folder):
+    with open(os.path.join(folder, "metrics.jsonl")) as f:
+        return [json.loads(line) for line in f]
+
+
+@pytest.mark.slow
+def test_skewfit_trains_on_mujoco_c_door_from_pixels_and_resumes_bit_identically(tmp_path):
+    from experiments import external
+
+    out = str(tmp_path / "run")
+    summary = external.main(["--env", "mujoco-door", "--preset", "quick", "--env-steps", "1000", "--out", out])
+    for name in ("metrics.jsonl", "summary.json", "learning_curve.png", "goal_samples.png", "reached_goals.png"):
+        assert os.path.exists(os.path.join(out, name)), name
+    assert os.listdir(os.path.join(out, "videos", "final")) and os.listdir(os.path.join(out, "tensorboard"))
+    assert summary["notes"]["external_env"] == {"env": "mujoco-door", "settable": True, "control_period_s": None}
+    rows = _rows(out)
+    assert {row["chunk"] for row in rows} == {0, 1, 2} and all("final_angle_difference" in row for row in rows)
+    # Resume from the checkpoint after chunk 1: the same rows, bit for bit.
+    again = str(tmp_path / "again")
+    shutil.copytree(out, again)
+    shutil.rmtree(os.path.join(again, "checkpoints", "2"))
+    external.main(["--resume", again])
+    assert _rows(again) == rows
+
+
+@pytest.mark.slow
+def test_a_robot_at_10_hz_with_latency_a_dropped_frame_and_a_fault_stops_clearly_and_resumes(tmp_path, capsys):
+    from experiments import external
+
+    out, fault_file = str(tmp_path / "robot"), str(tmp_path / "fault_seen")
+    flags = ["--env", "simulated-robot", "--preset", "quick", "--alpha", "-0.5", "--seeds", "1", "--num-envs", "1",
+             "--episode-length", "20", "--env-steps", "1000", "--video-every", "0", "--control-hz", "10",
+             "--robot-latency-ms", "30", "--robot-slow-steps", "45", "--robot-drop-frames", "60",
+             "--robot-fault-at", "700", "--robot-fault-file", fault_file, "--out", out]
+    with pytest.raises(SystemExit) as stopped:
+        external.main(flags)
+    message = str(stopped.value.code)
+    assert "the env stopped the run: RobotFault in the driver's step: simulated driver fault at driver step 700" \
+        in message
+    assert "the newest checkpoint (after 1 chunks" in message and f"--resume {out}" in message
+    printed = capsys.readouterr().out
+    assert "[control loop] step 46 started" in printed and "ms late" in printed
+    assert "[control loop] step 60: frame dropped" in printed
+    rows = _rows(out)
+    assert max(row["chunk"] for row in rows) == 1
+    exploration = [row for row in rows if row["chunk"] == 1][0]
+    assert exploration["train/exploration_final_step_period_s"] == pytest.approx(0.1, abs=0.02)
+    external.main(["--resume", out])
+    rows = _rows(out)
+    assert max(row["chunk"] for row in rows) == 2 and os.path.exists(os.path.join(out, "summary.json"))
+
+
+def test_fetch_push_through_gymnasium_is_settable_hides_its_goal_and_renders_placed_goals():
+    from envs_mjx.host.gymnasium_env import GymnasiumGoalEnv
+
+    env = GymnasiumGoalEnv("FetchPush-v4")
+    assert env.observation_shape == (48, 48, 3) and env.action_size == 4 and env.sim_state_size == 3
+    assert np.all(env.env.model.site_rgba[:, 3] == 0)  # Fetch's own goal marker is not drawn
+    start = env.reset()
+    saved = env.get_state()
+    first = env.step(np.array([1.0, 0.0, 0.0, 0.0]))
+    env.set_state(saved)
+    again = env.step(np.array([1.0, 0.0, 0.0, 0.0]))
+    np.testing.assert_array_equal(first.frame, again.frame)
+    np.testing.assert_array_equal(first.sim_state, again.sim_state)
+    assert not np.array_equal(first.frame, start.frame)  # the gripper moved in the picture
+    states, frames = env.goals(3, seed=4)
+    assert states.shape == (3, 3) and frames.shape == (3, 48, 48, 3)
+    assert len({tuple(np.round(s, 4)) for s in states}) == 3  # three goals, the object at each
+    np.testing.assert_array_equal(env.reset().frame, start.frame)  # every episode starts alike
+    assert env.metrics(states[0], states[0]) == {"goal_distance": 0.0, "success": 1.0}
+    env.close()
+
+
+@pytest.mark.slow
+def test_skewfit_and_rig_train_on_gymnasium_fetch_push_from_pixels(tmp_path):
+    from experiments import external
+
+    out = str(tmp_path / "fetch")
+    summary = external.main(["--env", "gymnasium", "--gymnasium-id", "FetchPush-v4", "--preset", "quick",
+                             "--seeds", "1", "--env-steps", "1000", "--video-every", "0", "--out", out])
+    rows = _rows(out)
+    assert sorted({row["alpha"] for row in rows}) == [-1.0, 0.0]
+    assert all(np.isfinite(row["final_goal_distance"]) for row in rows)
+    assert any("train/exploration_final_goal_distance" in row for row in rows)
+    assert summary["notes"]["external_env"]["gymnasium_id"] == "FetchPush-v4"
+    assert os.listdir(os.path.join(out, "videos", "final"))
+
+
+def test_the_external_command_refuses_what_it_cannot_run_before_any_work(tmp_path, capsys):
+    from experiments import external
+
+    with pytest.raises(SystemExit):
+        external.main(["--out", str(tmp_path / "a")])
+    assert "--env is required: one of mujoco-door, simulated-robot, gymnasium" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        external.main(["--env", "simulated-robot", "--seeds", "2", "--alpha", "-0.5", "--out", str(tmp_path / "b")])
+    assert "--robots 1: --alpha 1 value(s) x --seeds 2 x --num-envs 1 = 2 env slots" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        external.main(["--env", "mujoco-door", "--observation", "state", "--out", str(tmp_path / "c")])
+    assert "an external env is seen through its frames only" in capsys.readouterr().err
