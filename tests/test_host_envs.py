@@ -261,6 +261,14 @@ def test_skewfit_trains_on_mujoco_c_door_from_pixels_and_resumes_bit_identically
     assert summary["notes"]["external_env"] == {"env": "mujoco-door", "settable": True, "control_period_s": None}
     rows = _rows(out)
     assert {row["chunk"] for row in rows} == {0, 1, 2} and all("final_angle_difference" in row for row in rows)
+    # experiments.evaluate repeats the last evaluation from the exports (the simulator's state
+    # is in the snapshot) and runs fresh episodes.
+    from experiments import evaluate
+
+    result = evaluate.main([out])
+    assert result["comparison"]["agrees_with_the_run"], result["comparison"]
+    fresh = evaluate.main([out, "--episodes", "2"])
+    assert np.asarray(fresh["per_episode"]["final_angle_difference"]["0"]).shape == (2, 2)
     # Resume from the checkpoint after chunk 1: the same rows, bit for bit.
     again = str(tmp_path / "again")
     shutil.copytree(out, again)
@@ -345,3 +353,15 @@ def test_the_external_command_refuses_what_it_cannot_run_before_any_work(tmp_pat
     with pytest.raises(SystemExit):
         external.main(["--env", "mujoco-door", "--observation", "state", "--out", str(tmp_path / "c")])
     assert "an external env is seen through its frames only" in capsys.readouterr().err
+
+
+def test_the_release_protocol_evaluates_the_external_door_on_its_exploration_envs_as_door():
+    import argparse
+
+    from experiments import external
+    from experiments.runner import presets, protocol
+
+    for env, expected in (("mujoco-door", True), ("gymnasium", False)):
+        settings = external.task_settings(argparse.Namespace(env=env, episode_length=50))
+        config = presets.image_task_configs(settings, "quick", None, protocol.RELEASE)[0]
+        assert config.eval_on_exploration_envs is expected, env

@@ -35,13 +35,15 @@ class ImageTaskSettings:
     release_eval_episodes: int = 10
     release_eval_goals: str = "sample"  # "sample" from a presampled set, or "fresh" from the env
     release_eval_set_size: int = 1000
+    release_eval_on_exploration_envs: bool = False  # a reset-free task: the release evaluates on the exploration envs
 
 
 IMAGE_TASKS = {
     "door": ImageTaskSettings(
         name="door", episode_length=100, beta=20.0, latent_dim=16, alpha=-0.5, vae_schedule_number=1,
         goal_source="skewed_buffer", epochs=170, headline_metric="final_angle_difference",
-        release_eval_episodes=5, release_eval_goals="sample", release_eval_set_size=1000),
+        release_eval_episodes=5, release_eval_goals="sample", release_eval_set_size=1000,
+        release_eval_on_exploration_envs=True),
     "pusher": ImageTaskSettings(
         name="pusher", episode_length=50, beta=20.0, latent_dim=4, alpha=-1.0, vae_schedule_number=2,
         goal_source="prior", epochs=1000, headline_metric="final_puck_distance",
@@ -175,7 +177,7 @@ def image_task_configs(settings: ImageTaskSettings, preset: str, num_envs: int |
     config = dataclasses.replace(config, relabel_goal_source=protocol_settings.relabel_goals,
                                  rollout_goal_images=protocol_settings.rollout_goal_images)
     if protocol_settings.evaluation == "release":
-        on_exploration = settings.name == "door"  # reset-free: the release evaluates on the exploration env
+        on_exploration = settings.release_eval_on_exploration_envs
         episodes_per_eval = settings.release_eval_episodes
         if on_exploration:  # whole rounds of one episode per exploration env
             episodes_per_eval = int(math.ceil(episodes_per_eval / config.num_envs)) * config.num_envs
