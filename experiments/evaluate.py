@@ -131,20 +131,30 @@ def main(argv=None) -> dict:
 
 
 def evaluate(args: argparse.Namespace, saved: argparse.Namespace, stop) -> dict:
-    """The evaluation `main` runs (args: this module's arguments; saved: the run's args.json)."""
+    """The evaluation `main` runs (args: this module's arguments; saved: the run's args.json);
+    the task's env is closed at the end (an env outside JAX releases its drivers)."""
+    from experiments.runner import host_loop
+    from skewfit_jax import runtime
+
+    runtime.configure_jax(saved.matmul_precision)
+    task = importlib.import_module(f"experiments.{saved.task}").build_task(saved)
+    try:
+        return _evaluate_task(args, saved, stop, task)
+    finally:
+        host_loop.close_env(task)
+
+
+def _evaluate_task(args: argparse.Namespace, saved: argparse.Namespace, stop, task) -> dict:
     import shutil
 
     import jax
     import numpy as np
 
-    from experiments.runner import host_loop, plots, policy_export, videos
-    from experiments.runner.task import jsonable
-    from experiments.runner.run_folder import read_rows
     from envs_mjx.base import index_goal
-    from skewfit_jax import runtime
+    from experiments.runner import host_loop, plots, policy_export, videos
+    from experiments.runner.run_folder import read_rows
+    from experiments.runner.task import jsonable
 
-    runtime.configure_jax(saved.matmul_precision)
-    task = importlib.import_module(f"experiments.{saved.task}").build_task(saved)
     if args.goals == "grid" and not hasattr(task.env, "goal_grid"):
         raise SystemExit(f"--goals grid: the {saved.task} env has no goal grid (only the point-mass has one)")
     if args.video and not host_loop.observations_are_images(task.model):

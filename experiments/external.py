@@ -15,6 +15,8 @@
   simulated_robot`): no state access, stepped at --control-hz by `envs_mjx.host.control_loop.
   FixedRateLoop`, with the injected latency, slow steps, dropped frames and fault below. One
   robot (--robots): one alpha, one seed, one env, the evaluation on the exploration env.
+  A video re-runs evaluation episodes on the env, so a stateful env (a robot) records only the
+  final one unless --video-every says otherwise.
 
 How a driver of your own plugs in: implement `envs_mjx.host.interface.HostEnv` (numpy in,
 numpy out), wrap it in `FixedRateLoop` if it is real hardware, and hand a factory to
@@ -101,6 +103,8 @@ def build_task(args):
                                                                              max_drivers=max_drivers))
     task = presets.build_image_task(TASK_NAME, args)
     if not task.env.settable:  # a robot: its evaluation episodes run on the exploration envs
+        if args.video_every is None:  # a video re-runs evaluation episodes: on a robot, only the final one
+            args.video_every = 0
         config = task.learner_config
         rounds = -(-config.num_eval_envs // config.num_envs)
         task.learner_config = dataclasses.replace(config, eval_on_exploration_envs=True, overlap_evaluation=False,

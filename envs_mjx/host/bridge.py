@@ -250,9 +250,14 @@ class HostGoalEnv:
         return sim_states, frames.astype(self.observation_dtype)
 
     def _on_driver_thread(self, operation: str, fn: Callable):
-        """fn() on the driver thread; an exception is kept in `failure` and raised again."""
+        """fn() on the driver thread; an exception is kept in `failure` and raised again.
+        At interpreter exit (the thread pool already shut down) fn runs on the calling thread."""
         try:
-            return self._thread.submit(fn).result()
+            try:
+                future = self._thread.submit(fn)
+            except RuntimeError:  # cannot schedule new futures after interpreter shutdown
+                return fn()
+            return future.result()
         except Exception as error:
             if self.failure is None:
                 self.failure = f"{type(error).__name__} in the driver's {operation}: {error}"

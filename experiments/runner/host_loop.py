@@ -159,6 +159,14 @@ def run(task: Task, args, settings: dict, stop: StopSignals | None = None) -> di
     finally:
         stop.at_once(lambda name: f"stopped by {name}")
         leave_the_folder()
+        close_env(task)
+
+
+def close_env(task: Task) -> None:
+    """Release what an env outside JAX holds (its drivers, renderers); MJX envs hold nothing."""
+    close = getattr(task.env, "close", None)
+    if callable(close):
+        close()
 
 
 def env_failure(task: Task, out: str, error: Exception) -> None:
@@ -276,7 +284,8 @@ def _run(task: Task, args, settings: dict, stop: StopSignals, compile_log: runti
         say(f"evaluations: {config.num_eval_envs} episodes per run after each chunk, a program of their own"
             + (f" ({evaluation_note})" if evaluation_note else ""))
     if make_videos:
-        say(f"videos: {video_episodes} evaluation episodes per run every {video_every} evaluations and at the end "
+        when = f"every {video_every} evaluations and at the end" if video_every else "of the final evaluation only"
+        say(f"videos: {video_episodes} evaluation episodes per run {when} "
             f"({'MP4' if videos.mp4_available() else 'GIF: imageio-ffmpeg is not installed'}) in {out}/videos")
     else:
         say(f"videos: none (the observations are {task.model.observation_shape} states, not images)")
