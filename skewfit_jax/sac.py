@@ -55,6 +55,7 @@ from flax import struct
 from skewfit_jax._validate import check_bool, check_float, check_sizes
 
 LOG_2PI = math.log(2.0 * math.pi)
+NETWORK_PRECISIONS = ("highest", "float32", "high", "tensorfloat32", "default", "bfloat16")  # jax's names
 LOG_2 = math.log(2.0)
 
 Params = Any
@@ -78,6 +79,10 @@ class SACConfig:
       log_std_min, log_std_max: clamp of the policy's log-std, [−20, 2].
       soft_target_entropy: include −α·log π(a'|s') in the TD target (True; the
         release added it a week after the paper's code drop).
+      network_precision: the matmul precision of the policy's and the Q networks' layers
+        (acting and training), one of NETWORK_PRECISIONS; None (default): the process's
+        (`runtime.configure_jax`, "highest" in the experiments). "tensorfloat32" lets an
+        NVIDIA GPU run SAC alone in TF32; a CPU computes float32 whatever it says.
     """
 
     policy_hidden_sizes: tuple[int, ...] = (400, 300)
@@ -92,6 +97,7 @@ class SACConfig:
     log_std_min: float = -20.0
     log_std_max: float = 2.0
     soft_target_entropy: bool = True
+    network_precision: str | None = None
 
     def __post_init__(self):
         owner = "SACConfig"
@@ -105,6 +111,9 @@ class SACConfig:
             check_float(owner, name, getattr(self, name))
         check_float(owner, "log_std_max", self.log_std_max, self.log_std_min, low_open=True)
         check_bool(owner, "soft_target_entropy", self.soft_target_entropy)
+        if self.network_precision is not None and self.network_precision not in NETWORK_PRECISIONS:
+            raise ValueError(f"SACConfig.network_precision={self.network_precision!r}: allowed None or one of "
+                             f"{NETWORK_PRECISIONS}")
 
 
 # ------------------------------------------------------------------- state, batch
@@ -162,20 +171,21 @@ def _as_batch(batch) -> SACBatch:
 # ----------------------------------------------------------------------- networks
 
 
-def _hidden_dense(features: int, name: str | None = None) -> nn.Dense:
+def _hidden_dense(features: int, name: str | None = None, precision: str | None = None) -> nn.Dense:
     return nn.Dense(
         features,
         name=name,
+        precision=precision,
         kernel_init=nn.initializers.variance_scaling(1.0 / 3.0, "fan_in", "uniform"),
         bias_init=nn.initializers.constant(0.1),
     )
 
 
-def _output_dense(features: int, limit: float, name: str) -> nn.Dense:
+def _output_dense(features: int, limit: float, name: str, precision: str | None = None) -> nn.Dense:
     def uniform_init(key, shape, dtype=jnp.float32):
         return jax.random.uniform(key, shape, dtype, -limit, limit)
 
-    return nn.Dense(features, kernel_init=uniform_init, bias_init=uniform_init, name=name)
+    return nn.Dense(features, kernel_init=uniform_init, bias_init=uniform_init, name=name, precision=precision)
 
 
 class TanhGaussianPolicy(nn.Module):
@@ -185,14 +195,15 @@ class TanhGaussianPolicy(nn.Module):
     action_dim: int
     log_std_min: float
     log_std_max: float
+    precision: str | None = None
 
     @nn.compact
     def __call__(self, obs: jax.Array, goal: jax.Array) -> tuple[jax.Array, jax.Array]:
         hidden = jnp.concatenate([obs, goal], axis=-1)
         for width in self.hidden_sizes:
-            hidden = nn.relu(_hidden_dense(width)(hidden))
-        mean = _output_dense(self.action_dim, 1e-3, "mean")(hidden)
-        log_std = _output_dense(self.action_dim, 1e-3, "log_std")(hidden)
+            hidden = nn.relu(_hidden_dense(width, precision=self.precision)(hidden))
+        mean = _output_dense(self.action_dim, 1e-3, "mean", self.precision)(hidden)
+        log_std = _output_dense(self.action_dim, 1e-3, "log_std", self.precision)(hidden)
         return mean, jnp.clip(log_std, self.log_std_min, self.log_std_max)
 
 
@@ -200,13 +211,14 @@ class QNetwork(nn.Module):
     """(obs [..., O], goal [..., G], action [..., A]) -> one Q value [...]."""
 
     hidden_sizes: tuple[int, ...]
+    precision: str | None = None
 
     @nn.compact
     def __call__(self, obs: jax.Array, goal: jax.Array, action: jax.Array) -> jax.Array:
         hidden = jnp.concatenate([obs, goal, action], axis=-1)
         for layer, width in enumerate(self.hidden_sizes):
-            hidden = nn.relu(_hidden_dense(width, name=f"hidden{layer}")(hidden))
-        return _output_dense(1, 3e-3, "out")(hidden)[..., 0]
+            hidden = nn.relu(_hidden_dense(width, name=f"hidden{layer}", precision=self.precision)(hidden))
+        return _output_dense(1, 3e-3, "out", self.precision)(hidden)[..., 0]
 
 
 class TwinQNetwork(nn.Module):
@@ -219,22 +231,23 @@ class TwinQNetwork(nn.Module):
     """
 
     hidden_sizes: tuple[int, ...]
+    precision: str | None = None
 
     @nn.compact
     def __call__(self, obs: jax.Array, goal: jax.Array, action: jax.Array) -> jax.Array:
         twins = nn.vmap(QNetwork, variable_axes={"params": 0}, split_rngs={"params": True},
                         in_axes=None, out_axes=-1, axis_size=2)
-        return twins(self.hidden_sizes, name="twins")(obs, goal, action)
+        return twins(self.hidden_sizes, self.precision, name="twins")(obs, goal, action)
 
 
 def make_policy_network(config: SACConfig, action_dim: int) -> TanhGaussianPolicy:
     return TanhGaussianPolicy(
-        config.policy_hidden_sizes, action_dim, config.log_std_min, config.log_std_max
+        config.policy_hidden_sizes, action_dim, config.log_std_min, config.log_std_max, config.network_precision
     )
 
 
 def make_q_network(config: SACConfig) -> TwinQNetwork:
-    return TwinQNetwork(config.q_hidden_sizes)
+    return TwinQNetwork(config.q_hidden_sizes, config.network_precision)
 
 
 def _action_dim_of(policy_params: Params) -> int:

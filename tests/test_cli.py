@@ -10,12 +10,13 @@ from experiments.runner import cli, presets, protocol
 
 
 def test_choice_lists_agree_with_the_library():
-    from skewfit_jax import learner_config, runtime, skew, vae_conv
+    from skewfit_jax import learner_config, runtime, sac, skew, vae_conv
 
     assert cli.MATMUL_PRECISIONS == runtime.MATMUL_PRECISIONS
     assert cli.VAE_LOSSES == vae_conv.LOSS_CONVENTIONS
     assert cli.CONV_IMPLEMENTATIONS == vae_conv.CONV_IMPLEMENTATIONS
     assert cli.DENSITY_DTYPES == vae_conv.DENSITY_DTYPES
+    assert cli.SAC_PRECISIONS == sac.NETWORK_PRECISIONS
     assert protocol.DENSITY_ESTIMATORS == skew.DENSITY_ESTIMATORS
     assert protocol.DECODER_OUTPUTS == vae_conv.DECODER_OUTPUTS
     assert protocol.ROLLOUT_GOAL_IMAGES == learner_config.ROLLOUT_GOAL_IMAGES

@@ -492,3 +492,25 @@ def test_sac_learns_point_goal_reaching():
     print(f"final distance: learned {learned:.4f}, random {random:.4f}")
     assert random > 0.8, random
     assert learned < 0.5 * random and learned < 0.15, (learned, random)
+
+
+def test_the_networks_own_precision_reaches_every_matrix_product_and_none_keeps_the_process_one():
+    """SACConfig.network_precision sets the precision of every dot in the update (the HLO
+    says so; a CPU computes float32 whatever it says, so there the result is the same)."""
+    small = SACConfig(policy_hidden_sizes=(8,), q_hidden_sizes=(8,))
+    batch = (jnp.ones((4, 3)), jnp.zeros((4, 2)), jnp.ones((4, 3)), jnp.ones((4, 3)), jnp.ones(4))
+    results = {}
+    for precision, expected in ((None, "HIGHEST"), ("tensorfloat32", "HIGH"), ("default", "DEFAULT")):
+        config = dataclasses.replace(small, network_precision=precision)
+        state = init_sac(jax.random.PRNGKey(0), 3, 3, 2, config)
+        with jax.default_matmul_precision("highest"):
+            lowered = jax.jit(sac_update).lower(state, batch, jax.random.PRNGKey(1))
+            text = lowered.as_text()
+            results[precision] = jax.device_get(lowered.compile()(state, batch, jax.random.PRNGKey(1))[0].q_params)
+        seen = set(re.findall(r"precision = \[(\w+), \w+\]", text))
+        assert seen == {expected}, (precision, seen)
+    if jax.default_backend() == "cpu":
+        for precision in ("tensorfloat32", "default"):
+            jax.tree.map(np.testing.assert_array_equal, results[precision], results[None])
+    with pytest.raises(ValueError, match="network_precision='tf32'"):
+        SACConfig(network_precision="tf32")

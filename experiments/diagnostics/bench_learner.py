@@ -3,7 +3,7 @@
     python -m experiments.diagnostics.bench_learner --out DIR [--task door|pusher|pickup]
         [--seeds 1 8] [--alpha -0.5 [0]] [--chunks 3] [--num-envs 1] [--phases]
         [--matmul-precision highest] [--vae-conv-implementation matmul lax] [--density-dtype float32 bfloat16]
-        [--overlap-evaluation on off] [--trace]
+        [--overlap-evaluation on off] [--sac-matmul-precision process tensorfloat32] [--trace]
 
 The Door experiment's program (3 Skew-Fit + 3 RIG seeds, 5 envs each) is
 `--seeds 3 --alpha -0.5 0 --num-envs 5`.
@@ -27,7 +27,8 @@ rollout, sac, vae, refresh, density, evaluate; refresh and density are parts of 
 `--chunks` repeats each after a warm-up, to show where the chunk's time goes.
 `--vae-conv-implementation matmul lax` repeats everything for each conv implementation,
 `--density-dtype float32 bfloat16` for each density-pass dtype, `--overlap-evaluation on off`
-for each way of running the evaluation.
+for each way of running the evaluation, `--sac-matmul-precision process tensorfloat32` for the
+SAC networks at the process's precision and at their own.
 `--trace` profiles one more chunk (`experiments.diagnostics.trace_summary`): kernels summed by name.
 Writes DIR/bench_learner.json and prints one line per configuration (and phase).
 """
@@ -47,13 +48,16 @@ import jax.numpy as jnp
 from experiments.diagnostics import program_census, trace_summary
 from experiments.diagnostics.paper_task import TASKS, paper_task
 from skewfit_jax import learner, runtime, vae_conv
+from skewfit_jax import sac as sac_lib
 
 
 def bench_one(task_name: str, num_seeds: int, num_chunks: int, num_envs: int | None, alphas: list[float],
               full_buffer: bool = True, replay_capacity: int | None = None, phases: bool = False,
               conv_implementation: str = "matmul", trace_dir: str | None = None,
-              density_dtype: str = "float32", overlap_evaluation: bool = False) -> dict:
-    task = paper_task(task_name, num_envs, conv_implementation, density_dtype)
+              density_dtype: str = "float32", overlap_evaluation: bool = False,
+              sac_matmul_precision: str | None = None) -> dict:
+    task = paper_task(task_name, num_envs, conv_implementation, density_dtype,
+                      sac_matmul_precision=sac_matmul_precision)
     config = dataclasses.replace(task.learner_config, min_env_steps_before_training=0,
                                  vae_schedule=dataclasses.replace(task.learner_config.vae_schedule, mle_epochs=0),
                                  overlap_evaluation=overlap_evaluation)
@@ -108,7 +112,7 @@ def bench_one(task_name: str, num_seeds: int, num_chunks: int, num_envs: int | N
     num_runs = num_seeds * len(alphas)
     return {"task": task_name, "seeds": num_seeds, "alphas": alphas, "runs": num_runs, "num_envs": config.num_envs,
             "vae_conv_implementation": conv_implementation, "density_dtype": density_dtype,
-            "overlap_evaluation": overlap_evaluation,
+            "overlap_evaluation": overlap_evaluation, "sac_matmul_precision": sac_matmul_precision or "process",
             "env_steps_per_chunk_per_run": steps, "sac_updates_per_chunk_per_run": updates,
             "sac_batch_size": config.sac_batch_size, "vae_batches_per_chunk": config.vae_schedule.skew_batches,
             "replay_capacity": config.replay_capacity, "full_buffer": full_buffer, "compile_s": compile_s, "trace_and_lower_s": lower_s, "chunk_s": times, "program": program,
@@ -164,6 +168,10 @@ def main(argv=None) -> dict:
     parser.add_argument("--overlap-evaluation", nargs="+", default=["on"], choices=("on", "off"),
                         help="time each (same call): the evaluation inside the next chunk's rollout (on, default, "
                              "as the experiments run it) and/or after its chunk (off)")
+    parser.add_argument("--sac-matmul-precision", nargs="+", default=["process"],
+                        choices=("process",) + sac_lib.NETWORK_PRECISIONS,
+                        help="time each (same call): the SAC networks at the process's precision (default, "
+                             "--matmul-precision) and/or at their own, e.g. tensorfloat32")
     parser.add_argument("--trace", action="store_true",
                         help="also trace one more chunk with jax.profiler (DIR/trace_*/trace: Perfetto / TensorBoard) "
                              "and report its kernels' time summed by name")
@@ -175,18 +183,21 @@ def main(argv=None) -> dict:
     settings = runtime.configure_jax(args.matmul_precision)  # every S is a new shape: no cache hit
     os.makedirs(args.out, exist_ok=True)
     results = []
-    configurations = [(c, d, o, s) for c in args.vae_conv_implementation for d in args.density_dtype
-                      for o in args.overlap_evaluation for s in args.seeds]
-    for conv_implementation, density_dtype, overlap, num_seeds in configurations:
-        trace_dir = os.path.join(args.out, f"trace_{conv_implementation}_{density_dtype}_overlap_{overlap}_S{num_seeds}")
+    configurations = [(c, d, o, p, s) for c in args.vae_conv_implementation for d in args.density_dtype
+                      for o in args.overlap_evaluation for p in args.sac_matmul_precision for s in args.seeds]
+    for conv_implementation, density_dtype, overlap, sac_precision, num_seeds in configurations:
+        trace_dir = os.path.join(args.out, f"trace_{conv_implementation}_{density_dtype}_overlap_{overlap}_"
+                                           f"sac_{sac_precision}_S{num_seeds}")
         try:
             result = bench_one(args.task, num_seeds, args.chunks, args.num_envs, args.alpha,
                                not args.empty_buffer, args.replay_capacity, args.phases, conv_implementation,
-                               trace_dir if args.trace else None, density_dtype, overlap == "on")
+                               trace_dir if args.trace else None, density_dtype, overlap == "on",
+                               None if sac_precision == "process" else sac_precision)
         except ValueError as error:  # e.g. --overlap-evaluation on where the settings do not allow it
             parser.error(str(error))
         results.append(result)
         print(f"[bench_learner] {args.task} convs={conv_implementation} density={density_dtype} overlap={overlap} "
+              f"sac_precision={sac_precision} "
               f"alphas={args.alpha} S={num_seeds} "
               f"E={result['num_envs']}: compile {result['compile_s']:.1f}s (trace + lower {result['trace_and_lower_s']:.1f}s), chunk "
               f"{result['median_chunk_s']:.2f}s (median of {args.chunks}) -> {result['env_steps_per_s']:,.0f} env "

@@ -20,10 +20,11 @@ def task_module(name: str):
 
 
 def paper_task(task_name: str, num_envs: int | None, conv_implementation: str = "matmul",
-               density_dtype: str = "float32", method: str = "skewfit"):
+               density_dtype: str = "float32", method: str = "skewfit", sac_matmul_precision: str | None = None):
     """The task's `--preset paper --protocol paper` Task, as its command line builds it
-    (with `--method method`: experiments/runner/methods.py)."""
+    (with `--method method`: experiments/runner/methods.py; `--sac-matmul-precision`)."""
     args = argparse.Namespace(preset="paper", num_envs=num_envs, iterations_per_eval=None, seed=0, env_steps=None,
                               vae_loss="release_as_run", beta=None, vae_conv_implementation=conv_implementation,
-                              protocol="paper", density_dtype=density_dtype, method=method)
+                              protocol="paper", density_dtype=density_dtype, method=method,
+                              sac_matmul_precision=sac_matmul_precision)
     return task_module(task_name).build_task(args)

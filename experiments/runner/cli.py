@@ -16,6 +16,7 @@ MATMUL_PRECISIONS = ("highest", "high", "default", "float32", "tensorfloat32", "
 VAE_LOSSES = ("release_as_run", "per_pixel_mean", "gaussian_sum")  # skewfit_jax.vae_conv.LOSS_CONVENTIONS
 CONV_IMPLEMENTATIONS = ("matmul", "lax")  # skewfit_jax.vae_conv.CONV_IMPLEMENTATIONS
 DENSITY_DTYPES = ("float32", "bfloat16")  # skewfit_jax.vae_conv.DENSITY_DTYPES
+SAC_PRECISIONS = ("highest", "float32", "high", "tensorfloat32", "default", "bfloat16")  # sac.NETWORK_PRECISIONS
 
 
 OVERLAP_EVALUATION = ("auto", "on", "off")
@@ -89,6 +90,10 @@ def add_image_task_arguments(parser: argparse.ArgumentParser) -> argparse.Argume
                         help="matmul (default: strided slices + matrix products, skewfit_jax/conv_layers.py) or "
                              "lax (flax nn.Conv / nn.ConvTranspose: cuDNN grouped convs under the runs' vmap); "
                              "the same function and parameters")
+    parser.add_argument("--sac-matmul-precision", default=None, choices=SAC_PRECISIONS,
+                        help="the SAC networks' matmul precision alone (acting and training; default: "
+                             "--matmul-precision's): tensorfloat32 runs SAC in TF32 on an NVIDIA GPU and leaves the "
+                             "VAE, the density pass and the renderer in float32; a CPU computes float32 either way")
     parser.add_argument("--density-dtype", default="float32", choices=DENSITY_DTYPES,
                         help="the density pass's encoder and decoder arithmetic: float32 (default) or bfloat16 "
                              "(GPU tensor cores; log p̂ stays float32; `python -m "

@@ -236,6 +236,8 @@ def build_image_task(name: str, args):
         total_env_steps += args.pre_collection_steps - config.pre_collection_env_steps
         config = dataclasses.replace(config, pre_collection_env_steps=args.pre_collection_steps)
     config = override_learner_config(methods.apply(config, args), args)
+    if getattr(args, "sac_matmul_precision", None) is not None:
+        sac_config = dataclasses.replace(sac_config, network_precision=args.sac_matmul_precision)
     env = _make_env(name, config.episode_length, args)
     if observes_states(args):
         model, state_config = state_model(env, density)
