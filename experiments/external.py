@@ -18,10 +18,14 @@
   A video re-runs evaluation episodes on the env, so a stateful env (a robot) records only the
   final one unless --video-every says otherwise.
 
-How a driver of your own plugs in: implement `envs_mjx.host.interface.HostEnv` (numpy in,
-numpy out), wrap it in `FixedRateLoop` if it is real hardware, and hand a factory to
-`envs_mjx.host.bridge.HostGoalEnv` in a task like `build_task` below. Every option of
-`python -m experiments.door` applies (presets, protocols, methods, checkpoints, videos).
+--env driver --driver MODULE:FACTORY: your own driver (docs/external_envs.md), with Door's
+  settings, treated as a robot (one per --robots) unless it has get_state / set_state:
+
+    python -m experiments.external --env driver --driver my_robot:make_driver --preset quick \
+        --alpha -0.5 --seeds 1 --out runs/my_robot
+
+Every option of `python -m experiments.door` applies (presets, protocols, methods, checkpoints,
+videos).
 """
 
 from __future__ import annotations
@@ -32,7 +36,7 @@ import sys
 
 from experiments.runner import cli, methods
 
-ENVS = ("mujoco-door", "simulated-robot", "gymnasium")
+ENVS = ("mujoco-door", "simulated-robot", "gymnasium", "driver")
 TASK_NAME = "external"
 
 
@@ -41,6 +45,10 @@ def parser() -> argparse.ArgumentParser:
     result.add_argument("--env", choices=ENVS, help="the env outside JAX (module docstring); required")
     result.add_argument("--episode-length", type=int, default=None,
                         help="steps per episode (default: Door's 100; Gymnasium: 50, Fetch's)")
+    result.add_argument("--driver", default=None, metavar="MODULE:FACTORY",
+                        help="--env driver: your driver, `FACTORY()` -> an envs_mjx.host.interface.HostEnv imported "
+                             "from MODULE (run from the folder that holds it); one with a control_period_s runs in "
+                             "a FixedRateLoop at that period")
     result.add_argument("--gymnasium-id", default="FetchPush-v4",
                         help="--env gymnasium: the env id (default FetchPush-v4, from Gymnasium-Robotics)")
     robot = result.add_argument_group("simulated-robot")
@@ -63,6 +71,8 @@ def make_driver_factory(args):
     if args.env == "gymnasium":
         from envs_mjx.host.gymnasium_env import GymnasiumGoalEnv
         return (lambda: GymnasiumGoalEnv(args.gymnasium_id)), None
+    if args.env == "driver":
+        return driver_factory(args.driver), args.robots
     from envs_mjx.door import DoorConfig
 
     config = DoorConfig(episode_length=args.episode_length, draw_arm=bool(getattr(args, "door_arm", False)))
@@ -79,6 +89,27 @@ def make_driver_factory(args):
         return FixedRateLoop(robot, period_s=1.0 / args.control_hz, report=lambda line: print(line, flush=True))
 
     return make, args.robots
+
+
+def driver_factory(spec: str):
+    """() -> HostEnv for `--driver MODULE:FACTORY`: FACTORY's driver, in a `FixedRateLoop` at its
+    control_period_s when it has one."""
+    import importlib
+
+    module_name, _, name = spec.partition(":")
+    try:
+        factory = getattr(importlib.import_module(module_name), name)
+    except (ImportError, AttributeError, ValueError) as error:
+        raise ValueError(f"--driver {spec}: cannot load {name!r} from module {module_name!r} ({error})") from None
+
+    def make():
+        from envs_mjx.host.control_loop import FixedRateLoop
+
+        driver = factory()
+        period = getattr(driver, "control_period_s", None)
+        return driver if period is None else FixedRateLoop(driver, period, report=lambda line: print(line, flush=True))
+
+    return make
 
 
 def task_settings(args):
@@ -121,6 +152,10 @@ def main(argv=None) -> dict:
     args = cli.parse_args(task_parser, argv)
     if args.env is None:
         task_parser.error(f"--env is required: one of {', '.join(ENVS)}")
+    if (args.env == "driver") != (args.driver is not None):
+        task_parser.error("--env driver and --driver MODULE:FACTORY go together")
+    if args.driver is not None and ":" not in args.driver:
+        task_parser.error(f"--driver {args.driver}: need MODULE:FACTORY, e.g. my_robot:make_driver")
     argv_list = sys.argv[1:] if argv is None else list(argv)
     if args.episode_length is None:
         args.episode_length = 50 if args.env == "gymnasium" else 100
@@ -130,6 +165,8 @@ def main(argv=None) -> dict:
     if getattr(args, "observation", "image") != "image":
         task_parser.error("--observation state: an external env is seen through its frames only")
     cli.require_at_least(task_parser, args, {"episode_length": 1, "robots": 1})
+    if args.env == "driver" and not args.resume:
+        args.num_envs = args.num_envs or 1  # a robot; a stateful driver past --robots stops at its reset
     if args.env == "simulated-robot" and not args.resume:
         args.num_envs = args.num_envs or 1
         needed = len(args.alpha) * args.seeds * args.num_envs

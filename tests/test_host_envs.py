@@ -365,3 +365,24 @@ def test_the_release_protocol_evaluates_the_external_door_on_its_exploration_env
         settings = external.task_settings(argparse.Namespace(env=env, episode_length=50))
         config = presets.image_task_configs(settings, "quick", None, protocol.RELEASE)[0]
         assert config.eval_on_exploration_envs is expected, env
+
+
+def test_a_driver_of_your_own_loads_by_module_and_name_and_runs_at_its_control_period(tmp_path, capsys,
+                                                                                     monkeypatch):
+    from experiments import external
+
+    with pytest.raises(SystemExit):
+        external.main(["--env", "driver", "--out", str(tmp_path / "a")])
+    assert "--env driver and --driver MODULE:FACTORY go together" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        external.main(["--env", "driver", "--driver", "no_colon", "--out", str(tmp_path / "b")])
+    assert "need MODULE:FACTORY" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="cannot load 'missing' from module 'tests.test_host_envs'"):
+        external.driver_factory("tests.test_host_envs:missing")
+    (tmp_path / "my_robot.py").write_text(
+        "from tests.test_host_envs import CounterDriver\n\n\n"
+        "class Robot(CounterDriver):\n    control_period_s = 0.05\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    made = external.driver_factory("my_robot:Robot")()
+    assert isinstance(made, FixedRateLoop) and made.period_s == 0.05  # hardware: at its own rate
+    assert type(external.driver_factory("tests.test_host_envs:CounterDriver")()).__name__ == "CounterDriver"
