@@ -165,10 +165,9 @@ def main(argv=None) -> dict:
     if getattr(args, "observation", "image") != "image":
         task_parser.error("--observation state: an external env is seen through its frames only")
     cli.require_at_least(task_parser, args, {"episode_length": 1, "robots": 1})
-    if args.env == "driver" and not args.resume:
-        args.num_envs = args.num_envs or 1  # a robot; a stateful driver past --robots stops at its reset
+    if args.env in ("simulated-robot", "driver") and not args.resume:
+        args.num_envs = args.num_envs or 1  # a robot (a stateful driver past --robots stops at its reset)
     if args.env == "simulated-robot" and not args.resume:
-        args.num_envs = args.num_envs or 1
         needed = len(args.alpha) * args.seeds * args.num_envs
         if needed > args.robots:
             task_parser.error(f"--robots {args.robots}: --alpha {len(args.alpha)} value(s) x --seeds {args.seeds} x "

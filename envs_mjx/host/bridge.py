@@ -41,7 +41,7 @@ import numpy as np
 from flax import struct
 from jax.experimental import io_callback
 
-from envs_mjx.base import Goal, GoalEnvState
+from envs_mjx.base import Goal, GoalEnvState, goal_set_source
 from envs_mjx.host.interface import HostEnv, check_observation, is_settable
 
 
@@ -97,8 +97,7 @@ class HostGoalEnv:
                              f"(envs_mjx.host.interface)")
         self.prototype = prototype
         self.settable = is_settable(prototype)
-        self._drivers: dict[int, HostEnv] = {}
-        self._free_prototype = True  # a stateful run's first slot drives the prototype
+        self._drivers: dict[int, HostEnv] = {}  # stateful: slot -> driver (slot 0 drives the prototype)
         self.config = HostEnvConfig(episode_length=episode_length, control_period_s=prototype.control_period_s)
         self.observation_shape = tuple(int(n) for n in prototype.observation_shape)
         self.observation_dtype = np.dtype(prototype.observation_dtype)
@@ -111,7 +110,7 @@ class HostGoalEnv:
             state_words = self._on_driver_thread("get_state", lambda: _bits(prototype.get_state()).size)
         self._state_words = state_words
         sim_states, frames = self._goals(goal_pool_size, goal_pool_seed)
-        self._goal_pool = Goal(sim_state=jnp.asarray(sim_states), image=jnp.asarray(frames))
+        self._sample_goal = goal_set_source(Goal(sim_state=jnp.asarray(sim_states), image=jnp.asarray(frames)))
         atexit.register(self.close)
 
     # ----- GoalEnvProtocol ------------------------------------------------------------------
@@ -120,8 +119,7 @@ class HostGoalEnv:
         return self._action_size
 
     def sample_goal(self, rng: jax.Array) -> Goal:
-        index = jax.random.randint(rng, (), 0, self._goal_pool.sim_state.shape[0])
-        return jax.tree.map(lambda leaf: leaf[index], self._goal_pool)
+        return self._sample_goal(rng)
 
     def eval_goal_set(self, rng: jax.Array, num_goals: int) -> Goal:
         """The driver's goals [num_goals], seeded from rng (called outside jit)."""
@@ -226,11 +224,7 @@ class HostGoalEnv:
                 raise RuntimeError(f"the run needs more than max_drivers={self._max_drivers} env drivers: give it "
                                    f"one alpha, --seeds 1, --num-envs 1 and evaluation on the exploration env, "
                                    f"or more drivers")
-            if self._free_prototype:
-                self._free_prototype = False
-                driver = self.prototype
-            else:
-                driver = self._make_driver()
+            driver = self.prototype if instance == 0 else self._make_driver()
             self._drivers[instance] = driver
             return instance, driver
 

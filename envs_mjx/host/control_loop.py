@@ -56,6 +56,7 @@ class FixedRateLoop:
         self.control_period_s = self.period_s
         self.steps = 0  # over the loop's life
         self.total_late_steps = self.total_dropped_frames = 0
+        self._last: Observation | None = None  # the newest frame, held when one is dropped
         self._new_episode_counters()
         if is_settable(driver):  # a real-time loop is not a function of a state: never replayed
             self.get_state = self.set_state = None
@@ -65,7 +66,6 @@ class FixedRateLoop:
         self._late = self._dropped = self._consecutive_drops = 0
         self._period = 0.0
         self._said_late = False
-        self._last: Observation | None = getattr(self, "_last", None)
 
     # ----- HostEnv ----------------------------------------------------------------------
     def reset(self) -> Observation:
