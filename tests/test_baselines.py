@@ -164,10 +164,18 @@ def test_gan_counts_episodes_by_goal_and_its_discriminator_separates_good_from_b
     np.testing.assert_array_equal(counted.attempts, [2, 0, 0, 0, 1, 0])
     np.testing.assert_array_equal(counted.successes, [1, 0, 0, 0, 0, 0])
     labels = jnp.asarray([1.0, 1, 1, 0, 0, 0])
-    trained, _ = goal_gan.train_gan(state, config, labels, jnp.ones(6), jax.random.PRNGKey(1))
     _, discriminator = goal_gan._networks(config, LATENT_DIM)
-    scores = discriminator.apply(trained.discriminator, goals)[:, 0]
-    assert float(jnp.min(scores[:3])) > float(jnp.max(scores[3:])) + 0.5, scores
+    # The adversarial game amplifies rounding: the margin between the good goals' lowest score
+    # and the bad goals' highest is 0.4-1.3 over initialisations and XLA builds. Each of three
+    # trained discriminators must beat 0.25; untrained ones give -1.4 to 1.6.
+    starts = [state] + [goal_gan.init_goal_gan(jax.random.PRNGKey(k), config, goals, jnp.zeros((6, 2), jnp.float32))
+                        for k in (1, 2)]
+    trained_gans = [goal_gan.train_gan(start, config, labels, jnp.ones(6), jax.random.PRNGKey(k + 1))[0]
+                    for k, start in enumerate(starts)]
+    for init_key, trained in enumerate(trained_gans):
+        scores = discriminator.apply(trained.discriminator, goals)[:, 0]
+        assert float(jnp.min(scores[:3])) > float(jnp.max(scores[3:])) + 0.25, (init_key, scores)
+    trained = trained_gans[0]
     kept = goal_gan.keep_good_goals(trained, config, labels)
     assert int(kept.old_count) == 1  # three good goals within 0.3: the first joins, the others are too close
     decode = lambda z: jnp.zeros((z.shape[0], 2), jnp.float32)  # noqa: E731
