@@ -53,9 +53,10 @@ import optax
 from flax import struct
 
 from skewfit_jax._validate import check_bool, check_float, check_sizes
+from skewfit_jax.runtime import MATMUL_PRECISIONS
 
 LOG_2PI = math.log(2.0 * math.pi)
-NETWORK_PRECISIONS = ("highest", "float32", "high", "tensorfloat32", "default", "bfloat16")  # jax's names
+NETWORK_PRECISIONS = MATMUL_PRECISIONS  # the process-wide choices (runtime.configure_jax)
 LOG_2 = math.log(2.0)
 
 Params = Any

@@ -16,7 +16,7 @@ MATMUL_PRECISIONS = ("highest", "high", "default", "float32", "tensorfloat32", "
 VAE_LOSSES = ("release_as_run", "per_pixel_mean", "gaussian_sum")  # skewfit_jax.vae_conv.LOSS_CONVENTIONS
 CONV_IMPLEMENTATIONS = ("matmul", "lax")  # skewfit_jax.vae_conv.CONV_IMPLEMENTATIONS
 DENSITY_DTYPES = ("float32", "bfloat16")  # skewfit_jax.vae_conv.DENSITY_DTYPES
-SAC_PRECISIONS = ("highest", "float32", "high", "tensorfloat32", "default", "bfloat16")  # sac.NETWORK_PRECISIONS
+SAC_PRECISIONS = MATMUL_PRECISIONS  # skewfit_jax.sac.NETWORK_PRECISIONS
 
 
 OVERLAP_EVALUATION = ("auto", "on", "off")
