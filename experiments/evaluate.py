@@ -15,7 +15,8 @@ trained on a GPU evaluates on a CPU) and the task's settings from RUN_DIR/args.j
   (the release's Door protocol) have been seen to agree only to float rounding (1.3e-5 rad
   on the Door quick preset with `--protocol release`), so the differences are printed.
 - With --episodes N: N episodes per run from fresh envs, towards the first N goals of
-  the task's evaluation set (cycled) or, with --goals uniform, goals drawn from the
+  the task's evaluation set (cycled; fresh goals of its sampler where the run drew fresh
+  ones, as Pusher's release evaluation does) or, with --goals uniform, goals drawn from the
   task's goal space, or with --goals reach, goals only the hand has to reach (the object as
   a fresh env starts: Door's door closed; envs with `sample_reach_goal`), which tells
   whether a policy can reach at all when nothing else has to move.
@@ -199,6 +200,8 @@ def _evaluate_task(args: argparse.Namespace, saved: argparse.Namespace, stop, ta
         elif args.goals in ("uniform", "reach"):
             sampler = task.env.sample_goal if args.goals == "uniform" else task.env.sample_reach_goal
             goals = jax.vmap(sampler)(jax.random.split(goal_key, args.episodes))
+        elif task.eval_goal_sampler is not None:  # the run drew fresh goals (Pusher's release evaluation)
+            goals = jax.vmap(task.eval_goal_sampler)(jax.random.split(goal_key, args.episodes))
         else:
             goals = index_goal(task.eval_goals, np.arange(args.episodes) % task.eval_goals.image.shape[0])
         env_keys = jax.random.split(env_key, goals.image.shape[0])

@@ -1,6 +1,7 @@
 """Redraw the results figures from run folders, with the release's reference values.
 
     python -m experiments.plot_results docs/results [--smooth-epochs 25] [--out DIR]
+    python -m experiments.plot_results RUN_DIR [--out DIR]     # a run folder's own figures again
 
 Every sub-folder of the given directory that holds a `metrics.jsonl` (a run of
 `experiments.door`, `.pusher`, `.pickup`, or one copied there with `compact_run`) becomes
@@ -25,6 +26,13 @@ method's title, and where the folders of one task and protocol hold more than on
 exploration (Fig. 5): the sum over iterations of the episodes whose cube was lifted at some
 step, from the rows' `train/exploration_final_episode_pickup` (the fraction of an
 iteration's episodes) and the env steps between rows.
+Skew-Fit runs of one task on images in more than one folder (protocols, settings) are also
+drawn side by side, a panel each on one y scale: `<task>_side_by_side.png`.
+Given a run folder itself (metrics.jsonl and args.json: what `experiments.door` etc. write),
+it draws that run's figures again, as the run's end does (`experiments.runner.final_outputs`):
+learning_curve.png, eval_metrics.png, goal_samples.png, reached_goals.png and, on Pickup,
+exploration_pickups.png, into the folder or --out; a figure that fails is named and the
+others are drawn, exit status 3.
 A sub-folder written by `experiments.offline_vae` (offline_vae.json and prior_samples.npz:
 Fig. 8) is drawn again by that module's `redraw`.
 """
@@ -123,6 +131,59 @@ def curve_label(task: str, method: str, alpha: float, num_seeds: int) -> str:
     return f"{title}, {num_seeds} seeds"
 
 
+def draw_curves(ax, task: str, method: str, series: dict, band_alpha: float = 0.25) -> None:
+    """{alpha: (steps [T], values [S, T])} as mean ± std over seeds, in the method's colour
+    (`experiments.runner.plots.series_colour`: the same in every figure)."""
+    from experiments.runner.plots import series_colour
+
+    for alpha, (steps, values) in series.items():
+        mean, std = np.nanmean(values, axis=0), np.nanstd(values, axis=0)
+        colour = series_colour(method, alpha)
+        ax.plot(steps, mean, label=curve_label(task, method, alpha, values.shape[0]), color=colour)
+        ax.fill_between(steps, mean - std, mean + std, alpha=band_alpha, color=colour)
+
+
+def draw_reference(ax, task: str) -> None:
+    """The release's values read off its plots (SPEC §3), and its plateau band."""
+    reference = REFERENCES.get(task)
+    if reference:
+        xs, ys = zip(*reference["points"])
+        ax.plot(xs, ys, "k*", ms=8, label="release (Skew-Fit, read off its plots)")
+        if reference["band"]:
+            start, low, high = reference["band"]
+            ax.fill_between([start, ax.get_xlim()[1]], low, high, color="k", alpha=0.08, label="release plateau")
+
+
+def plot_side_by_side(task: str, folders: list[str], out_path: str, smooth_epochs: int = 0) -> dict:
+    """One panel per run folder of one task (Skew-Fit against RIG under each protocol or
+    setting), on one y scale: `<task>_side_by_side.png`. A panel is titled by its run.json's
+    "label" (else its protocol) and its card, date and commit; the release's values drawn in."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(folders), figsize=(4.6 * len(folders), 4.0), sharey=True, squeeze=False)
+    metric = None
+    for ax, folder in zip(axes[0], folders):
+        info = run_info(folder)
+        rows = read_rows(os.path.join(folder, "metrics.jsonl"))
+        metric = task_of(rows)[1]
+        draw_curves(ax, task, info.get("method", "skewfit"), curves(rows, metric, smooth_epochs))
+        draw_reference(ax, task)
+        label = info.get("label") or f"--protocol {info.get('protocol', 'paper')}"
+        where = ", ".join(str(info[k]) for k in ("card", "date", "commit") if info.get(k))
+        ax.set_title(f"{label}\n{where}", fontsize=8)
+        ax.set_xlabel("env steps")
+        ax.legend(fontsize=7)
+    axes[0, 0].set_ylabel(f"{metric} ({UNITS[task]})")
+    title = f"{task}: {metric}, Skew-Fit against RIG under each protocol"
+    fig.suptitle(title + (f", smoothed over {smooth_epochs} epochs" if smooth_epochs else ""), fontsize=10)
+    fig.tight_layout()
+    fig.savefig(out_path, dpi=110)
+    plt.close(fig)
+    return {"task": task, "metric": metric, "figure": out_path}
+
+
 def plot_run(folder: str, out_path: str, smooth_epochs: int = 0) -> dict:
     import matplotlib
     matplotlib.use("Agg")
@@ -132,17 +193,8 @@ def plot_run(folder: str, out_path: str, smooth_epochs: int = 0) -> dict:
     task, metric = task_of(rows)
     info = run_info(folder)
     fig, ax = plt.subplots(figsize=(6.2, 4.2))
-    for alpha, (steps, values) in curves(rows, metric, smooth_epochs).items():
-        mean, std = np.nanmean(values, axis=0), np.nanstd(values, axis=0)
-        ax.plot(steps, mean, label=curve_label(task, info.get("method", "skewfit"), alpha, values.shape[0]))
-        ax.fill_between(steps, mean - std, mean + std, alpha=0.25)
-    reference = REFERENCES.get(task)
-    if reference:
-        xs, ys = zip(*reference["points"])
-        ax.plot(xs, ys, "k*", ms=8, label="release (Skew-Fit, read off its plots)")
-        if reference["band"]:
-            start, low, high = reference["band"]
-            ax.fill_between([start, ax.get_xlim()[1]], low, high, color="k", alpha=0.08, label="release plateau")
+    draw_curves(ax, task, info.get("method", "skewfit"), curves(rows, metric, smooth_epochs))
+    draw_reference(ax, task)
     ax.set_xlabel("env steps")
     ax.set_ylabel(f"{metric} ({UNITS[task]})")
     title = f"{task}: {metric}" + (f" — {info['protocol']} protocol" if info.get("protocol") else "")
@@ -206,10 +258,7 @@ def plot_methods(task: str, protocol: str, folders: list[str], out_path: str, sm
             rows = read_rows(os.path.join(folder, "metrics.jsonl"))
             metric = task_of(rows)[1]
             series = curves(rows, metric, smooth_epochs)
-        for alpha, (steps, values) in series.items():
-            mean, std = np.nanmean(values, axis=0), np.nanstd(values, axis=0)
-            ax.plot(steps, mean, label=curve_label(task, info.get("method", "skewfit"), alpha, values.shape[0]))
-            ax.fill_between(steps, mean - std, mean + std, alpha=0.2)
+        draw_curves(ax, task, info.get("method", "skewfit"), series, band_alpha=0.2)
     ax.set_xlabel("env steps")
     if pickups:
         ax.set_ylabel("cumulative pickups during exploration")
@@ -236,6 +285,15 @@ def plot_comparisons(runs: list[tuple[str, str]], out: str, smooth_epochs: int =
         groups.setdefault((task, str(info.get("protocol", "paper"))), []).append(folder)
     drawn = []
     suffix = f"_smoothed{smooth_epochs}" if smooth_epochs else ""
+    skewfit_images: dict[str, list[str]] = {}  # Skew-Fit against RIG on images, per task
+    for folder, task in runs:
+        info = run_info(folder)
+        if info.get("method", "skewfit") == "skewfit" and info.get("observation", "image") == "image":
+            skewfit_images.setdefault(task, []).append(folder)
+    for task, folders in sorted(skewfit_images.items()):
+        if len(folders) > 1:
+            drawn.append(plot_side_by_side(task, sorted(folders),
+                                           os.path.join(out, f"{task}_side_by_side{suffix}.png"), smooth_epochs))
     for (task, protocol), folders in sorted(groups.items()):
         methods = {run_info(folder).get("method", "skewfit") for folder in folders}
         if len(methods) > 1:
@@ -303,12 +361,22 @@ def compact_run(run_dir: str, dest: str, info: dict) -> None:
 def main(argv=None) -> list[dict]:
     parser = argparse.ArgumentParser(prog="python -m experiments.plot_results", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter, allow_abbrev=False)
-    parser.add_argument("results", help="a directory of run folders (e.g. docs/results)")
+    parser.add_argument("results", help="a directory of run folders (e.g. docs/results), or one run folder")
     parser.add_argument("--out", default=None, help="where the figures go (default: the results directory)")
     parser.add_argument("--smooth-epochs", type=int, default=0, help="trailing mean over this many epochs (paper: 25)")
     args = parser.parse_args(argv)
     if not os.path.isdir(args.results):
         parser.error(f"results={args.results!r} is not a directory")
+    if all(os.path.isfile(os.path.join(args.results, name)) for name in ("metrics.jsonl", "args.json")):
+        from experiments.runner import final_outputs  # a run folder itself: its own figures again
+
+        if args.out:
+            os.makedirs(args.out, exist_ok=True)
+        failures = final_outputs.redraw_run_folder(args.results, args.out,
+                                                   say=lambda line: print(f"[plot_results] {line}", flush=True))
+        if failures:
+            raise SystemExit(final_outputs.EXIT_OUTPUTS_MISSING)
+        return [{"figure": os.path.join(args.out or args.results, name)} for name in ("learning_curve.png",)]
     if args.smooth_epochs < 0:
         parser.error(f"--smooth-epochs={args.smooth_epochs} must be >= 0")
     out = args.out or args.results
@@ -332,7 +400,7 @@ def main(argv=None) -> list[dict]:
                           "figure": offline_vae.redraw(folder, os.path.join(out, f"{name}.png"))})
             print(f"[plot_results] {name}: offline VAE (Fig. 8) -> {drawn[-1]['figure']}", flush=True)
     for figure in plot_comparisons(runs, out, args.smooth_epochs):
-        print(f"[plot_results] {figure['task']}: {figure['metric']} of every method -> {figure['figure']}", flush=True)
+        print(f"[plot_results] {figure['task']}: {figure['figure']}", flush=True)
         drawn.append(figure)
     if not drawn:
         parser.error(f"no run folder with a metrics.jsonl or an offline_vae.json in {args.results}")

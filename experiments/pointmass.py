@@ -103,7 +103,7 @@ def build_task(args):
 
     from envs_mjx import pointmass
     from envs_mjx.pointmass_env import PointMassConfig, PointMassEnv
-    from experiments.runner.task import Task, jsonable, override_learner_config
+    from experiments.runner.task import Task, final_goal_set_of, jsonable, override_learner_config
     from skewfit_jax import observation_models
     from skewfit_jax.eval_goals import make_eval_goal_set
 
@@ -111,11 +111,13 @@ def build_task(args):
     learner_config = override_learner_config(learner_config, args)
     env = PointMassEnv(PointMassConfig(episode_length=learner_config.episode_length))
     eval_goals = make_eval_goal_set(env, jax.random.PRNGKey(10_000 + args.seed), 200)
+    final_goal_set, final_goal_set_note = final_goal_set_of(env, args)
     return Task(
         name=TASK, env=env, model=observation_models.make_state_observation_model(model_config),
         learner_config=learner_config, sac_config=sac_config, eval_goals=eval_goals,
         total_env_steps=args.env_steps or total_env_steps, headline_metric="final_distance",
         plot_goal_samples=plot_goal_samples, buffer_metrics=buffer_state_entropy, num_goal_samples=1000,
+        final_goal_set=final_goal_set, final_goal_set_note=final_goal_set_note,
         notes={"max_state_entropy": pointmass.max_grid_entropy(),
                "model_config": jsonable(dataclasses.asdict(model_config)),
                "eval_goals": "200 uniform valid positions, cycled 50 per evaluation"},

@@ -46,3 +46,51 @@ def test_an_experiment_writes_every_output_a_user_opens(tmp_path):
     for name in ("learning_curve.png", "eval_metrics.png", "goal_samples.png"):
         with open(os.path.join(out, name), "rb") as f:
             assert f.read(8) == b"\x89PNG\r\n\x1a\n", name
+
+
+@pytest.mark.slow
+def test_a_release_run_whose_first_rows_have_no_evaluation_ends_with_every_output(tmp_path, monkeypatch, capsys):
+    """Door on states, `--protocol release` with two chunks of pre-collection (rows without an
+    evaluation, as the release's 10K steps leave at paper size) and the paper-size final goal
+    set: exit 0 and every output. Then `--resume` of the finished run, with one figure forced
+    to fail, writes the others again without training, names the missing one in its last
+    lines and exits 3."""
+    from experiments import door
+    from experiments.runner import final_outputs, plots
+
+    out = str(tmp_path / "run")
+    summary = door.main(["--preset", "quick", "--observation", "state", "--protocol", "release",
+                         "--pre-collection-steps", "1000", "--env-steps", "2000", "--seeds", "1",
+                         "--final-goals", "100", "--out", out])
+    with open(os.path.join(out, "metrics.jsonl")) as f:
+        rows = [json.loads(line) for line in f]
+    assert [r["evaluated"] for r in rows if r["alpha"] == 0.0] == [False, True, True, True]
+    assert not any(k.startswith("final_") for r in rows if not r["evaluated"] for k in r)
+    for name in ("learning_curve.png", "eval_metrics.png", "goal_samples.png"):
+        with open(os.path.join(out, name), "rb") as f:
+            assert f.read(8) == b"\x89PNG\r\n\x1a\n", name
+    whole = summary["final_goal_set"]
+    assert whole["episodes_per_run"] == 100 and set(whole["headline"]) == {"-0.5", "0"}
+    assert all(0.0 <= v["mean"] < 1.0 for v in whole["headline"].values())
+    assert "over the final goal set (100 goals per run)" in capsys.readouterr().out
+
+    for name in ("summary.json", "learning_curve.png", "eval_metrics.png", "goal_samples.png"):
+        os.remove(os.path.join(out, name))
+
+    def broken(*args, **kwargs):
+        raise ZeroDivisionError("forced")
+
+    monkeypatch.setattr(plots, "plot_eval_metrics", broken)
+    with pytest.raises(SystemExit) as stopped:
+        door.main(["--resume", out])
+    assert stopped.value.code == final_outputs.EXIT_OUTPUTS_MISSING
+    printed = capsys.readouterr().out
+    assert "all 4 chunks are done" in printed and " chunk 1/4 " not in printed
+    assert "eval_metrics.png (ZeroDivisionError: forced)" in printed.strip().splitlines()[-1]
+    assert not os.path.exists(os.path.join(out, "eval_metrics.png"))
+    for name in ("summary.json", "learning_curve.png", "goal_samples.png"):
+        assert os.path.isfile(os.path.join(out, name)), name
+    with open(os.path.join(out, "metrics.jsonl")) as f:
+        assert [json.loads(line) for line in f] == rows
+    with open(os.path.join(out, "summary.json")) as f:
+        assert json.load(f)["final_goal_set"]["headline"] == json.loads(json.dumps(whole["headline"]))

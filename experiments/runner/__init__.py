@@ -8,6 +8,8 @@
     host_loop.py        init or resume, compile, chunks, progress, checkpoints: the run of every RL experiment
     records.py          metrics.jsonl rows of a chunk, the checks on them (non-finite losses), summary.json
     run_folder.py       one writer at a time, rows written whole, signals that wait for a checkpoint
+    final_outputs.py    the end of a finished run: each derived output on its own, the final goal set,
+                        a run folder's figures drawn again (`python -m experiments.plot_results RUN_DIR`)
     plots.py            the figures every RL experiment writes into its run folder
     videos.py           videos of evaluation episodes: the goal image beside the frames the policy saw
     tensorboard_log.py  TensorBoard event files of a run folder (tensorboardX)

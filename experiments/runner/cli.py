@@ -56,6 +56,10 @@ def build_parser(task_name: str, description: str, default_alphas: list[float]) 
     p.add_argument("--video-episodes", type=int, default=2, metavar="K", help="evaluation episodes per video (2)")
     p.add_argument("--keep-exports", type=int, default=3, metavar="K",
                    help="policy + VAE exports kept in exports/ (one per evaluation, newest K; default 3)")
+    p.add_argument("--final-goals", type=int, default=None, metavar="N",
+                   help="after the last chunk, score every run once on each of N goals that --seed does not move, "
+                        "from fresh envs (summary.json final_goal_set and the last line; default 100, quick "
+                        "presets 20; 0: not)")
     p.add_argument("--devices", type=int, default=None, metavar="N",
                    help="shard the alpha x seed runs over the first N devices of this host (default: all "
                         "visible); the runs must split over them as a grid")
@@ -170,6 +174,8 @@ def parse_args(parser: argparse.ArgumentParser, argv=None) -> argparse.Namespace
         value = getattr(args, name)
         if value is not None and value < 1:
             parser.error(f"--{name.replace('_', '-')}={value} must be >= 1")
+    if getattr(args, "final_goals", None) is not None and args.final_goals < 0:
+        parser.error(f"--final-goals={args.final_goals} must be >= 0 (0: no final goal set)")
     if args.checkpoint_minutes is not None and not args.checkpoint_minutes > 0:
         parser.error(f"--checkpoint-minutes={args.checkpoint_minutes} must be > 0")
     if getattr(args, "pre_collection_steps", None) is not None and args.pre_collection_steps < 0:

@@ -41,7 +41,7 @@ from typing import Callable
 import jax
 import numpy as np
 
-from experiments.runner import plots, policy_export, videos
+from experiments.runner import final_outputs, plots, policy_export, videos
 from experiments.runner.records import check_finite, chunk_rows, format_evaluation, make_summary
 from experiments.runner.run_folder import (RunLock, StopSignals, Stopped, append_rows, read_rows, signal_name,
                                            write_json, write_rows)
@@ -108,6 +108,19 @@ def select_devices(requested: int | None, num_alphas: int, num_seeds: int) -> li
         hint = "" if requested is not None else " (--devices defaults to every visible device; pass --devices)"
         raise SystemExit(f"--{error}{hint}") from None
     return visible[:count]
+
+
+def refuse_pre_collection_misfit(pre_collection_env_steps: int, total_env_steps: int, steps_per_chunk: int) -> None:
+    """A pre-collection must end on a chunk boundary (else the first evaluated chunk mixes
+    collected and trained iterations, and no untrained evaluation exists) and before the
+    run's end (else no chunk is evaluated and the run has no result)."""
+    if pre_collection_env_steps % steps_per_chunk:
+        raise SystemExit(f"--pre-collection-steps={pre_collection_env_steps} must be a multiple of the env steps per "
+                         f"evaluation chunk ({steps_per_chunk}): the first evaluation would otherwise follow trained "
+                         "iterations and none would score the untrained policy")
+    if pre_collection_env_steps >= total_env_steps:
+        raise SystemExit(f"--pre-collection-steps={pre_collection_env_steps} leaves no evaluated chunk in a run of "
+                         f"{total_env_steps} env steps: pass --env-steps above it")
 
 
 def refuse_to_overwrite_a_run(out: str) -> None:
@@ -195,6 +208,7 @@ def _run(task: Task, args, settings: dict, stop: StopSignals, compile_log: runti
                          f"evaluation chunk ({steps_per_chunk} = {config.env_steps_per_iteration} per iteration × "
                          f"{config.iterations_per_evaluation} iterations)")
     num_chunks = task.total_env_steps // steps_per_chunk
+    refuse_pre_collection_misfit(config.pre_collection_env_steps, task.total_env_steps, steps_per_chunk)
     if not resuming:
         with open(os.path.join(out, "args.json"), "w") as f:
             json.dump(vars(args), f, indent=2)
@@ -258,7 +272,11 @@ def _run(task: Task, args, settings: dict, stop: StopSignals, compile_log: runti
 
     start_up("compiling")
     t_compile = time.perf_counter()
-    programs = runtime.compile_programs(learner.chunk_programs(trainer), carry)
+    if start_chunk < num_chunks:
+        programs = runtime.compile_programs(learner.chunk_programs(trainer), carry)
+    else:  # --resume of a finished run: nothing to train, only the final outputs to write
+        say(f"all {num_chunks} chunks are done: writing the final outputs again")
+        programs = {"train_chunk": None, "evaluate": None}
     evaluate = programs["evaluate"]
     # The untrained policy is evaluated at env step 0 (chunk 0), unless a pre-collection comes
     # first: its last chunk's evaluation (nothing trained yet) is the untrained one then.
@@ -432,36 +450,75 @@ def _run(task: Task, args, settings: dict, stop: StopSignals, compile_log: runti
                            buffer_bytes, trainer)
     summary_path = os.path.join(out, "summary.json")
     summary["compilations"] = compile_log.summary()
-    write_json(summary_path, summary)  # before the plots: results survive a plot error
-    samples = trainer.sample_goal_observations(carry, jax.random.PRNGKey(args.seed + 1), task.num_goal_samples)
-    np.save(os.path.join(out, "goal_samples.npy"), np.asarray(samples))
-    plots.plot_curves(out, task.name, task.headline_metric, rows, alphas)
-    task.plot_goal_samples(os.path.join(out, "goal_samples.png"), np.asarray(samples), alphas)
-    final_env_steps = rows[-1]["env_steps"] if rows else 0
-    if make_videos:
-        if last_snapshot is not None:
-            _, reached = write_evaluation_videos(trainer, last_snapshot[0], last_snapshot[1],
-                                                 os.path.join(out, "videos", "final"), video_episodes,
-                                                 task.headline_metric, writers, last_snapshot[2])
-            plots.save_reached_goals(os.path.join(out, "reached_goals.npz"), **reached,
-                                     metric_name=task.headline_metric, alphas=alphas, env_steps=last_snapshot[2])
-            plots.plot_reached_goals_file(os.path.join(out, "reached_goals.npz"), os.path.join(out, "reached_goals.png"))
-        for a in range(len(alphas)):
-            for s in range(num_seeds):
-                writers.image(a, s, "goal_samples", goal_grid(np.asarray(samples)[a, s]), final_env_steps)
+    write_json(summary_path, summary)  # the results first: every derived output below is written on its own
+    if last_snapshot is None and policy_export.has_exports(out):  # --resume of a finished run
+        snapshots, metadata, _ = policy_export.load_export(out, trainer, num_seeds)
+        last_snapshot = (snapshots, int(metadata["evaluation_index"]), int(metadata["env_steps"]))
+    failures = final_outputs.write_each(
+        _trainer_outputs(task, args, out, trainer, carry, alphas, num_seeds, last_snapshot, writers, summary,
+                         video_episodes, make_videos, rows), say)
+    failures += final_outputs.write_each(  # the figures of the files written just now
+        final_outputs.figure_outputs(out, task.name, task.headline_metric, rows, alphas,
+                                     getattr(args, "method", "skewfit") or "skewfit",
+                                     config.iterations_per_evaluation, task.plot_goal_samples), say)
     writers.close()
-    if any("train/exploration_final_episode_pickup" in row for row in rows):
-        plots.plot_exploration_pickups(os.path.join(out, "exploration_pickups.png"), rows, alphas,
-                                 config.iterations_per_evaluation)
     summary["compilations"] = compilations = compile_log.summary()  # the final videos' programs too
     write_json(summary_path, summary)
     print(f"{tag} compiled {compilations['programs']} programs in this process: tracing "
           f"{compilations['trace_s']:.1f}s, lowering {compilations['lower_s']:.1f}s, compiling "
           f"{compilations['compile_s']:.1f}s (summary.json: compilations)", flush=True)
+    whole_set = summary.get("final_goal_set")
     print(f"{tag} done: {task.headline_metric} at the last evaluation "
-          + ", ".join(f"α={k} {v['mean']:.4f}±{v['std']:.4f}" for k, v in summary["final_headline"].items())
+          + final_outputs.format_headline(summary["final_headline"])
+          + (f" | over the final goal set ({whole_set['episodes_per_run']} goals per run) "
+             + final_outputs.format_headline(whole_set["headline"]) if whole_set else "")
           + f" | wall {wall_seconds:.1f}s + compile {compile_seconds:.1f}s | wrote {out}", flush=True)
+    if failures:
+        print(f"{tag} {len(failures)} output(s) not written: " + "; ".join(failures)
+              + f" (metrics.jsonl, summary.json and the final checkpoint are complete; `python -m "
+              f"experiments.plot_results {out}` redraws the figures)", flush=True)
+        raise SystemExit(final_outputs.EXIT_OUTPUTS_MISSING)
     return summary
+
+
+def _trainer_outputs(task: Task, args, out: str, trainer, carry, alphas, num_seeds: int, last_snapshot, writers,
+                     summary: dict, video_episodes: int, make_videos: bool, rows: list[dict]) -> list:
+    """The final outputs that need the trained carry or the last evaluation's snapshot, as
+    (name, write) steps of `final_outputs.write_each` (module docstring)."""
+    samples_path = os.path.join(out, "goal_samples.npy")
+    final_env_steps = rows[-1]["env_steps"] if rows else 0
+
+    def goal_samples() -> None:
+        samples = trainer.sample_goal_observations(carry, jax.random.PRNGKey(args.seed + 1), task.num_goal_samples)
+        np.save(samples_path, np.asarray(samples))
+
+    def final_goal_set() -> None:
+        summary["final_goal_set"] = final_outputs.final_goal_set_evaluation(
+            trainer, last_snapshot[0], task.final_goal_set, task.headline_metric, alphas)
+        summary["final_goal_set"]["goals"] = task.final_goal_set_note
+        write_json(os.path.join(out, "summary.json"), summary)
+
+    def final_videos() -> None:
+        _, reached = write_evaluation_videos(trainer, last_snapshot[0], last_snapshot[1],
+                                             os.path.join(out, "videos", "final"), video_episodes,
+                                             task.headline_metric, writers, last_snapshot[2])
+        plots.save_reached_goals(os.path.join(out, "reached_goals.npz"), **reached,
+                                 metric_name=task.headline_metric, alphas=alphas, env_steps=last_snapshot[2])
+
+    def goal_sample_images() -> None:
+        samples = np.load(samples_path)
+        for a in range(len(alphas)):
+            for s in range(num_seeds):
+                writers.image(a, s, "goal_samples", goal_grid(samples[a, s]), final_env_steps)
+
+    steps = [("goal_samples.npy", goal_samples)]
+    if task.final_goal_set is not None and last_snapshot is not None:
+        steps.append(("the final goal set's evaluation (summary.json final_goal_set)", final_goal_set))
+    if make_videos and last_snapshot is not None:
+        steps.append(("videos/final and reached_goals.npz", final_videos))
+    if make_videos:
+        steps.append(("TensorBoard goal-sample images", goal_sample_images))
+    return steps
 
 
 def main(build_task: Callable[[argparse.Namespace], Task], args: argparse.Namespace) -> dict:

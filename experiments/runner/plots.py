@@ -18,47 +18,94 @@ import warnings
 import numpy as np
 
 
+# One colour per method in every figure (the run's own and `experiments.plot_results`):
+# Skew-Fit blue (darker for a stronger skew), RIG orange, each comparison method its own.
+METHOD_COLOURS = {"rig": "tab:orange", "her": "tab:green", "count": "tab:red", "icm": "tab:purple",
+                  "discern-g": "tab:brown", "discern": "tab:pink", "autogoal-gan": "tab:olive"}
+
+
+def series_colour(method: str, alpha: float):
+    """The colour of one curve: `method` as `--method` spells it (skewfit trains Skew-Fit at
+    alpha < 0 and RIG at alpha = 0), alpha in [-1, 0]."""
+    if method == "skewfit" and alpha != 0.0:
+        import matplotlib
+
+        return matplotlib.colormaps["Blues"](0.55 + 0.4 * min(1.0, abs(float(alpha))))
+    if method == "skewfit":
+        return METHOD_COLOURS["rig"]
+    if method not in METHOD_COLOURS:
+        raise ValueError(f"method={method!r} has no colour; known: skewfit, {', '.join(METHOD_COLOURS)}")
+    return METHOD_COLOURS[method]
+
+
 def alpha_label(alpha: float) -> str:
     return "RIG / MLE (α=0)" if alpha == 0.0 else f"Skew-Fit (α={alpha:g})"
 
 
-def plot_curves(out: str, task_name: str, headline_metric: str, rows: list[dict], alphas) -> None:
+def evaluation_metric_names(rows: list[dict]) -> list[str]:
+    """The evaluation metrics (final_*, buffer_*) that any row holds, sorted: pre-collection
+    rows hold none, and a metric may be missing from some rows."""
+    return sorted({k for row in rows for k in row if k.startswith("final_") or k.startswith("buffer_")})
+
+
+def _draw_metric(ax, rows: list[dict], name: str, alphas, method: str) -> None:
+    """mean ± std over seeds of `name` against env steps, a line per alpha (rows without it skipped)."""
+    for alpha in alphas:
+        mine = [r for r in rows if r["alpha"] == alpha and r.get(name) is not None]
+        steps = sorted({r["env_steps"] for r in mine})
+        if not steps:
+            continue
+        by_step = [np.array([r[name] for r in mine if r["env_steps"] == s], np.float64) for s in steps]
+        mean = np.array([values.mean() for values in by_step])
+        std = np.array([values.std() for values in by_step])
+        colour = series_colour(method, alpha)
+        ax.plot(steps, mean, label=alpha_label(alpha) if method == "skewfit" else f"{method} (α={alpha:g})",
+                color=colour)
+        ax.fill_between(steps, mean - std, mean + std, alpha=0.25, color=colour)
+    ax.set_xlabel("env steps")
+    ax.set_ylabel(name)
+
+
+def plot_learning_curve(path: str, task_name: str, headline_metric: str, rows: list[dict], alphas,
+                        method: str = "skewfit") -> str:
+    """The headline metric against env steps (mean ± std over seeds, a line per alpha)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    names = sorted(k for k in rows[0] if k.startswith("final_") or k.startswith("buffer_"))
-
-    def draw(ax, name):
-        for alpha in alphas:
-            mine = [r for r in rows if r["alpha"] == alpha and r.get(name) is not None]
-            steps = sorted({r["env_steps"] for r in mine})
-            values = np.array([[r[name] for r in mine if r["env_steps"] == s] for s in steps], np.float64)
-            mean, std = values.mean(1), values.std(1)
-            ax.plot(steps, mean, label=alpha_label(alpha))
-            ax.fill_between(steps, mean - std, mean + std, alpha=0.25)
-        ax.set_xlabel("env steps")
-        ax.set_ylabel(name)
-
+    if not any(row.get(headline_metric) is not None for row in rows):
+        raise ValueError(f"no row holds {headline_metric} (no evaluation was recorded)")
     fig, ax = plt.subplots(figsize=(5.5, 4))
-    draw(ax, headline_metric)
+    _draw_metric(ax, rows, headline_metric, alphas, method)
     ax.set_title(f"{task_name}: {headline_metric}\n(mean ± std over seeds)", fontsize=10)
     ax.legend()
     fig.tight_layout()
-    fig.savefig(os.path.join(out, "learning_curve.png"), dpi=120)
+    fig.savefig(path, dpi=120)
     plt.close(fig)
+    return path
 
+
+def plot_eval_metrics(path: str, rows: list[dict], alphas, method: str = "skewfit") -> str:
+    """Every evaluation metric any row holds, a panel each (same layout as the learning curve)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = evaluation_metric_names(rows)
+    if not names:
+        raise ValueError("no row holds an evaluation metric (final_* or buffer_*)")
     cols = min(3, len(names))
     rows_n = math.ceil(len(names) / cols)
     fig, axes = plt.subplots(rows_n, cols, figsize=(4.5 * cols, 3.4 * rows_n), squeeze=False)
     for ax, name in zip(axes.flat, names):
-        draw(ax, name)
+        _draw_metric(ax, rows, name, alphas, method)
     for ax in list(axes.flat)[len(names):]:
         ax.axis("off")
     axes.flat[0].legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(os.path.join(out, "eval_metrics.png"), dpi=110)
+    fig.savefig(path, dpi=110)
     plt.close(fig)
+    return path
 
 
 def cumulative_exploration_pickups(rows: list[dict], alpha: float, iterations_per_chunk: int):
@@ -73,7 +120,8 @@ def cumulative_exploration_pickups(rows: list[dict], alpha: float, iterations_pe
     return np.array(steps), np.cumsum(per_chunk, axis=1)
 
 
-def plot_exploration_pickups(path: str, rows: list[dict], alphas, iterations_per_chunk: int) -> None:
+def plot_exploration_pickups(path: str, rows: list[dict], alphas, iterations_per_chunk: int,
+                             method: str = "skewfit") -> str:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -81,9 +129,12 @@ def plot_exploration_pickups(path: str, rows: list[dict], alphas, iterations_per
     fig, ax = plt.subplots(figsize=(5.5, 4))
     for alpha in alphas:
         steps, pickups = cumulative_exploration_pickups(rows, alpha, iterations_per_chunk)
+        if not steps.size:
+            continue
         mean, std = pickups.mean(0), pickups.std(0)
-        ax.plot(steps, mean, label=alpha_label(alpha))
-        ax.fill_between(steps, mean - std, mean + std, alpha=0.25)
+        colour = series_colour(method, alpha)
+        ax.plot(steps, mean, label=alpha_label(alpha), color=colour)
+        ax.fill_between(steps, mean - std, mean + std, alpha=0.25, color=colour)
     ax.set_xlabel("env steps")
     ax.set_ylabel("cumulative pickups during exploration")
     ax.set_title("exploration episodes with the object lifted (paper Fig. 5)\n(mean ± std over seeds)", fontsize=10)
@@ -91,6 +142,7 @@ def plot_exploration_pickups(path: str, rows: list[dict], alphas, iterations_per
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+    return path
 
 
 def plot_image_goal_samples(path: str, samples: np.ndarray, alphas) -> None:

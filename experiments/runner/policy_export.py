@@ -35,6 +35,12 @@ def export_bytes(snapshots) -> int:
                if hasattr(leaf, "dtype") and not jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key))
 
 
+def has_exports(run_dir: str) -> bool:
+    """Whether the run folder holds at least one export."""
+    directory = export_dir(run_dir)
+    return os.path.isdir(directory) and bool(checkpoint.all_steps(directory))
+
+
 def save_export(run_dir: str, chunk: int, snapshots, metadata: dict, keep: int) -> None:
     checkpoint.save_checkpoint(export_dir(run_dir), chunk, snapshots, {**metadata, "chunk": chunk}, keep=keep)
 

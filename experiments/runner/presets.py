@@ -224,7 +224,7 @@ def build_image_task(name: str, args):
     import jax
 
     from experiments.runner import protocol as protocol_lib
-    from experiments.runner.task import Task, jsonable, override_learner_config
+    from experiments.runner.task import Task, final_goal_set_of, jsonable, override_learner_config
     from experiments.runner.plots import plot_image_goal_samples, plot_state_goal_samples
     from skewfit_jax.eval_goals import make_eval_goal_set
 
@@ -266,11 +266,15 @@ def build_image_task(name: str, args):
         eval_set_size = FIXED_EVAL_SET_SIZE
         eval_note = f"{eval_set_size} goals from the env's evaluation sampler, cycled {config.num_eval_envs} per evaluation"
     eval_goals = make_eval_goal_set(env, jax.random.PRNGKey(10_000 + args.seed), eval_set_size)
+    from envs_mjx.host.bridge import HostGoalEnv
+
+    final_goal_set, final_goal_set_note = final_goal_set_of(env, args, env_outside_jax=isinstance(env, HostGoalEnv))
     return Task(
         name=settings.name, env=env, model=model, learner_config=config, sac_config=sac_config,
         eval_goals=eval_goals, total_env_steps=args.env_steps or total_env_steps,
         headline_metric=settings.headline_metric, plot_goal_samples=plot_goal_samples,
-        eval_goal_sampler=eval_goal_sampler, **task_options,
+        eval_goal_sampler=eval_goal_sampler, final_goal_set=final_goal_set,
+        final_goal_set_note=final_goal_set_note, **task_options,
         protocol={**protocol_lib.as_record(protocol_settings, args),
                   "pre_collection_steps": config.pre_collection_env_steps},
         notes={"paper_settings": jsonable(settings), "method": methods.record(args), **model_notes,

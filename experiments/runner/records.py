@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from experiments.runner.plots import evaluation_metric_names
 from experiments.runner.task import Task, jsonable
 
 
@@ -41,17 +42,26 @@ def format_evaluation(evaluation: dict, name: str, alphas) -> str:
 
 def make_summary(task: Task, args, rows, alphas, num_seeds, wall_seconds, compile_seconds, settings, buffer_bytes,
                  trainer) -> dict:
-    last_chunk = max(row["chunk"] for row in rows if row.get("evaluated", True))
+    evaluated = [row for row in rows if row.get("evaluated", True)]
+    if not evaluated:
+        raise ValueError("no chunk of this run was evaluated (a pre-collection as long as the run?)")
+    last_chunk = max(row["chunk"] for row in evaluated)
     final = [row for row in rows if row["chunk"] == last_chunk]
-    eval_names = sorted(k for k in final[0] if k.startswith("final_") or k.startswith("buffer_"))
+    eval_names = evaluation_metric_names(final)
     per_run = {}
     for row in final:
-        per_run.setdefault(f"{row['alpha']:g}", {})[str(row["seed"])] = {k: row[k] for k in eval_names}
+        per_run.setdefault(f"{row['alpha']:g}", {})[str(row["seed"])] = {k: row.get(k) for k in eval_names}
+
+    def values_of(chosen: list[dict], alpha: float) -> np.ndarray:
+        """The headline of the chosen rows of one alpha ([S] float64; NaN, stored as None, kept as NaN)."""
+        return np.array([np.nan if row.get(task.headline_metric) is None else row[task.headline_metric]
+                         for row in chosen if row["alpha"] == alpha], np.float64)
+
     headline = {}
     for alpha in alphas:
-        values = np.array([row[task.headline_metric] for row in final if row["alpha"] == alpha], np.float64)
+        values = values_of(final, alpha)
         headline[f"{alpha:g}"] = {"mean": float(values.mean()), "std": float(values.std()), "per_seed": values.tolist()}
-    first_evaluated = min(row["chunk"] for row in rows if row.get("evaluated", True))
+    first_evaluated = min(row["chunk"] for row in evaluated)
     untrained = [row for row in rows if row["chunk"] == first_evaluated]
     return {
         "task": task.name,
@@ -59,9 +69,7 @@ def make_summary(task: Task, args, rows, alphas, num_seeds, wall_seconds, compil
         "headline_metric": task.headline_metric,
         "env_steps_per_run": final[0]["env_steps"],
         "final_headline": headline,
-        "untrained_headline": {f"{alpha:g}": float(np.mean([r[task.headline_metric] for r in untrained
-                                                            if r["alpha"] == alpha])) for alpha in alphas}
-        if untrained else None,
+        "untrained_headline": {f"{alpha:g}": float(values_of(untrained, alpha).mean()) for alpha in alphas},
         "final_metrics": per_run,
         "alphas": alphas,
         "seeds": num_seeds,

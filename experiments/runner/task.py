@@ -23,7 +23,9 @@ from skewfit_jax.sac import SACConfig
 @dataclasses.dataclass
 class Task:
     """What a task module provides. total_env_steps: per run; a multiple of the env steps
-    of one chunk. headline_metric: an evaluation metric name (e.g. "final_puck_distance")."""
+    of one chunk. headline_metric: an evaluation metric name (e.g. "final_puck_distance").
+    final_goal_set: goals that --seed does not move, each scored once per run from fresh envs
+    after the last chunk (`final_outputs.final_goal_set_evaluation`), its note saying which."""
 
     name: str
     env: Any
@@ -37,8 +39,38 @@ class Task:
     buffer_metrics: Callable | None = None
     eval_goal_sampler: Callable | None = None
     num_goal_samples: int = 16
+    final_goal_set: Any = None  # Goal leaves [n, ...]: every goal scored once per run at the end (None: not)
+    final_goal_set_note: str = ""
     protocol: dict | None = None
     notes: dict = dataclasses.field(default_factory=dict)
+
+
+FINAL_GOALS = {"paper": 100, "quick": 20}  # --final-goals' default per preset
+
+
+def final_goal_set_of(env, args, env_outside_jax: bool = False):
+    """(goals [n] or None, note) of `Task.final_goal_set`: --final-goals N (default
+    FINAL_GOALS[preset]; 0: none) goals of the env's evaluation sampler, drawn with the key
+    `final_outputs.FINAL_GOAL_SET_KEY`, the same whatever --seed is. An env outside JAX has
+    none by default (its drivers are a fixed number of slots) and refuses N > 0."""
+    import jax
+
+    from experiments.runner.final_outputs import FINAL_GOAL_SET_KEY
+    from skewfit_jax.eval_goals import make_eval_goal_set
+
+    requested = getattr(args, "final_goals", None)
+    count = (0 if env_outside_jax else FINAL_GOALS[args.preset]) if requested is None else requested
+    if count < 0:
+        raise ValueError(f"--final-goals={count} must be >= 0 (0: no final goal set)")
+    if env_outside_jax and count:
+        raise ValueError(f"--final-goals={count}: an env outside JAX runs a fixed number of driver slots, not "
+                         "fresh envs per goal; leave it out (python -m experiments.evaluate RUN_DIR --episodes N "
+                         "runs fresh episodes after the run)")
+    if count == 0:
+        return None, ""
+    goals = make_eval_goal_set(env, jax.random.PRNGKey(FINAL_GOAL_SET_KEY), count)
+    return goals, (f"{count} goals of the env's evaluation sampler (key {FINAL_GOAL_SET_KEY}, the same for every "
+                   "--seed), one episode each per run from fresh envs, deterministic policy")
 
 
 def checkpoint_every_of(args) -> int | None:

@@ -1,0 +1,163 @@
+"""The end of a run: every derived output is written from the row shapes the commands really
+produce, and one that fails is named while the others are still written."""
+
+import os
+import types
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from experiments import plot_results
+from experiments.runner import final_outputs, host_loop, plots, presets, records
+
+PNG = b"\x89PNG\r\n\x1a\n"
+METHOD_TRAIN_METRICS = {  # what each --method adds to the rows (skewfit_jax/learner/baselines.py)
+    "skewfit": (), "rig": (), "her": (), "count": ("train/sac_exploration_bonus",),
+    "icm": ("train/sac_exploration_bonus", "train/icm_forward_loss"), "discern-g": ("train/discern_reward",),
+    "discern": ("train/discern_reward",), "autogoal-gan": ("train/gan_discriminator_loss",),
+}
+
+
+@st.composite
+def run_rows(draw):
+    """metrics.jsonl rows as the host loop writes them: `pre` pre-collection chunks without
+    evaluation, then chunks evaluated every `every`-th time (the rest without), one row per
+    alpha and seed; a buffer metric missing from some rows; the method's train metrics; the
+    pickup metric on Pickup; NaN stored as None (`task.jsonable`)."""
+    alphas = draw(st.sampled_from([[0.0], [-0.5], [-1.0, 0.0], [-0.5, -0.25, 0.0]]))
+    seeds = draw(st.integers(1, 3))
+    pre = draw(st.integers(0, 3))
+    chunks = pre + draw(st.integers(1, 5))
+    every = draw(st.integers(1, 3))
+    method = draw(st.sampled_from(sorted(METHOD_TRAIN_METRICS)))
+    headline = draw(st.sampled_from(["final_angle_difference", "final_puck_distance", "final_object_distance",
+                                     "final_distance"]))
+    pickup = headline == "final_object_distance"
+    rows, evaluated_any = [], False
+    for chunk in range(1, chunks + 1):
+        evaluated = chunk > pre and ((chunk - pre) % every == 0 or chunk == chunks)
+        evaluated_any |= evaluated
+        for alpha in alphas:
+            for seed in range(seeds):
+                row = {"chunk": chunk, "env_steps": 500 * chunk, "seed": seed, "alpha": alpha, "evaluated": evaluated,
+                       "train/exploration_episodes": 5.0}
+                if evaluated:
+                    row[headline] = draw(st.floats(0.0, 1.0))
+                    row["final_latent_distance"] = draw(st.one_of(st.none(), st.floats(0.0, 5.0)))
+                    if draw(st.booleans()):
+                        row["buffer_state_entropy"] = draw(st.floats(0.0, 8.0))
+                for name in METHOD_TRAIN_METRICS[method]:
+                    row[name] = draw(st.floats(0.0, 1.0))
+                if pickup:
+                    row["train/exploration_final_episode_pickup"] = draw(st.floats(0.0, 1.0))
+                rows.append(row)
+    assert evaluated_any
+    return {"rows": rows, "alphas": alphas, "seeds": seeds, "method": method, "headline": headline}
+
+
+def _state_plotter():
+    import functools
+
+    return functools.partial(plots.plot_state_goal_samples, axis_pairs=presets.STATE_PLOT_AXES["door"],
+                             names=presets.STATE_NAMES["door"])
+
+
+@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(run=run_rows(), images=st.booleans())
+def test_every_figure_is_written_from_the_rows_a_run_produces(tmp_path_factory, run, images):
+    folder = str(tmp_path_factory.mktemp("run"))
+    alphas, seeds = run["alphas"], run["seeds"]
+    samples = (np.zeros((len(alphas), seeds, 3, 48, 48, 3), np.uint8) if images
+               else np.random.default_rng(0).random((len(alphas), seeds, 30, 4)).astype(np.float32))
+    np.save(os.path.join(folder, "goal_samples.npy"), samples)
+    steps = final_outputs.figure_outputs(folder, "door", run["headline"], run["rows"], alphas, run["method"], 1,
+                                         plots.plot_image_goal_samples if images else _state_plotter())
+    failures = final_outputs.write_each(steps, say=lambda line: None)
+    assert failures == []
+    expected = {"learning_curve.png", "eval_metrics.png", "goal_samples.png"}
+    if run["headline"] == "final_object_distance":
+        expected.add("exploration_pickups.png")
+    assert {name for name, _ in steps} == expected
+    for name in expected:
+        with open(os.path.join(folder, name), "rb") as f:
+            assert f.read(8) == PNG, name
+    # summary.json's numbers come from the last evaluated chunk and the first one
+    task = types.SimpleNamespace(name="door", headline_metric=run["headline"], learner_config=None, sac_config=None,
+                                 model=types.SimpleNamespace(name="m"), protocol=None,
+                                 env=types.SimpleNamespace(config=None), notes={})
+    args = types.SimpleNamespace(preset="quick")
+    trainer = types.SimpleNamespace(spec=types.SimpleNamespace(devices=None))
+    summary = records.make_summary(task, args, run["rows"], alphas, seeds, 1.0, 1.0, {}, 0, trainer)
+    last = max(row["chunk"] for row in run["rows"] if row["evaluated"])
+    for a, alpha in enumerate(alphas):
+        values = [row[run["headline"]] for row in run["rows"] if row["chunk"] == last and row["alpha"] == alpha]
+        assert summary["final_headline"][f"{alpha:g}"]["mean"] == pytest.approx(np.mean(values))
+
+
+def test_a_failing_output_is_named_and_the_others_are_still_written():
+    written, said = [], []
+
+    def broken():
+        raise ZeroDivisionError("division by zero")
+
+    steps = [("first", lambda: written.append("first")), ("broken.png", broken), ("last", lambda: written.append("last"))]
+    failures = final_outputs.write_each(steps, say=said.append)
+    assert written == ["first", "last"]
+    assert failures == ["broken.png (ZeroDivisionError: division by zero)"]
+    assert said == ["not written: broken.png (ZeroDivisionError: division by zero)"]
+
+
+def test_figures_refuse_rows_without_any_evaluation(tmp_path):
+    rows = [{"chunk": 1, "env_steps": 500, "seed": 0, "alpha": 0.0, "evaluated": False}]
+    with pytest.raises(ValueError, match="no row holds final_angle_difference"):
+        plots.plot_learning_curve(str(tmp_path / "a.png"), "door", "final_angle_difference", rows, [0.0])
+    with pytest.raises(ValueError, match="no row holds an evaluation metric"):
+        plots.plot_eval_metrics(str(tmp_path / "b.png"), rows, [0.0])
+
+
+def test_each_method_has_one_colour_in_every_figure():
+    from experiments.runner import methods
+
+    colours = {method: plots.series_colour(method, 0.0) for method in methods.METHODS}
+    assert colours["skewfit"] == colours["rig"]  # --method skewfit's α = 0 run is RIG
+    del colours["skewfit"]
+    assert len(set(colours.values())) == len(colours)
+    skewfit = plots.series_colour("skewfit", -0.5)
+    assert skewfit != colours["rig"] and skewfit[2] > skewfit[0]  # blue
+    with pytest.raises(ValueError, match="method='nope' has no colour"):
+        plots.series_colour("nope", 0.0)
+    assert set(plot_results.METHOD_TITLES) == set(methods.METHODS)
+
+
+@pytest.mark.parametrize("pre, total, chunk, message", [
+    (750, 4000, 500, "must be a multiple of the env steps per evaluation chunk"),
+    (4000, 4000, 500, "leaves no evaluated chunk"),
+])
+def test_a_pre_collection_that_cannot_end_in_an_evaluation_is_refused(pre, total, chunk, message):
+    with pytest.raises(SystemExit, match=message):
+        host_loop.refuse_pre_collection_misfit(pre, total, chunk)
+    host_loop.refuse_pre_collection_misfit(1000, 4000, 500)
+
+
+def test_plot_results_redraws_a_run_folder_of_a_release_run(tmp_path):
+    """A run folder as a release-protocol run leaves it (the first rows without evaluation):
+    `python -m experiments.plot_results RUN_DIR` draws its figures again; a folder with no
+    evaluated row names each figure it could not draw and exits 3."""
+    import json
+
+    folder = tmp_path / "run"
+    folder.mkdir()
+    rows = [{"chunk": c, "env_steps": 500 * c, "seed": 0, "alpha": a, "evaluated": c > 2,
+             **({"final_angle_difference": 0.5 / c, "final_hand_distance": 0.1} if c > 2 else {})}
+            for c in range(1, 6) for a in (-0.5, 0.0)]
+    (folder / "metrics.jsonl").write_text("".join(json.dumps(row) + "\n" for row in rows))
+    (folder / "args.json").write_text(json.dumps({"task": "door", "alpha": [-0.5, 0.0], "method": "skewfit"}))
+    np.save(folder / "goal_samples.npy", np.random.default_rng(0).random((2, 1, 20, 4)).astype(np.float32))
+    plot_results.main([str(folder), "--out", str(tmp_path / "figures")])
+    assert sorted(os.listdir(tmp_path / "figures")) == ["eval_metrics.png", "goal_samples.png", "learning_curve.png"]
+    (folder / "metrics.jsonl").write_text("".join(json.dumps(row) + "\n" for row in rows if not row["evaluated"]))
+    with pytest.raises(SystemExit) as stopped:
+        plot_results.main([str(folder)])
+    assert stopped.value.code == final_outputs.EXIT_OUTPUTS_MISSING
