@@ -111,7 +111,11 @@ def test_release_settings_reach_the_door_configuration():
     assert paper_config.vae_schedule == lc.paper_schedule(1) and paper_config.skew_start_env_steps == 5_000
     assert (paper_config.eval_on_exploration_envs, paper_config.num_eval_envs,
             paper_config.eval_goal_order) == (False, 10, "cycle")
-    assert (paper_config.relabel_goal_source, paper_config.rollout_goal_images) == ("prior", "source")
+    # the relabel source of the paper's results (the release), not of its text: --relabel-goals prior
+    assert (paper_config.relabel_goal_source, paper_config.rollout_goal_images) == ("exploration", "source")
+    text = dataclasses.replace(protocol.PAPER, relabel_goals="prior")
+    assert protocol.resolve(parse("--relabel-goals", "prior")) == text
+    assert presets.image_task_configs(door.SETTINGS, "paper", 5, text)[0].relabel_goal_source == "prior"
     assert paper_sac.soft_target_entropy is True and paper_density["density_estimator"] == "logmeanexp"
 
 
