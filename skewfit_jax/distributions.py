@@ -5,10 +5,14 @@ Shapes: x, mean, log_var broadcast to [..., D]; results are [...] (summed over D
 
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
 
-LOG_2PI = float(jnp.log(2.0 * jnp.pi))
+# A Python float, not a device computation: importing this module must not start JAX's backend
+# (XLA reads XLA_FLAGS when it starts). In float32 it is the value jnp.log(2π) gave.
+LOG_2PI = math.log(2.0 * math.pi)
 
 
 def diag_gaussian_log_prob(x: jax.Array, mean: jax.Array, log_var: jax.Array) -> jax.Array:
