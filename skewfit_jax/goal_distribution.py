@@ -11,8 +11,10 @@
                                          GAN's set (the prior while nothing is written and
                                          during the release's pre-collection)
     relabel_goal_sampler(spec, run, ..)  the 50 % "sampled" relabelled goals of SAC batches
-    skew_refresh(spec, runs)             the density pass p̂ over the buffer, the weights p̂^alpha
-                                         and their CDF, for the alpha != 0 runs of the grid
+    buffer_log_densities(spec, runs)     the density pass p̂ over the buffer [A', S, N] of the
+                                         alpha != 0 runs (from the last refresh's posteriors)
+    skew_refresh(spec, runs)             that density pass, the weights p̂^alpha and their CDF,
+                                         for the alpha != 0 runs of the grid
                                          (`skewfit_jax.skew` has the math)
 
 `spec` is the learner's `LearnerSpec` (static settings), `run` one run's `RunState`, `runs`
@@ -30,7 +32,7 @@ import numpy as np
 from flax import struct
 
 from skewfit_jax import replay as replay_lib
-from skewfit_jax import skew
+from skewfit_jax import runtime, skew
 from skewfit_jax.baselines import diverse_goals, goal_gan
 
 Metrics = dict[str, jax.Array]
@@ -139,39 +141,66 @@ def skew_weights_of(log_density, valid, alpha) -> tuple[jax.Array, Metrics]:
     return skew.skew_cdf(log_weights), metrics
 
 
-def skew_refresh(spec: LearnerSpec, runs: RunState) -> tuple[RunState, Metrics]:
-    """The density pass and p̂^alpha weights of every run with alpha != 0 (grid level:
-    runs [A, S]). The buffers are read one chunk of slots at a time for all those runs
-    together, so nothing of the size of a buffer is copied. Metrics [A, S], NaN on the
-    alpha = 0 rows."""
+def buffer_log_densities(spec: LearnerSpec, runs: RunState) -> jax.Array:
+    """log p̂ [A', S, N] float32 of every written slot of the alpha != 0 runs (A' =
+    len(spec.skewed_rows); unwritten slots 0). The buffers are read one chunk of
+    `full_buffer_chunk_size` slots at a time for all those runs together, so nothing of the
+    size of a buffer is copied; every run has written the same number of slots (one shared
+    schedule).
+
+    A model with a posterior (`ObservationModel.posterior_log_density`, the conv VAE) takes
+    each slot's q(z|x) from the last latent refresh (`replay.latents`, `latent_log_vars`),
+    so the encoder does not run again, and slot n's K latents come from fold_in(key, n): the
+    result does not depend on the chunk size. Other models (the states' MLP VAE, whose
+    encoder is not the policy's) run `log_density` on each chunk with the key fold_in(key,
+    chunk start). key: fold_in(run.rng, 2) of each run."""
     rows = spec.skewed_rows
-    num_alphas, num_seeds = runs.alpha.shape
-    nan_metrics = {name: jnp.full((num_alphas, num_seeds), jnp.nan, jnp.float32) for name in SKEW_METRICS}
-    if not rows:
-        return runs, nan_metrics
     model = spec.model
+    num_alphas, num_seeds = runs.alpha.shape
     frames = runs.replay.frames  # [A, S, C, E, *O]
     flat = frames.reshape((num_alphas, num_seeds, -1) + frames.shape[4:])  # [A, S, N, *O]
     num_slots = flat.shape[2]
-    size = min(spec.config.encode_chunk_size, num_slots)
-    # Every run has written the same number of slots (one shared schedule).
+    size = min(spec.config.full_buffer_chunk_size, num_slots)
     capacity_per_env, num_envs = frames.shape[2], frames.shape[3]
     num_written = (jnp.minimum(runs.replay.steps_written[0, 0], capacity_per_env) * num_envs).astype(jnp.int32)
     num_chunks = (num_written + size - 1) // size
     skewed_models = _select_rows(runs.model, rows)
     density_keys = jax.vmap(jax.vmap(lambda key: jax.random.fold_in(key, 2)))(_select_rows(runs.rng, rows))
+    posterior = None
+    if model.posterior_log_density is not None:
+        posterior = tuple(leaf.reshape((len(rows), num_seeds, num_slots, leaf.shape[-1]))
+                          for leaf in _select_rows((runs.replay.latents, runs.replay.latent_log_vars), rows))
+
+    def chunk_values(start):  # [A', S, c]
+        chunk = _select_rows(jax.lax.dynamic_slice_in_dim(flat, start, size, axis=2), rows)  # [A', S, c, *O]
+        if posterior is None:
+            return jax.vmap(jax.vmap(lambda m, f, k: model.log_density(m, f, jax.random.fold_in(k, start))))(
+                skewed_models, chunk, density_keys)
+        means, log_vars = (jax.lax.dynamic_slice_in_dim(leaf, start, size, axis=2) for leaf in posterior)
+        indices = start + jnp.arange(size, dtype=jnp.int32)
+        return jax.vmap(jax.vmap(lambda m, f, mean, log_var, k: model.posterior_log_density(
+            m, f, mean, log_var, indices, k)))(skewed_models, chunk, means, log_vars, density_keys)
 
     def one_chunk(index, log_density):  # log_density [A', S, N]
         start = jnp.minimum(index * size, num_slots - size).astype(jnp.int32)
-        chunk = _select_rows(jax.lax.dynamic_slice_in_dim(flat, start, size, axis=2), rows)  # [A', S, c, *O]
-        values = jax.vmap(jax.vmap(lambda m, f, k: model.log_density(m, f, jax.random.fold_in(k, start))))(
-            skewed_models, chunk, density_keys)
+        values = chunk_values(start)
         written = (start + jnp.arange(size)) < num_written
         values = jnp.where(written, values, jax.lax.dynamic_slice_in_dim(log_density, start, size, axis=2))
         return jax.lax.dynamic_update_slice_in_dim(log_density, values.astype(jnp.float32), start, axis=2)
 
-    log_density = jax.lax.fori_loop(0, num_chunks, one_chunk,
-                                    jnp.zeros((len(rows), num_seeds, num_slots), jnp.float32))
+    return jax.lax.fori_loop(0, num_chunks, one_chunk, jnp.zeros((len(rows), num_seeds, num_slots), jnp.float32))
+
+
+def skew_refresh(spec: LearnerSpec, runs: RunState) -> tuple[RunState, Metrics]:
+    """The density pass (`buffer_log_densities`) and p̂^alpha weights of every run with
+    alpha != 0 (grid level: runs [A, S]). Metrics [A, S], NaN on the alpha = 0 rows."""
+    rows = spec.skewed_rows
+    num_alphas, num_seeds = runs.alpha.shape
+    nan_metrics = {name: jnp.full((num_alphas, num_seeds), jnp.nan, jnp.float32) for name in SKEW_METRICS}
+    if not rows:
+        return runs, nan_metrics
+    with runtime.matmul_precision_scope(spec.config.refresh_matmul_precision):
+        log_density = buffer_log_densities(spec, runs)
     valid = jax.vmap(jax.vmap(replay_lib.skew_valid_mask))(_select_rows(runs.replay, rows))
     cdfs, metrics = jax.vmap(jax.vmap(skew_weights_of))(log_density, valid, _select_rows(runs.alpha, rows))
     index = np.asarray(rows)

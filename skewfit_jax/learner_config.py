@@ -41,7 +41,7 @@ import dataclasses
 
 import numpy as np
 
-from skewfit_jax import replay, skew
+from skewfit_jax import replay, runtime, skew
 from skewfit_jax._validate import check_bool, check_choice, check_float, check_int
 from skewfit_jax.baselines.count_bonus import CountConfig
 from skewfit_jax.baselines.discern_reward import DiscernConfig
@@ -188,8 +188,20 @@ class LearnerConfig:
       fixed set, the same for every run), "sample" (drawn with replacement from the set, the
       release's Door / Pickup; the same draws for every alpha of a seed) or "fresh" (from the
       `eval_goal_sampler` given to `make_train`, the release's Pusher).
-    encode_chunk_size: images per chunk when the written slots are re-encoded and scored
-      (only written slots are processed: `replay.map_written_slots`).
+    full_buffer_chunk_size: slots per chunk of every pass over the whole buffer: the latent
+      refresh (encoder), the density pass (K decodes per slot, all alpha != 0 runs at once)
+      and the comparison methods' re-encodings; only written slots are processed
+      (`replay.map_written_slots`). Larger chunks: fewer sequential steps, more memory (one
+      chunk's activations are live at a time). The numbers do not depend on it (up to float
+      rounding: each slot's density samples are keyed by its index).
+    vae_matmul_precision, refresh_matmul_precision: the matmul / convolution precision
+      (`runtime.MATMUL_PRECISIONS`) of the VAE's training batches, and of the latent refresh
+      and density pass; None (default): the process's (`runtime.configure_jax`). The SAC
+      networks have theirs in `SACConfig.network_precision`; the rollout's encoder and the
+      renderer keep the process's. A CPU computes float32 whatever they say.
+    vae_loop_unroll: VAE training batches per iteration of its loop (1: one; u: u batches
+      traced one after another in the loop body, so XLA sees and schedules u steps at once);
+      must divide vae_schedule.mle_batches and skew_batches (a phase runs a multiple of u).
     overlap_evaluation: False: each evaluation runs after its chunk, as a program of its own
       (`Trainer.evaluate`). True: the evaluation of the policy a chunk ends with runs inside
       the next chunk's rollout, which acts with that same policy: its env steps, encodings
@@ -220,7 +232,10 @@ class LearnerConfig:
     num_eval_envs: int = 10
     eval_on_exploration_envs: bool = False
     eval_goal_order: str = "cycle"
-    encode_chunk_size: int = 1024
+    full_buffer_chunk_size: int = 1024
+    vae_matmul_precision: str | None = None
+    refresh_matmul_precision: str | None = None
+    vae_loop_unroll: int = 1
     overlap_evaluation: bool = False
     exploration_bonus: str = "none"
     reward: str = "latent_distance"
@@ -234,8 +249,10 @@ class LearnerConfig:
         owner = "LearnerConfig"
         for name in ("num_envs", "episode_length", "episodes_per_iteration", "iterations_per_evaluation",
                      "replay_capacity", "sac_batch_size", "sac_updates_per_env_step", "sac_updates_per_block",
-                     "vae_batch_size", "num_eval_envs", "encode_chunk_size"):
+                     "vae_batch_size", "num_eval_envs", "full_buffer_chunk_size", "vae_loop_unroll"):
             check_int(owner, name, getattr(self, name))
+        for name in ("vae_matmul_precision", "refresh_matmul_precision"):
+            runtime.check_matmul_precision(owner, name, getattr(self, name))
         check_int(owner, "min_env_steps_before_training", self.min_env_steps_before_training, low=0)
         check_int(owner, "pre_collection_env_steps", self.pre_collection_env_steps, low=0)
         for name, allowed in (("relabel_goal_source", RELABEL_GOAL_SOURCES), ("eval_goal_order", EVAL_GOAL_ORDERS),
@@ -262,6 +279,11 @@ class LearnerConfig:
                 raise ValueError(f"{owner}.{name}={getattr(self, name)!r} must be a {kind.__name__}")
         if not isinstance(self.vae_schedule, VAESchedule):
             raise ValueError(f"{owner}.vae_schedule={self.vae_schedule!r} must be a VAESchedule")
+        for name in ("mle_batches", "skew_batches"):
+            if getattr(self.vae_schedule, name) % self.vae_loop_unroll:
+                raise ValueError(f"{owner}.vae_loop_unroll={self.vae_loop_unroll} must divide "
+                                 f"vae_schedule.{name}={getattr(self.vae_schedule, name)} (a VAE phase runs whole "
+                                 f"loop iterations of vae_loop_unroll batches)")
         if self.replay_capacity % self.num_envs or self.replay_capacity // self.num_envs < 2:
             raise ValueError(f"{owner}.replay_capacity={self.replay_capacity} must be a multiple of "
                              f"num_envs={self.num_envs} with at least 2 rows per env")

@@ -14,6 +14,15 @@ policy acts on and that supplies p_phi (goal sampling, density for skew weights)
                                                                        re-encoded at refreshes)
     sample_goal_observations(state, rng, n) -> [n, *O]                for the goal-grid figure
 
+and, where the encoder the policy sees is also the density model's posterior (the conv VAE),
+two more that let the density pass reuse the latent refresh's encoder pass (None otherwise):
+
+    encode_posterior(state, obs [B, *O])    -> (mean [B, Z], log_var [B, Z]) float32;
+                                               mean == encode(state, obs)
+    posterior_log_density(state, obs [c, *O], mean [c, Z], log_var [c, Z], indices [c], rng)
+                                            -> [c] float32: log_density with q(z|x) given,
+                                               image n's samples from fold_in(rng, indices[n])
+
 Two implementations:
 
 (a) `make_conv_observation_model`: the conv VAE on 48×48×3 uint8 images (SPEC §1.4).
@@ -60,6 +69,8 @@ class ObservationModel(NamedTuple):
     sample_prior_goals: Callable
     decode_goals: Callable
     sample_goal_observations: Callable
+    encode_posterior: Callable | None = None
+    posterior_log_density: Callable | None = None
 
 
 # ----------------------------------------------------------------------------- (a) images
@@ -80,7 +91,10 @@ def make_conv_observation_model(
     density_dtype: str = "float32",
 ) -> ObservationModel:
     """The conv VAE on [48, 48, 3] uint8 images. Density options as in SPEC §1.1;
-    density_dtype: the density pass's encoder and decoder arithmetic (`vae_conv.DENSITY_DTYPES`)."""
+    density_dtype: the density's decoder arithmetic (`vae_conv.DENSITY_DTYPES`), and its
+    encoder's in `log_density` (the learner's density pass takes the refresh's float32
+    posterior, `posterior_log_density`). density_chunk_size: `log_density`'s chunks only (the
+    learner's pass is chunked by `LearnerConfig.full_buffer_chunk_size`)."""
     owner = "make_conv_observation_model"
     check_int(owner, "num_latent_samples", num_latent_samples)
     check_int(owner, "density_chunk_size", density_chunk_size)
@@ -106,6 +120,13 @@ def make_conv_observation_model(
         return vae.image_log_density(state.params, images, rng, num_latent_samples, density_estimator,
                                      density_decoder_log_var, density_chunk_size, density_dtype)
 
+    def encode_posterior(state: ConvModelState, images):
+        return vae.encode(state.params, images)
+
+    def posterior_log_density(state: ConvModelState, images, means, log_vars, indices, rng):
+        return vae.posterior_log_density(state.params, images, means, log_vars, indices, rng, num_latent_samples,
+                                         density_estimator, density_decoder_log_var, density_dtype)
+
     def sample_prior_goals(state, rng, n):
         return jax.random.normal(rng, (n, config.latent_dim), jnp.float32)
 
@@ -120,6 +141,7 @@ def make_conv_observation_model(
         observation_dtype=jnp.uint8, init=init, encode=encode, prepare_fit=prepare_fit,
         train_step=train_step, log_density=log_density, sample_prior_goals=sample_prior_goals,
         decode_goals=decode_goals, sample_goal_observations=sample_goal_observations,
+        encode_posterior=encode_posterior, posterior_log_density=posterior_log_density,
     )
 
 

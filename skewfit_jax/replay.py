@@ -14,6 +14,11 @@ Per-slot storage (images stored once; there is no next_obs copy):
     actions                [C, E, A] float32   action taken at this frame (unused on the
                                                last frame of an episode)
     latents                [C, E, Z] float32   encoder mean of the frame (refreshed)
+    latent_log_vars        [C, E, Z] float32   the encoder's log-variance of the frame at the
+                                               last refresh (models with a posterior,
+                                               `refresh_latents(..., with_log_vars=True)`;
+                                               zeros otherwise): the density pass reads it
+                                               with `latents` instead of encoding again
     episode_ids            [C, E] int32        per-env episode counter (0, 1, 2, ...)
     time_in_episode        [C, E] int32        0 on the first frame of an episode
     has_successor          [C, E] bool         the next row of the same column holds the
@@ -153,6 +158,7 @@ class ReplayBuffer:
     frames: jax.Array
     actions: jax.Array
     latents: jax.Array
+    latent_log_vars: jax.Array
     goal_latents: jax.Array
     goal_observations: jax.Array
     episode_ids: jax.Array
@@ -184,6 +190,7 @@ def init_replay_buffer(config: ReplayConfig) -> ReplayBuffer:
         frames=jnp.zeros((rows, envs) + tuple(config.image_shape), observation_dtype),
         actions=jnp.zeros((rows, envs, config.action_dim), jnp.float32),
         latents=jnp.zeros((rows, envs, config.latent_dim), jnp.float32),
+        latent_log_vars=jnp.zeros((rows, envs, config.latent_dim), jnp.float32),
         goal_latents=jnp.zeros((episodes, envs, config.latent_dim), jnp.float32),
         goal_observations=jnp.zeros((episodes, envs) + tuple(config.image_shape), observation_dtype),
         episode_ids=jnp.full((rows, envs), -1, jnp.int32),
@@ -366,12 +373,15 @@ def map_written_slots(
 
 
 def refresh_latents(
-    buffer: ReplayBuffer, encode_fn: Callable[[jax.Array], jax.Array], chunk_size: int = 1024
+    buffer: ReplayBuffer, encode_fn: Callable[[jax.Array], jax.Array], chunk_size: int = 1024,
+    with_log_vars: bool = False,
 ) -> ReplayBuffer:
     """Re-encode every written slot's frame and every episode's goal observation, and mark
     the written slots as scored.
 
-    encode_fn: [b, *O] -> [b, Z] (e.g. the VAE's encode_mean with params bound).
+    encode_fn: [b, *O] -> [b, Z] (e.g. the VAE's encode_mean with params bound), or with
+      `with_log_vars` [b, *O] -> (mean [b, Z], log_var [b, Z]) (the posterior): the means
+      become the latents and the log-variances `latent_log_vars` (the goals keep the means).
     Frames: the written slots only, `chunk_size` at a time (`map_written_slots`); unwritten
     slots keep their latents (never read: they are neither scored nor sampled). Goals: all
     G·E episode slots (a few thousand at most: one per episode), in chunks of `chunk_size`;
@@ -381,20 +391,28 @@ def refresh_latents(
     """
     latent_dim = buffer.latents.shape[-1]
 
-    def encode_chunk(frames, start):
-        latents = encode_fn(frames)
-        if latents.shape[1:] != (latent_dim,):
-            raise ValueError(f"encode_fn returned latents of shape {latents.shape[1:]} per frame, "
-                             f"expected ({latent_dim},)")
-        return latents
+    def posterior_chunk(frames):  # [c, *O] -> [c, 2, Z]: mean, log-variance (zeros without)
+        encoded = encode_fn(frames)
+        mean, log_var = encoded if with_log_vars else (encoded, jnp.zeros_like(encoded))
+        if mean.shape[1:] != (latent_dim,) or log_var.shape != mean.shape:
+            raise ValueError(f"encode_fn returned latents of shape {mean.shape[1:]} per frame (log-variances "
+                             f"{log_var.shape[1:]}), expected ({latent_dim},)")
+        return jnp.stack([mean, log_var], axis=1)
 
-    latents = map_written_slots(buffer, encode_chunk, chunk_size, flat_latents(buffer))
+    initial = jnp.stack([flat_latents(buffer), buffer.latent_log_vars.reshape((-1, latent_dim))], axis=1)
+    posterior = map_written_slots(buffer, lambda frames, start: posterior_chunk(frames), chunk_size, initial)
     goal_observations = buffer.goal_observations.reshape((-1,) + buffer.goal_observations.shape[2:])
-    goal_latents = jax.lax.map(lambda obs: encode_chunk(obs[None], 0)[0], goal_observations,
+    goal_latents = jax.lax.map(lambda obs: posterior_chunk(obs[None])[0, 0], goal_observations,
                                batch_size=min(chunk_size, goal_observations.shape[0]))
-    return buffer.replace(latents=latents.reshape(buffer.latents.shape),
+    return buffer.replace(latents=posterior[:, 0].reshape(buffer.latents.shape),
+                          latent_log_vars=posterior[:, 1].reshape(buffer.latents.shape),
                           goal_latents=goal_latents.reshape(buffer.goal_latents.shape).astype(jnp.float32),
                           scored=written_mask(buffer))
+
+
+def flat_latent_log_vars(buffer: ReplayBuffer) -> jax.Array:
+    """[N, Z] float32 log-variances of the slots' posteriors at the last refresh (flat order)."""
+    return buffer.latent_log_vars.reshape((-1, buffer.latent_log_vars.shape[-1]))
 
 
 # ----------------------------------------------------------------------------- RL batches

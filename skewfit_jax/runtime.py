@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import importlib.metadata
 import os
 import platform
@@ -31,6 +32,24 @@ def configure_jax(matmul_precision: str = "highest", compilation_cache_dir: str 
     jax.config.update("jax_compilation_cache_dir", cache_dir)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     return {"matmul_precision": matmul_precision, "compilation_cache_dir": cache_dir, **environment_record()}
+
+
+def check_matmul_precision(owner: str, name: str, value) -> None:
+    """A phase's precision setting: None (the process's, `configure_jax`) or one of
+    MATMUL_PRECISIONS; ValueError naming owner.name and the value otherwise."""
+    if value is not None and value not in MATMUL_PRECISIONS:
+        raise ValueError(f"{owner}.{name}={value!r}: allowed None or one of {MATMUL_PRECISIONS}")
+
+
+def matmul_precision_scope(precision: str | None):
+    """A context in which the matrix products and convolutions JAX traces take `precision`
+    (`jax.default_matmul_precision`; it is read when an operation is traced, so the scope
+    must hold the tracing of the phase, its gradients included); None: the process's."""
+    if precision is None:
+        return contextlib.nullcontext()
+    if precision not in MATMUL_PRECISIONS:
+        raise ValueError(f"precision={precision!r}: allowed None or one of {MATMUL_PRECISIONS}")
+    return jax.default_matmul_precision(precision)
 
 
 def environment_record() -> dict:

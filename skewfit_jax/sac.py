@@ -52,7 +52,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from skewfit_jax._validate import check_bool, check_float, check_sizes
+from skewfit_jax._validate import check_bool, check_float, check_int, check_sizes
 from skewfit_jax.runtime import MATMUL_PRECISIONS
 
 LOG_2PI = math.log(2.0 * math.pi)
@@ -84,6 +84,12 @@ class SACConfig:
         (acting and training), one of NETWORK_PRECISIONS; None (default): the process's
         (`runtime.configure_jax`, "highest" in the experiments). "tensorfloat32" lets an
         NVIDIA GPU run SAC alone in TF32; a CPU computes float32 whatever it says.
+      flat_optimizer_state: False (default): each Adam state is a pytree like its network's
+        parameters (one small update per leaf); True: `optax.flatten`, each network's
+        gradient raveled into one vector, Adam on it, the update unraveled (fewer, larger
+        kernels per update; the same arithmetic, the same numbers up to float rounding).
+      scan_unroll: `unroll` of the `lax.scan` over a block's updates (`sac_update_block`):
+        updates traced one after another per loop iteration (1: one; the same numbers).
     """
 
     policy_hidden_sizes: tuple[int, ...] = (400, 300)
@@ -99,9 +105,13 @@ class SACConfig:
     log_std_max: float = 2.0
     soft_target_entropy: bool = True
     network_precision: str | None = None
+    flat_optimizer_state: bool = False
+    scan_unroll: int = 1
 
     def __post_init__(self):
         owner = "SACConfig"
+        check_bool(owner, "flat_optimizer_state", self.flat_optimizer_state)
+        check_int(owner, "scan_unroll", self.scan_unroll)
         check_sizes(owner, "policy_hidden_sizes", self.policy_hidden_sizes)
         check_sizes(owner, "q_hidden_sizes", self.q_hidden_sizes)
         check_float(owner, "discount", self.discount, 0.0, 1.0)
@@ -410,7 +420,10 @@ def _gradient_step(loss_fn: Callable, optimizer: optax.GradientTransformation) -
 
 
 def _optimizers(config: SACConfig):
-    return optax.adam(config.policy_lr), optax.adam(config.q_lr), optax.adam(config.alpha_lr)
+    """(policy, Q, alpha) Adam; the networks' over flat vectors with `flat_optimizer_state`
+    (alpha is one scalar either way)."""
+    flat = optax.flatten if config.flat_optimizer_state else (lambda optimizer: optimizer)
+    return flat(optax.adam(config.policy_lr)), flat(optax.adam(config.q_lr)), optax.adam(config.alpha_lr)
 
 
 def polyak_update(target_params: Params, online_params: Params, tau: float) -> Params:
@@ -518,7 +531,8 @@ def sac_update_block(state: SACState, batches, rng: jax.Array) -> tuple[SACState
 
     def body(carry_state, batch_and_rng):
         batch, update_rng = batch_and_rng
-        return sac_update(carry_state, batch, update_rng)
+        with jax.named_scope("sac_update"):
+            return sac_update(carry_state, batch, update_rng)
 
-    state, metrics = jax.lax.scan(body, state, (batches, update_rngs))
+    state, metrics = jax.lax.scan(body, state, (batches, update_rngs), unroll=state.config.scan_unroll)
     return state, jax.tree.map(lambda m: jnp.mean(m, axis=0), metrics)

@@ -89,7 +89,7 @@ import jax.numpy as jnp
 import optax
 
 from skewfit_jax import conv_layers
-from skewfit_jax._validate import check_choice, check_float, check_int
+from skewfit_jax._validate import check_bool, check_choice, check_float, check_int
 from skewfit_jax.distributions import (
     diag_gaussian_kl_to_standard_normal,
     diag_gaussian_log_prob,
@@ -140,6 +140,10 @@ class ConvVAEConfig:
       `skewfit_jax.conv_layers`; a kernel batched over runs becomes a batched matmul) or
       "lax" (flax's nn.Conv / nn.ConvTranspose: cuDNN on the GPU, grouped convs under
       vmap). Same function and same parameters either way.
+    flat_optimizer_state: False (default): Adam's moments are a pytree like the parameters
+      (one small update per leaf); True: `optax.flatten`, the gradient raveled into one
+      [P] vector, Adam on it, the update unraveled (fewer, larger kernels per step; the
+      same arithmetic, so the same numbers up to float rounding).
     """
 
     latent_dim: int = 16
@@ -149,9 +153,11 @@ class ConvVAEConfig:
     decoder_output: DecoderOutput = "sigmoid"
     learning_rate: float = 1e-3
     conv_implementation: ConvImplementation = "matmul"
+    flat_optimizer_state: bool = False
 
     def __post_init__(self):
         owner = "ConvVAEConfig"
+        check_bool(owner, "flat_optimizer_state", self.flat_optimizer_state)
         check_int(owner, "latent_dim", self.latent_dim)
         check_float(owner, "beta", self.beta, 0.0)
         check_choice(owner, "loss_convention", self.loss_convention, LOSS_CONVENTIONS)
@@ -290,6 +296,9 @@ class ConvVAEFunctions(NamedTuple):
     image_log_density(params, images [N, ...], rng, num_latent_samples=10,
                       estimator="logmeanexp", decoder_log_var=1.0, chunk_size=1024,
                       compute_dtype="float32") -> [N]
+    posterior_log_density(params, images [c, ...], means [c, Z], log_vars [c, Z], indices [c], rng,
+                          num_latent_samples=10, estimator=..., decoder_log_var=1.0,
+                          compute_dtype="float32") -> [c]   (the posterior given: no encoder pass)
     """
 
     config: ConvVAEConfig
@@ -303,6 +312,7 @@ class ConvVAEFunctions(NamedTuple):
     optimizer: optax.GradientTransformation
     vae_train_step: Callable
     image_log_density: Callable
+    posterior_log_density: Callable
 
 
 def make_conv_vae(config: ConvVAEConfig) -> ConvVAEFunctions:
@@ -312,6 +322,8 @@ def make_conv_vae(config: ConvVAEConfig) -> ConvVAEFunctions:
     module = ConvVAE(latent_dim=config.latent_dim, decoder_output=config.decoder_output,
                      conv_implementation=config.conv_implementation)
     optimizer = optax.adam(config.learning_rate)
+    if config.flat_optimizer_state:
+        optimizer = optax.flatten(optimizer)
 
     def init(rng: jax.Array) -> Params:
         return module.init(rng, jnp.zeros((1,) + IMAGE_SHAPE, jnp.float32))
@@ -377,6 +389,40 @@ def make_conv_vae(config: ConvVAEConfig) -> ConvVAEFunctions:
         metrics = dict(metrics, vae_grad_norm=optax.tree.norm(grads))
         return params, opt_state, metrics
 
+    def _check_density_options(num_latent_samples, estimator, compute_dtype) -> None:
+        if not isinstance(num_latent_samples, int) or num_latent_samples < 1:
+            raise ValueError(f"num_latent_samples={num_latent_samples!r} must be a Python int >= 1")
+        if estimator not in DENSITY_ESTIMATORS:
+            raise ValueError(f"estimator={estimator!r} is not one of {DENSITY_ESTIMATORS}")
+        if compute_dtype not in DENSITY_DTYPES:
+            raise ValueError(f"compute_dtype={compute_dtype!r} is not one of {DENSITY_DTYPES}")
+
+    def _check_density_images(images: jax.Array) -> None:
+        _check_image_shape(images)
+        if images.ndim != 4:
+            raise ValueError(f"images.shape={images.shape} must be [N, 48, 48, 3]")
+        if images.dtype != jnp.uint8:
+            raise TypeError(f"images.dtype={images.dtype} must be uint8")
+
+    def _one_image_posterior_log_density(compute_params, image, mean, log_var, key, num_latent_samples,
+                                         estimator, decoder_log_var):
+        """One image [48, 48, 3] uint8 and its posterior (mean [Z], log_var [Z] float32) -> log p̂ []:
+        K latents from `key`, decoded with compute_params (the dtype of its leaves)."""
+        dtype = jax.tree.leaves(compute_params)[0].dtype
+        target = uint8_to_unit_float(image)
+        latents = reparameterised_sample(key, mean, log_var, num_latent_samples)  # [K, Z]
+        reconstructions = module.apply(compute_params, latents.astype(dtype),
+                                       method=ConvVAE.decode).astype(jnp.float32)  # [K, 48, 48, 3]
+        flat_target = target.reshape(1, NUM_PIXEL_VALUES)
+        flat_reconstructions = reconstructions.reshape(num_latent_samples, NUM_PIXEL_VALUES)
+        log_likelihood = diag_gaussian_log_prob(
+            flat_target, flat_reconstructions, jnp.broadcast_to(decoder_log_var, flat_reconstructions.shape)
+        )  # [K]
+        log_importance_weights = (
+            standard_normal_log_prob(latents) + log_likelihood - diag_gaussian_log_prob(latents, mean, log_var)
+        )  # [K]
+        return importance_log_density(log_importance_weights, estimator)
+
     def image_log_density(
         params: Params,
         images: jax.Array,
@@ -396,47 +442,63 @@ def make_conv_vae(config: ConvVAEConfig) -> ConvVAEFunctions:
         key fold_in(rng, n). compute_dtype (`DENSITY_DTYPES`): the encoder and decoder run
         on parameters and inputs of that dtype; their outputs (the posterior's mean and
         log-variance, the reconstructions) are cast to float32 before the latents are
-        sampled and the log-probabilities taken.
+        sampled and the log-probabilities taken. Encodes each image itself; the learner's
+        density pass takes the refresh's posterior instead (`posterior_log_density`).
         """
-        _check_image_shape(images)
-        if images.ndim != 4:
-            raise ValueError(f"images.shape={images.shape} must be [N, 48, 48, 3]")
-        if images.dtype != jnp.uint8:
-            raise TypeError(f"images.dtype={images.dtype} must be uint8")
-        if not isinstance(num_latent_samples, int) or num_latent_samples < 1:
-            raise ValueError(f"num_latent_samples={num_latent_samples!r} must be a Python int >= 1")
-        if estimator not in DENSITY_ESTIMATORS:
-            raise ValueError(f"estimator={estimator!r} is not one of {DENSITY_ESTIMATORS}")
+        _check_density_images(images)
+        _check_density_options(num_latent_samples, estimator, compute_dtype)
         if chunk_size is not None and (not isinstance(chunk_size, int) or chunk_size < 1):
             raise ValueError(f"chunk_size={chunk_size!r} must be None or a Python int >= 1")
-        if compute_dtype not in DENSITY_DTYPES:
-            raise ValueError(f"compute_dtype={compute_dtype!r} is not one of {DENSITY_DTYPES}")
         dtype = jnp.dtype(compute_dtype)
         compute_params = jax.tree.map(lambda leaf: leaf.astype(dtype), params)
 
         def one_image_log_density(image_and_index):
             image, index = image_and_index  # [48, 48, 3] uint8, [] int32
-            key = jax.random.fold_in(rng, index)
             target = uint8_to_unit_float(image)
             mean, log_var = module.apply(compute_params, target[None].astype(dtype), method=ConvVAE.encode)  # [1, Z]
-            mean, log_var = mean.astype(jnp.float32), log_var.astype(jnp.float32)
-            latents = reparameterised_sample(key, mean[0], log_var[0], num_latent_samples)  # [K, Z]
-            reconstructions = module.apply(compute_params, latents.astype(dtype),
-                                           method=ConvVAE.decode).astype(jnp.float32)  # [K, 48, 48, 3]
-            flat_target = target.reshape(1, NUM_PIXEL_VALUES)
-            flat_reconstructions = reconstructions.reshape(num_latent_samples, NUM_PIXEL_VALUES)
-            log_likelihood = diag_gaussian_log_prob(
-                flat_target, flat_reconstructions, jnp.broadcast_to(decoder_log_var, flat_reconstructions.shape)
-            )  # [K]
-            log_importance_weights = (
-                standard_normal_log_prob(latents) + log_likelihood - diag_gaussian_log_prob(latents, mean, log_var)
-            )  # [K]
-            return importance_log_density(log_importance_weights, estimator)
+            return _one_image_posterior_log_density(
+                compute_params, image, mean[0].astype(jnp.float32), log_var[0].astype(jnp.float32),
+                jax.random.fold_in(rng, index), num_latent_samples, estimator, decoder_log_var)
 
         indices = jnp.arange(images.shape[0], dtype=jnp.int32)
         if chunk_size is None:
             return jax.vmap(one_image_log_density)((images, indices))
         return jax.lax.map(one_image_log_density, (images, indices), batch_size=chunk_size)
+
+    def posterior_log_density(
+        params: Params,
+        images: jax.Array,
+        means: jax.Array,
+        log_vars: jax.Array,
+        indices: jax.Array,
+        rng: jax.Array,
+        num_latent_samples: int = 10,
+        estimator: DensityEstimator = "logmeanexp",
+        decoder_log_var=RELEASE_DENSITY_DECODER_LOG_VAR,
+        compute_dtype: str = "float32",
+    ) -> jax.Array:
+        """`image_log_density` of c images whose posterior q(z|x) the caller already has (the
+        latent refresh's encoder pass): images [c, 48, 48, 3] uint8, means / log_vars [c, Z]
+        float32, indices [c] int32 -> [c] float32. Image n's K latents come from
+        fold_in(rng, indices[n]), so with indices = the images' positions, the posterior of
+        `encode` and the same rng this equals `image_log_density` up to float rounding (the
+        encoder ran on a batch of c, not of 1). All c images in one vmap (the caller chunks).
+        compute_dtype: the decoder's arithmetic; the posterior is taken as given."""
+        _check_density_images(images)
+        _check_density_options(num_latent_samples, estimator, compute_dtype)
+        count = images.shape[0]
+        for name, value in (("means", means), ("log_vars", log_vars)):
+            if value.shape != (count, config.latent_dim):
+                raise ValueError(f"{name}.shape={value.shape} must be [{count}, {config.latent_dim}] "
+                                 f"(one posterior per image)")
+        if indices.shape != (count,):
+            raise ValueError(f"indices.shape={indices.shape} must be [{count}]")
+        dtype = jnp.dtype(compute_dtype)
+        compute_params = jax.tree.map(lambda leaf: leaf.astype(dtype), params)
+        keys = jax.vmap(lambda index: jax.random.fold_in(rng, index))(indices)
+        return jax.vmap(lambda image, mean, log_var, key: _one_image_posterior_log_density(
+            compute_params, image, mean, log_var, key, num_latent_samples, estimator, decoder_log_var))(
+            images, means.astype(jnp.float32), log_vars.astype(jnp.float32), keys)
 
     return ConvVAEFunctions(
         config=config,
@@ -450,4 +512,5 @@ def make_conv_vae(config: ConvVAEConfig) -> ConvVAEFunctions:
         optimizer=optimizer,
         vae_train_step=vae_train_step,
         image_log_density=image_log_density,
+        posterior_log_density=posterior_log_density,
     )

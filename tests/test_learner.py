@@ -413,7 +413,7 @@ def test_image_pusher_smoke(tmp_path):
         sac_batch_size=8, sac_updates_per_env_step=2, sac_updates_per_block=6, min_env_steps_before_training=6,
         goal_source="skewed_buffer", vae_batch_size=4,
         vae_schedule=lc.VAESchedule(epoch_env_steps=6, mle_epochs=1, mle_batches=2, skew_batches=1),
-        num_eval_envs=2, encode_chunk_size=16)
+        num_eval_envs=2, full_buffer_chunk_size=16)
     model = observation_models.make_conv_observation_model(vae_conv.ConvVAEConfig(latent_dim=4), num_latent_samples=2,
                                                            density_chunk_size=16)
     trainer = learner.make_train(config, env, model, SACConfig(policy_hidden_sizes=(16,), q_hidden_sizes=(16,)),

@@ -422,6 +422,28 @@ def test_block_equals_sequential_updates_and_averages_metrics():
     leaves_close(block_metrics, mean_metrics, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.parametrize("changes", [dict(scan_unroll=2), dict(flat_optimizer_state=True)],
+                         ids=["unroll_2", "flat_adam"])
+def test_a_block_unrolled_or_on_flat_adam_states_equals_the_default_block(changes):
+    """5 updates scanned 2 per loop iteration (with a remainder), or each network's Adam over
+    one raveled vector: the same networks, alpha and metrics (float rounding: 1e-5 / 1e-6)."""
+    config = dataclasses.replace(SMALL, **changes)
+    reference_state = init_sac(jax.random.key(0), OBS_DIM, GOAL_DIM, ACTION_DIM, SMALL)
+    state = init_sac(jax.random.key(0), OBS_DIM, GOAL_DIM, ACTION_DIM, config)
+    batches = jax.vmap(random_batch)(jax.random.split(jax.random.key(1), 5))
+    reference, reference_metrics = jax.jit(sac_update_block)(reference_state, batches, jax.random.key(2))
+    result, metrics = jax.jit(sac_update_block)(state, batches, jax.random.key(2))
+    for name in ("policy_params", "q_params", "target_q_params", "log_alpha", "num_updates"):
+        leaves_close(getattr(result, name), getattr(reference, name), rtol=1e-5, atol=1e-6)
+    leaves_close(metrics, reference_metrics, rtol=1e-5, atol=1e-6)
+    assert not np.allclose(np.asarray(result.log_alpha), np.asarray(reference_state.log_alpha))  # it trained
+    if config.flat_optimizer_state:  # one moment vector per network: [P] leaves, not the params' tree
+        moments = [leaf for leaf in jax.tree.leaves(result.q_opt_state) if leaf.ndim == 1]
+        assert len(moments) == 2 and moments[0].size == sum(x.size for x in jax.tree.leaves(result.q_params))
+    with pytest.raises(ValueError, match="scan_unroll=0"):
+        SACConfig(scan_unroll=0)
+
+
 # ------------------------------------------------------------------- learning
 
 POINT_DIM, EPISODE_LENGTH = 2, 20

@@ -4,6 +4,9 @@
         [--seeds 1 8] [--alpha -0.5 [0]] [--chunks 3] [--num-envs 1] [--phases]
         [--matmul-precision highest] [--vae-conv-implementation matmul lax] [--density-dtype float32 bfloat16]
         [--overlap-evaluation on off] [--sac-matmul-precision process tensorfloat32] [--trace]
+        [--chunk-size 1024 8192] [--scan-unroll 1 4] [--flat-optimizer-state off on]
+        [--vae-matmul-precision process tensorfloat32] [--refresh-matmul-precision process tensorfloat32]
+        [--xla-command-buffer FLAG_VALUE]
 
 The Door experiment's program (3 Skew-Fit + 3 RIG seeds, 5 envs each) is
 `--seeds 3 --alpha -0.5 0 --num-envs 5`.
@@ -28,7 +31,16 @@ rollout, sac, vae, refresh, density, evaluate; refresh and density are parts of 
 `--vae-conv-implementation matmul lax` repeats everything for each conv implementation,
 `--density-dtype float32 bfloat16` for each density-pass dtype, `--overlap-evaluation on off`
 for each way of running the evaluation, `--sac-matmul-precision process tensorfloat32` for the
-SAC networks at the process's precision and at their own.
+SAC networks at the process's precision and at their own; likewise `--vae-matmul-precision` (the VAE's
+training batches) and `--refresh-matmul-precision` (latent refresh and density pass).
+`--chunk-size 1024 8192` for each full-buffer chunk size (`--full-buffer-chunk-size`: refresh, density
+and every pass over the buffer), `--scan-unroll 1 4` for each unroll of the SAC update scan and the VAE
+batch loop, `--flat-optimizer-state off on` for Adam over pytrees and over flat vectors.
+Every option given several values is swept: the variants are their product (in the order above).
+`--xla-command-buffer VALUE` sets XLA_FLAGS' `--xla_gpu_enable_command_buffer=VALUE` (comma-separated
+command types, e.g. FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,WHILE,CONDITIONAL; "" turns command buffers off)
+for the whole process before JAX starts its backend (one value per call: run the bench again for
+another; a CPU ignores it); bench_learner.json records it and the XLA_FLAGS in effect.
 `--trace` profiles one more chunk (`experiments.diagnostics.trace_summary`): kernels summed by name.
 Writes DIR/bench_learner.json and prints one line per configuration (and phase).
 """
@@ -37,6 +49,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import itertools
 import json
 import os
 import statistics
@@ -55,14 +68,18 @@ def bench_one(task_name: str, num_seeds: int, num_chunks: int, num_envs: int | N
               full_buffer: bool = True, replay_capacity: int | None = None, phases: bool = False,
               conv_implementation: str = "matmul", trace_dir: str | None = None,
               density_dtype: str = "float32", overlap_evaluation: bool = False,
-              sac_matmul_precision: str | None = None) -> dict:
+              sac_matmul_precision: str | None = None, batch_sizes: dict | None = None, **speed_options) -> dict:
+    """One variant, timed. speed_options: `paper_task.SPEED_OPTIONS` (None: the preset's);
+    batch_sizes: {"sac_batch_size": B, "vae_batch_size": b} overrides (smoke tests only)."""
     task = paper_task(task_name, num_envs, conv_implementation, density_dtype,
-                      sac_matmul_precision=sac_matmul_precision)
+                      sac_matmul_precision=sac_matmul_precision, **speed_options)
     config = dataclasses.replace(task.learner_config, min_env_steps_before_training=0,
                                  vae_schedule=dataclasses.replace(task.learner_config.vae_schedule, mle_epochs=0),
                                  overlap_evaluation=overlap_evaluation)
     if replay_capacity is not None:
         config = dataclasses.replace(config, replay_capacity=replay_capacity)
+    config = dataclasses.replace(config, **{name: value for name, value in (batch_sizes or {}).items()
+                                            if value is not None})
     trainer = learner.make_train(config, task.env, task.model, task.sac_config, task.eval_goals, alphas)
     carry = trainer.init(jax.random.PRNGKey(0), num_seeds)
     if full_buffer:  # the steady state of a long run: every slot counts as written
@@ -113,8 +130,14 @@ def bench_one(task_name: str, num_seeds: int, num_chunks: int, num_envs: int | N
     return {"task": task_name, "seeds": num_seeds, "alphas": alphas, "runs": num_runs, "num_envs": config.num_envs,
             "vae_conv_implementation": conv_implementation, "density_dtype": density_dtype,
             "overlap_evaluation": overlap_evaluation, "sac_matmul_precision": sac_matmul_precision or "process",
+            "full_buffer_chunk_size": config.full_buffer_chunk_size, "scan_unroll": task.sac_config.scan_unroll,
+            "vae_loop_unroll": config.vae_loop_unroll,
+            "flat_optimizer_state": task.sac_config.flat_optimizer_state,
+            "vae_matmul_precision": config.vae_matmul_precision or "process",
+            "refresh_matmul_precision": config.refresh_matmul_precision or "process",
+            "loop_bodies": {name: census["loop_bodies"] for name, census in program.items()},
             "env_steps_per_chunk_per_run": steps, "sac_updates_per_chunk_per_run": updates,
-            "sac_batch_size": config.sac_batch_size, "vae_batches_per_chunk": config.vae_schedule.skew_batches,
+            "sac_batch_size": config.sac_batch_size, "vae_batch_size": config.vae_batch_size, "vae_batches_per_chunk": config.vae_schedule.skew_batches,
             "replay_capacity": config.replay_capacity, "full_buffer": full_buffer, "compile_s": compile_s, "trace_and_lower_s": lower_s, "chunk_s": times, "program": program,
             "median_chunk_s": median, "env_steps_per_s": steps * num_runs / median,
             "sac_updates_per_s": updates * num_runs / median, "phases": phase_times, "trace": trace}
@@ -158,6 +181,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--phases", action="store_true",
                         help=f"also time each phase alone ({', '.join(learner.PHASES)}): where a chunk's time goes")
     parser.add_argument("--replay-capacity", type=int, default=None, help="override the paper's 100K (smoke tests)")
+    parser.add_argument("--sac-batch-size", type=int, default=None, help="override the paper's 1024 (smoke tests)")
+    parser.add_argument("--vae-batch-size", type=int, default=None, help="override the paper's 128 (smoke tests)")
     parser.add_argument("--matmul-precision", default="highest", choices=list(runtime.MATMUL_PRECISIONS))
     parser.add_argument("--vae-conv-implementation", nargs="+", default=["matmul"],
                         choices=list(vae_conv.CONV_IMPLEMENTATIONS),
@@ -172,6 +197,27 @@ def main(argv=None) -> dict:
                         choices=("process",) + sac_lib.NETWORK_PRECISIONS,
                         help="time each (same call): the SAC networks at the process's precision (default, "
                              "--matmul-precision) and/or at their own, e.g. tensorfloat32")
+    parser.add_argument("--vae-matmul-precision", nargs="+", default=["process"],
+                        choices=("process",) + runtime.MATMUL_PRECISIONS,
+                        help="time each (same call): the VAE's training batches at the process's precision "
+                             "(default) and/or at their own")
+    parser.add_argument("--refresh-matmul-precision", nargs="+", default=["process"],
+                        choices=("process",) + runtime.MATMUL_PRECISIONS,
+                        help="time each (same call): the latent refresh and density pass at the process's "
+                             "precision (default) and/or at their own")
+    parser.add_argument("--chunk-size", type=int, nargs="+", default=[None], metavar="C",
+                        help="time each (same call): the full-buffer chunk size (refresh, density and every pass "
+                             "over the buffer; default: the paper preset's 1024)")
+    parser.add_argument("--scan-unroll", type=int, nargs="+", default=[1], metavar="U",
+                        help="time each (same call): SAC updates and VAE batches per iteration of their loops "
+                             "(1, default; U must divide 1000 and 200, the paper's VAE batch counts)")
+    parser.add_argument("--flat-optimizer-state", nargs="+", default=["off"], choices=("off", "on"),
+                        help="time each (same call): Adam over pytrees (off, default) and/or over one flat "
+                             "vector per network (on, optax.flatten)")
+    parser.add_argument("--xla-command-buffer", default=None, metavar="VALUE",
+                        help="set XLA_FLAGS --xla_gpu_enable_command_buffer=VALUE for this process before JAX "
+                             "starts (e.g. FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,WHILE,CONDITIONAL; '' for none); "
+                             "default: XLA_FLAGS as given (XLA's own default)")
     parser.add_argument("--trace", action="store_true",
                         help="also trace one more chunk with jax.profiler (DIR/trace_*/trace: Perfetto / TensorBoard) "
                              "and report its kernels' time summed by name")
@@ -180,24 +226,45 @@ def main(argv=None) -> dict:
         parser.error(f"--chunks={args.chunks} and every --seeds value {args.seeds} must be >= 1")
     if any(not -1.0 <= alpha <= 0.0 for alpha in args.alpha) or len(set(args.alpha)) != len(args.alpha):
         parser.error(f"--alpha={args.alpha} must be distinct values in [-1, 0]")
+    for name in ("chunk_size", "scan_unroll"):
+        if any(value is not None and value < 1 for value in getattr(args, name)):
+            parser.error(f"every --{name.replace('_', '-')} value {getattr(args, name)} must be >= 1")
+    if args.xla_command_buffer is not None:
+        try:
+            set_xla_command_buffer(args.xla_command_buffer)
+        except RuntimeError as error:
+            parser.error(str(error))
     settings = runtime.configure_jax(args.matmul_precision)  # every S is a new shape: no cache hit
     os.makedirs(args.out, exist_ok=True)
     results = []
-    configurations = [(c, d, o, p, s) for c in args.vae_conv_implementation for d in args.density_dtype
-                      for o in args.overlap_evaluation for p in args.sac_matmul_precision for s in args.seeds]
-    for conv_implementation, density_dtype, overlap, sac_precision, num_seeds in configurations:
-        trace_dir = os.path.join(args.out, f"trace_{conv_implementation}_{density_dtype}_overlap_{overlap}_"
-                                           f"sac_{sac_precision}_S{num_seeds}")
+    configurations = list(itertools.product(
+        args.vae_conv_implementation, args.density_dtype, args.overlap_evaluation, args.sac_matmul_precision,
+        args.vae_matmul_precision, args.refresh_matmul_precision, args.chunk_size, args.scan_unroll,
+        args.flat_optimizer_state, args.seeds))
+    for (conv_implementation, density_dtype, overlap, sac_precision, vae_precision, refresh_precision, chunk_size,
+         unroll, flat, num_seeds) in configurations:
+        variant = (f"{conv_implementation}_{density_dtype}_overlap_{overlap}_sac_{sac_precision}_vae_{vae_precision}_"
+                   f"refresh_{refresh_precision}_chunk_{chunk_size or 'preset'}_unroll_{unroll}_flat_{flat}")
+        trace_dir = os.path.join(args.out, f"trace_{variant}_S{num_seeds}")
         try:
             result = bench_one(args.task, num_seeds, args.chunks, args.num_envs, args.alpha,
                                not args.empty_buffer, args.replay_capacity, args.phases, conv_implementation,
                                trace_dir if args.trace else None, density_dtype, overlap == "on",
-                               None if sac_precision == "process" else sac_precision)
-        except ValueError as error:  # e.g. --overlap-evaluation on where the settings do not allow it
+                               None if sac_precision == "process" else sac_precision,
+                               full_buffer_chunk_size=chunk_size, scan_unroll=unroll, flat_optimizer_state=flat,
+                               vae_matmul_precision=None if vae_precision == "process" else vae_precision,
+                               refresh_matmul_precision=None if refresh_precision == "process" else refresh_precision,
+                               batch_sizes={"sac_batch_size": args.sac_batch_size,
+                                            "vae_batch_size": args.vae_batch_size})
+        except (ValueError, SystemExit) as error:  # e.g. --overlap-evaluation on where the settings do not allow it
             parser.error(str(error))
+        result["variant"] = variant
         results.append(result)
+        bodies = result["loop_bodies"]["train_chunk"]
         print(f"[bench_learner] {args.task} convs={conv_implementation} density={density_dtype} overlap={overlap} "
-              f"sac_precision={sac_precision} "
+              f"sac_precision={sac_precision} vae_precision={vae_precision} refresh_precision={refresh_precision} "
+              f"chunk={result['full_buffer_chunk_size']} unroll={unroll} flat={flat} "
+              f"loop-body kernels: {body_kernels_line(bodies)} "
               f"alphas={args.alpha} S={num_seeds} "
               f"E={result['num_envs']}: compile {result['compile_s']:.1f}s (trace + lower {result['trace_and_lower_s']:.1f}s), chunk "
               f"{result['median_chunk_s']:.2f}s (median of {args.chunks}) -> {result['env_steps_per_s']:,.0f} env "
@@ -206,11 +273,34 @@ def main(argv=None) -> dict:
     # device / backend / jax / python repeat fields of `runtime`, kept at the top for existing readers
     summary = {"device": settings["device_kinds"][0], "backend": settings["backend"],
                "jax": settings["jax_version"], "python": settings["python_version"], "runtime": settings,
-               "xla_flags": os.environ.get("XLA_FLAGS", ""),
+               "xla_flags": os.environ.get("XLA_FLAGS", ""), "xla_command_buffer": args.xla_command_buffer,
                "args": vars(args), "results": results}
     with open(os.path.join(args.out, "bench_learner.json"), "w") as f:
         json.dump(summary, f, indent=2)
     return summary
+
+
+def body_kernels_line(bodies: dict) -> str:
+    """"vae_step 123, sac_update 456" from `program_census.loop_body_kernels` (None: not found)."""
+    return ", ".join(f"{name} {None if body is None else body['kernels']}" for name, body in bodies.items())
+
+
+COMMAND_BUFFER_FLAG = "--xla_gpu_enable_command_buffer"
+
+
+def set_xla_command_buffer(value: str) -> str:
+    """Put `--xla_gpu_enable_command_buffer=value` in XLA_FLAGS (replacing one already there);
+    returns the new XLA_FLAGS. XLA reads the flags when JAX starts its backend, so this
+    raises RuntimeError once a backend is running (the value would be silently ignored)."""
+    from jax._src import xla_bridge
+
+    if xla_bridge.backends_are_initialized():
+        raise RuntimeError(f"--xla-command-buffer={value!r}: JAX's backend already started, so XLA would ignore "
+                           f"the flag; set it before anything runs on a device")
+    kept = [flag for flag in os.environ.get("XLA_FLAGS", "").split()
+            if not flag.startswith(COMMAND_BUFFER_FLAG + "=")]
+    os.environ["XLA_FLAGS"] = " ".join(kept + [f"{COMMAND_BUFFER_FLAG}={value}"])
+    return os.environ["XLA_FLAGS"]
 
 
 if __name__ == "__main__":

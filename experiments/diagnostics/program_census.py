@@ -3,6 +3,7 @@
     python -m experiments.diagnostics.program_census --out DIR [--task door|pusher|pickup]
         [--seeds 3] [--alpha -0.5 0] [--num-envs 5] [--compile] [--overlap-evaluation auto|on|off]
         [--method skewfit|rig|her|count|icm|discern-g|discern|autogoal-gan]
+        [--programs chunk|phases] [--scan-unroll U] [--flat-optimizer-state off|on]
 
 Traces and lowers the two programs a chunk of training runs, `Trainer.train_chunk` and
 `Trainer.evaluate`, of the task's paper program (the shapes of the experiment's own program;
@@ -17,7 +18,10 @@ and, in the StableHLO text handed to XLA: its size, functions, while and case op
 while ops than the jaxpr's loops: the lowering of random bits and of `searchsorted` adds its own).
 `--compile` also compiles each on this machine's backend, one after the other: the compile
 time and the optimized HLO's instructions, fusions, while loops and conditionals
-(backend-specific).
+(backend-specific), and the kernels of one trip through the bodies of the sequential loops
+(`loop_body_kernels`: the VAE's batch loop, `vae_step`, and SAC's update scan, `sac_update`:
+fusions + custom calls + the other ops that do work; what `--scan-unroll` and
+`--flat-optimizer-state` change).
 Writes DIR/program_census.json and prints a summary.
 """
 
@@ -139,14 +143,96 @@ def instructions_by_scope(op_names: list[str]) -> dict:
     return {"phases": dict(phases.most_common()), "parts": dict(parts.most_common())}
 
 
+# The sequential loops whose bodies `loop_body_kernels` reports: the `jax.named_scope` each body's
+# step is traced under (`learner.iteration.train_vae`, `sac.sac_update_block`).
+LOOP_BODY_SCOPES = ("vae_step", "sac_update")
+# Opcodes that launch nothing of their own: structure, or control flow whose bodies count instead.
+NOT_KERNELS = ("parameter", "constant", "get-tuple-element", "tuple", "bitcast", "while", "conditional", "call",
+               "after-all", "opt-barrier", "partition-id", "replica-id")
+COMPUTATION_HEADER = re.compile(r"^(?:ENTRY\s+)?%([\w.\-]+)\s.*\{\s*$")
+CALLED = re.compile(r"\b(?:body|condition|to_apply|true_computation|false_computation)=%([\w.\-]+)"
+                    r"|\bbranch_computations=\{([^}]*)\}")
+
+
+def hlo_computations(text: str) -> dict:
+    """{computation name: [(opcode, op name, the instruction's line)]} of an optimized HLO text."""
+    computations, current = {}, None
+    for line in text.splitlines():
+        header = COMPUTATION_HEADER.match(line)
+        if header:
+            current = computations.setdefault(header.group(1), [])
+            continue
+        if line.startswith("}"):
+            current = None
+            continue
+        match = INSTRUCTION.match(line)
+        if current is not None and match:
+            current.append((match.group(1), match.group(2) or "", line))
+    return computations
+
+
+def _kernels_of(computations: dict, name: str, seen: frozenset = frozenset()) -> dict:
+    """Kernel-like instructions of one trip through computation `name`: its fusions, custom
+    calls and other ops that do work (not `NOT_KERNELS`), plus those of the loop bodies,
+    conditions and branches it calls (each counted once: one trip, one branch each)."""
+    counts = collections.Counter()
+    for opcode, _, line in computations.get(name, []):
+        if opcode == "fusion":
+            counts["fusions"] += 1
+        elif opcode == "custom-call":
+            counts["custom_calls"] += 1
+        elif opcode not in NOT_KERNELS:
+            counts["other_ops"] += 1
+        if opcode in ("while", "conditional", "call"):
+            counts["nested_control_flow"] += 1
+            for single, branches in CALLED.findall(line):
+                for callee in [single] if single else [b.strip().lstrip("%") for b in branches.split(",")]:
+                    if callee and callee not in seen:
+                        for key, value in _kernels_of(computations, callee, seen | {name}).items():
+                            counts[key] += value
+    return counts
+
+
+def loop_body_kernels(text: str, scopes: tuple[str, ...] = LOOP_BODY_SCOPES) -> dict:
+    """{scope: {"body", "kernels", "fusions", "custom_calls", "other_ops", "nested_control_flow",
+    "bodies_found"}} for each scope: the while body of an optimized HLO text that holds the
+    most instructions traced under that `jax.named_scope` (the loop that runs the step: the
+    VAE's batch loop, SAC's update scan); kernels = fusions + custom calls + other ops of one
+    trip through it (nested loops once). A body with `unroll` steps holds that many. None
+    where no while body holds the scope."""
+    computations = hlo_computations(text)
+    bodies = set()
+    for instructions in computations.values():
+        for opcode, _, line in instructions:
+            if opcode == "while":
+                bodies.update(re.findall(r"\bbody=%([\w.\-]+)", line))
+    result = {}
+    for scope in scopes:
+        scoped = {body: sum(scope in scope_names(op_name) for _, op_name, _ in computations.get(body, []))
+                  for body in bodies}
+        holding = {body: count for body, count in scoped.items() if count}
+        if not holding:
+            result[scope] = None
+            continue
+        body = max(holding, key=lambda name: (holding[name], name))
+        counts = _kernels_of(computations, body)
+        result[scope] = {"body": body, "kernels": counts["fusions"] + counts["custom_calls"] + counts["other_ops"],
+                         "fusions": counts["fusions"], "custom_calls": counts["custom_calls"],
+                         "other_ops": counts["other_ops"], "nested_control_flow": counts["nested_control_flow"],
+                         "bodies_found": len(holding)}
+    return result
+
+
 def optimized_hlo_census(text: str) -> dict:
-    """Counts in an optimized HLO module's text (`Compiled.as_text()`), after XLA's passes."""
+    """Counts in an optimized HLO module's text (`Compiled.as_text()`), after XLA's passes, and
+    the kernels of the sequential loops' bodies (`loop_body_kernels`)."""
     instructions = INSTRUCTION.findall(text)  # [(opcode, op name)]
     kinds = collections.Counter(opcode for opcode, _ in instructions)
     return {"bytes": len(text.encode()), "computations": len(re.findall(r"^\S.*\{\s*$", text, flags=re.M)),
             "instructions": len(instructions), "fusions": kinds["fusion"], "whiles": kinds["while"],
             "conditionals": kinds["conditional"], "custom_calls": kinds["custom-call"],
-            "by_scope": instructions_by_scope([op_name for _, op_name in instructions])}
+            "by_scope": instructions_by_scope([op_name for _, op_name in instructions]),
+            "loop_bodies": loop_body_kernels(text)}
 
 
 def census_of_program(program, carry, compile_program: bool) -> dict:
@@ -166,22 +252,33 @@ def census_of_program(program, carry, compile_program: bool) -> dict:
     return result
 
 
+LOOP_PHASES = ("sac", "vae")  # `--programs phases`: the phases that hold the sequential loops, alone
+
+
 def census_of_chunk(task_name: str, num_seeds: int, alphas: list[float], num_envs: int | None,
-                    compile_program: bool, overlap_evaluation: bool | None = None, method: str = "skewfit") -> dict:
+                    compile_program: bool, overlap_evaluation: bool | None = None, method: str = "skewfit",
+                    programs_of: str = "chunk", **speed_options) -> dict:
     """The census of each of the chunk's programs (`learner.chunk_programs`), traced in that order
-    (the evaluation reuses the traces of the env step the chunk made)."""
+    (the evaluation reuses the traces of the env step the chunk made); with programs_of="phases"
+    of the `LOOP_PHASES` alone instead (`Trainer.phases`: no env step, a far smaller compile).
+    speed_options: `paper_task.SPEED_OPTIONS` (e.g. scan_unroll=4, flat_optimizer_state="on")."""
     from skewfit_jax import learner
 
-    task = paper_task(task_name, num_envs, method=method)
+    if programs_of not in ("chunk", "phases"):
+        raise ValueError(f"programs_of={programs_of!r} must be 'chunk' or 'phases'")
+    task = paper_task(task_name, num_envs, method=method, **speed_options)
     config = task.learner_config  # overlap_evaluation as the experiment sets it, unless given
     if overlap_evaluation is not None:
         config = dataclasses.replace(config, overlap_evaluation=overlap_evaluation)
     trainer = learner.make_train(config, task.env, task.model, task.sac_config, task.eval_goals, alphas)
     carry = jax.eval_shape(lambda key: trainer.init(key, num_seeds), jax.random.PRNGKey(0))
-    programs = {name: census_of_program(program, carry, compile_program)
-                for name, program in learner.chunk_programs(trainer).items()}
+    chosen = (learner.chunk_programs(trainer) if programs_of == "chunk"
+              else {f"phase_{name}": trainer.phases[name] for name in LOOP_PHASES})
+    programs = {name: census_of_program(program, carry, compile_program) for name, program in chosen.items()}
     result = {"task": task_name, "method": method, "seeds": num_seeds, "alphas": alphas, "runs": num_seeds * len(alphas),
-              "num_envs": config.num_envs, "overlap_evaluation": config.overlap_evaluation, "programs": programs}
+              "num_envs": config.num_envs, "overlap_evaluation": config.overlap_evaluation, "programs": programs,
+              "programs_of": programs_of, "scan_unroll": task.sac_config.scan_unroll,
+              "vae_loop_unroll": config.vae_loop_unroll, "flat_optimizer_state": task.sac_config.flat_optimizer_state}
     if compile_program:
         result["backend"] = jax.default_backend()
         result["compile_s"] = sum(program["compile_s"] for program in programs.values())
@@ -201,9 +298,11 @@ def summary_line(name: str, result: dict, backend: str | None = None) -> str:
             f"functions, {hlo['while_ops']} while, {hlo['case_ops']} case")
     if "compile_s" in result:
         optimized = result["optimized_hlo"]
+        bodies = ", ".join(f"{scope} {'-' if body is None else body['kernels']}"
+                           for scope, body in optimized["loop_bodies"].items())
         line += (f"; compiled ({backend}) in {result['compile_s']:.1f}s: {optimized['instructions']:,} "
                  f"instructions, {optimized['fusions']:,} fusions, {optimized['whiles']} while, "
-                 f"{optimized['conditionals']} conditional")
+                 f"{optimized['conditionals']} conditional; loop-body kernels {bodies}")
     return line
 
 
@@ -227,7 +326,16 @@ def main(argv=None) -> dict:
     parser.add_argument("--method", choices=methods.METHODS, default="skewfit",
                         help="the comparison method's program (experiments/runner/methods.py); a method without "
                              "skewing takes --alpha 0")
+    parser.add_argument("--programs", choices=("chunk", "phases"), default="chunk",
+                        help="chunk (default): the chunk's programs (train_chunk, evaluate); phases: the SAC and VAE "
+                             "phases alone (no env step: a quick compile of the sequential loops, with --compile)")
+    parser.add_argument("--scan-unroll", type=int, default=None, metavar="U",
+                        help="SAC updates and VAE batches per iteration of their loops (the experiments' option)")
+    parser.add_argument("--flat-optimizer-state", choices=("off", "on"), default="off",
+                        help="Adam over one flat vector per network (the experiments' option)")
     args = parser.parse_args(argv)
+    if args.scan_unroll is not None and args.scan_unroll < 1:
+        parser.error(f"--scan-unroll={args.scan_unroll} must be >= 1")
     if not methods.DEFINITIONS[args.method].skews and args.alpha != [0.0]:
         parser.error(f"--method {args.method}: --alpha={args.alpha}: it trains α = 0 only (pass --alpha 0)")
     if args.seeds < 1 or args.num_envs < 1:
@@ -239,8 +347,10 @@ def main(argv=None) -> dict:
         jax.config.update("jax_enable_compilation_cache", False)
     overlap = {"auto": None, "on": True, "off": False}[args.overlap_evaluation]
     try:
-        result = census_of_chunk(args.task, args.seeds, args.alpha, args.num_envs, args.compile, overlap, args.method)
-    except ValueError as error:  # an overlap the settings do not allow
+        result = census_of_chunk(args.task, args.seeds, args.alpha, args.num_envs, args.compile, overlap, args.method,
+                                 args.programs, scan_unroll=args.scan_unroll,
+                                 flat_optimizer_state=args.flat_optimizer_state)
+    except (ValueError, SystemExit) as error:  # an overlap (or unroll) the settings do not allow
         parser.error(str(error))
     print(f"[program_census] {args.task} --method {args.method}, {result['runs']} runs x {result['num_envs']} envs, overlap_evaluation="
           f"{result['overlap_evaluation']}", flush=True)

@@ -94,8 +94,26 @@ def add_image_task_arguments(parser: argparse.ArgumentParser) -> argparse.Argume
                         help="the SAC networks' matmul precision alone (acting and training; default: "
                              "--matmul-precision's): tensorfloat32 runs SAC in TF32 on an NVIDIA GPU and leaves the "
                              "VAE, the density pass and the renderer in float32; a CPU computes float32 either way")
+    parser.add_argument("--vae-matmul-precision", default=None, choices=MATMUL_PRECISIONS,
+                        help="the VAE training batches' matmul / convolution precision alone (default: "
+                             "--matmul-precision's); recorded in summary.json")
+    parser.add_argument("--refresh-matmul-precision", default=None, choices=MATMUL_PRECISIONS,
+                        help="the latent refresh's and the density pass's matmul / convolution precision alone "
+                             "(default: --matmul-precision's); the rollout's encoder and the renderer keep the "
+                             "process's")
+    parser.add_argument("--full-buffer-chunk-size", type=int, default=None, metavar="C",
+                        help="slots per chunk of the latent refresh, the density pass and every other pass over "
+                             "the whole buffer (default: the preset's, paper 1024, quick 256): larger is fewer "
+                             "sequential steps and more memory; the same numbers up to float rounding")
+    parser.add_argument("--scan-unroll", type=int, default=None, metavar="U",
+                        help="SAC updates (lax.scan unroll) and VAE batches traced per iteration of their loops "
+                             "(default 1); U must divide the VAE schedule's batch counts (paper: 1000, 200)")
+    parser.add_argument("--flat-optimizer-state", default="off", choices=("off", "on"),
+                        help="on: the SAC networks' and the conv VAE's Adam over one flat parameter vector each "
+                             "(optax.flatten: fewer, larger kernels per step; the same arithmetic)")
     parser.add_argument("--density-dtype", default="float32", choices=DENSITY_DTYPES,
-                        help="the density pass's encoder and decoder arithmetic: float32 (default) or bfloat16 "
+                        help="the density pass's decoder arithmetic (its K decodes per slot; the posterior comes from "
+                             "the latent refresh's encoder pass): float32 (default) or bfloat16 "
                              "(GPU tensor cores; log p̂ stays float32; `python -m "
                              "experiments.diagnostics.density_precision` measures what it changes)")
     return parser
@@ -166,8 +184,8 @@ def parse_args(parser: argparse.ArgumentParser, argv=None) -> argparse.Namespace
     if args.video_every is not None and args.video_every < 0:
         parser.error(f"--video-every={args.video_every} must be >= 0 (0: only the final video)")
     for name in ("env_steps", "num_envs", "iterations_per_eval", "checkpoint_every", "video_episodes",
-                 "keep_exports", "devices"):
-        value = getattr(args, name)
+                 "keep_exports", "devices", "full_buffer_chunk_size", "scan_unroll"):
+        value = getattr(args, name, None)
         if value is not None and value < 1:
             parser.error(f"--{name.replace('_', '-')}={value} must be >= 1")
     if args.checkpoint_minutes is not None and not args.checkpoint_minutes > 0:

@@ -152,7 +152,7 @@ def image_task_configs(settings: ImageTaskSettings, preset: str, num_envs: int |
             replay_capacity=100_000 - 100_000 % envs, sac_batch_size=1024, sac_updates_per_env_step=2,
             sac_updates_per_block=100, min_env_steps_before_training=10_000, goal_source=settings.goal_source,
             vae_batch_size=128, vae_schedule=schedule, num_eval_envs=FIXED_EVAL_EPISODES["paper"],
-            encode_chunk_size=1024, pre_collection_env_steps=pre_collection)
+            full_buffer_chunk_size=1024, pre_collection_env_steps=pre_collection)
         sac_config = SACConfig()
         density = {"num_latent_samples": 10, "density_chunk_size": 1024}
         total = pre_collection + settings.epochs * 500
@@ -168,7 +168,7 @@ def image_task_configs(settings: ImageTaskSettings, preset: str, num_envs: int |
             replay_capacity=4_000 - 4_000 % envs, sac_batch_size=64, sac_updates_per_env_step=1,
             sac_updates_per_block=100, min_env_steps_before_training=1_000, goal_source=settings.goal_source,
             vae_batch_size=32, vae_schedule=schedule, num_eval_envs=FIXED_EVAL_EPISODES["quick"],
-            encode_chunk_size=256, pre_collection_env_steps=pre_collection)
+            full_buffer_chunk_size=256, pre_collection_env_steps=pre_collection)
         sac_config = SACConfig(policy_hidden_sizes=(64, 64), q_hidden_sizes=(64, 64))
         density = {"num_latent_samples": 2, "density_chunk_size": 256}
         total = pre_collection + 3_000
@@ -188,10 +188,40 @@ def image_task_configs(settings: ImageTaskSettings, preset: str, num_envs: int |
     return config, sac_config, density, total
 
 
+def apply_speed_options(config, sac_config, density: dict, args):
+    """(LearnerConfig, SACConfig, density options) with the options that change how the
+    program runs, not what it computes (up to float rounding, or at a precision they name):
+    --full-buffer-chunk-size (the refresh's, density's and every full-buffer pass's chunk,
+    and the model's own density chunk), --scan-unroll (SAC's update scan and the VAE's batch
+    loop), --vae-matmul-precision, --refresh-matmul-precision, --sac-matmul-precision;
+    absent options (None) keep the preset's. --flat-optimizer-state is the conv VAE's
+    (`image_model`) and SAC's."""
+    changes, sac_changes = {}, {}
+    chunk = getattr(args, "full_buffer_chunk_size", None)
+    if chunk is not None:
+        changes["full_buffer_chunk_size"] = chunk
+        density = {**density, "density_chunk_size": chunk}
+    unroll = getattr(args, "scan_unroll", None)
+    if unroll is not None:
+        changes["vae_loop_unroll"] = unroll
+        sac_changes["scan_unroll"] = unroll
+    for name in ("vae_matmul_precision", "refresh_matmul_precision"):
+        if getattr(args, name, None) is not None:
+            changes[name] = getattr(args, name)
+    if getattr(args, "sac_matmul_precision", None) is not None:
+        sac_changes["network_precision"] = args.sac_matmul_precision
+    if getattr(args, "flat_optimizer_state", "off") == "on":
+        sac_changes["flat_optimizer_state"] = True
+    try:
+        return dataclasses.replace(config, **changes), dataclasses.replace(sac_config, **sac_changes), density
+    except ValueError as error:
+        raise SystemExit(f"invalid configuration: {error}") from None
+
+
 def image_model(settings: ImageTaskSettings, args, protocol_settings, density: dict):
     """(the conv-VAE observation model of an image task, its `ConvVAEConfig`, its density
     options) for the parsed arguments (`--beta`, `--vae-loss`, `--vae-conv-implementation`,
-    `--density-dtype`) and the protocol's decoder output; `density`: the preset's density
+    `--density-dtype`, `--flat-optimizer-state`) and the protocol's decoder output; `density`: the preset's density
     options (`image_task_configs`)."""
     from skewfit_jax import observation_models, vae_conv
 
@@ -199,7 +229,8 @@ def image_model(settings: ImageTaskSettings, args, protocol_settings, density: d
     loss_convention = getattr(args, "vae_loss", "release_as_run")
     vae_config = vae_conv.ConvVAEConfig(latent_dim=settings.latent_dim, beta=beta, loss_convention=loss_convention,
                                         decoder_output=protocol_settings.vae_decoder_output,
-                                        conv_implementation=getattr(args, "vae_conv_implementation", "matmul"))
+                                        conv_implementation=getattr(args, "vae_conv_implementation", "matmul"),
+                                        flat_optimizer_state=getattr(args, "flat_optimizer_state", "off") == "on")
     density = {**density, "density_dtype": getattr(args, "density_dtype", "float32")}
     return observation_models.make_conv_observation_model(vae_config, **density), vae_config, density
 
@@ -236,8 +267,7 @@ def build_image_task(name: str, args):
         total_env_steps += args.pre_collection_steps - config.pre_collection_env_steps
         config = dataclasses.replace(config, pre_collection_env_steps=args.pre_collection_steps)
     config = override_learner_config(methods.apply(config, args), args)
-    if getattr(args, "sac_matmul_precision", None) is not None:
-        sac_config = dataclasses.replace(sac_config, network_precision=args.sac_matmul_precision)
+    config, sac_config, density = apply_speed_options(config, sac_config, density, args)
     env = _make_env(name, config.episode_length, args)
     if observes_states(args):
         model, state_config = state_model(env, density)

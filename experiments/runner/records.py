@@ -72,8 +72,22 @@ def make_summary(task: Task, args, rows, alphas, num_seeds, wall_seconds, compil
         "args": vars(args),
         "learner_config": jsonable(task.learner_config),
         "sac_config": jsonable(task.sac_config),
+        "precision_policy": precision_policy(settings.get("matmul_precision"), task.learner_config, task.sac_config),
         "observation_model": task.model.name,
         "protocol": task.protocol,
         "env_config": jsonable(task.env.config),
         "notes": task.notes,
     }
+
+
+def precision_policy(process_precision: str | None, learner_config, sac_config) -> dict:
+    """The matmul / convolution precision each phase was traced at (`runtime.MATMUL_PRECISIONS`;
+    a phase's own setting, else the process's `--matmul-precision`)."""
+    def own_or_process(value):
+        return process_precision if value is None else value
+
+    return {"process": process_precision,
+            "vae_training": own_or_process(learner_config.vae_matmul_precision),
+            "refresh_and_density": own_or_process(learner_config.refresh_matmul_precision),
+            "sac_networks": own_or_process(sac_config.network_precision),
+            "rollout_encoder_and_renderer": process_precision}

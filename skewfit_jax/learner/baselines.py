@@ -156,7 +156,7 @@ def refresh_latents(spec: LearnerSpec, run: RunState) -> RunState:
     """The goal buffer's and the GAN's goal latents re-encoded with the run's current encoder."""
     state = dict(run.baseline)
     encode = lambda obs: jax.lax.map(lambda chunk: spec.model.encode(run.model, chunk[None])[0], obs,  # noqa: E731
-                                     batch_size=min(spec.config.encode_chunk_size, obs.shape[0]))
+                                     batch_size=min(spec.config.full_buffer_chunk_size, obs.shape[0]))
     if "goal_buffer" in state:
         state["goal_buffer"] = diverse_goals.refresh(state["goal_buffer"], encode)
     if "goal_gan" in state:

@@ -23,9 +23,11 @@ One ITERATION of one run (`learner_config` module docstring has the counts):
      Adam steps on batches from the goal-sampling distribution (uniform over the written
      slots until skewed weights exist, p_skewed after), then the latents of every written
      slot AND of every stored episode goal are re-encoded (`replay.refresh_latents`), so
-     every goal latent is in the current encoder's coordinates.
+     every goal latent is in the current encoder's coordinates; a model with a posterior
+     (the conv VAE) also stores each slot's log-variance for the density pass.
   4. skew weights (`skew_refresh`, grid level, after a VAE phase from
-     `skew_start_env_steps` on): the density pass p̂ over the (now scored) slots, the
+     `skew_start_env_steps` on): the density pass p̂ over the (now scored) slots (its
+     importance sampling takes q(z|x) from step 3's encoder pass: no second encoding), the
      weights p̂^alpha and their CDF, for the runs with alpha != 0 only: alpha = 0 never
      uses them (RIG samples uniformly), so its density pass is not computed at all. Slots
      written after a refresh have weight 0 until the next one.
@@ -46,7 +48,7 @@ import jax.numpy as jnp
 
 from envs_mjx.base import Goal
 from skewfit_jax import replay as replay_lib
-from skewfit_jax import skew
+from skewfit_jax import runtime, skew
 from skewfit_jax.goal_distribution import exploration_goals, goal_sampling_cdf, relabel_goal_sampler, skew_refresh
 from skewfit_jax.learner import baselines
 from skewfit_jax.learner.carry import Clock, LearnerCarry, LearnerSpec, Metrics, RunState, over_runs
@@ -193,8 +195,9 @@ def sac_phase(spec: LearnerSpec, run: RunState, clock: Clock, rng) -> tuple[RunS
 
 
 def train_vae(spec: LearnerSpec, run: RunState, clock: Clock, rng, num_batches) -> tuple[RunState, Metrics]:
-    """`num_batches` Adam steps on batches from the goal-sampling distribution, then the
-    latent refresh of every written slot and every stored episode goal."""
+    """`num_batches` Adam steps on batches from the goal-sampling distribution (traced at
+    `vae_matmul_precision`, `vae_loop_unroll` batches per loop iteration), then the latent
+    refresh of every written slot and every stored episode goal."""
     config, model = spec.config, spec.model
     observations = replay_lib.flat_frames(run.replay)  # [N, *O]
     written = replay_lib.written_mask(run.replay).reshape(-1)
@@ -206,16 +209,24 @@ def train_vae(spec: LearnerSpec, run: RunState, clock: Clock, rng, num_batches) 
     max_batches = config.max_epoch_ends_per_iteration * max(schedule.mle_batches, schedule.skew_batches)
     batch_keys = jax.vmap(lambda i: jax.random.split(jax.random.fold_in(rng, i)))(jnp.arange(max_batches))
     batch_indices = skew.sample_index_blocks(batch_keys[:, 0], cdf, config.vae_batch_size)  # [max, B]
+    unroll = config.vae_loop_unroll  # divides every batch count the schedule gives (LearnerConfig)
 
-    train_step = jax.jit(model.train_step)  # one trace for the shape query and the loop body
+    with runtime.matmul_precision_scope(config.vae_matmul_precision):
+        train_step = jax.jit(model.train_step)  # one trace for the shape query and the loop body
 
-    def train_batch(i, carry):
-        model_state, sums = carry
-        model_state, metrics = train_step(model_state, observations[batch_indices[i]], batch_keys[i, 1])
-        return model_state, jax.tree.map(jnp.add, sums, metrics)
+        def train_batches(i, carry):  # batches [i·u, (i + 1)·u)
+            model_state, sums = carry
+            for j in range(unroll):
+                with jax.named_scope("vae_step"):
+                    batch = i * unroll + j
+                    model_state, metrics = train_step(model_state, observations[batch_indices[batch]],
+                                                      batch_keys[batch, 1])
+                sums = jax.tree.map(jnp.add, sums, metrics)
+            return model_state, sums
 
-    metric_sums = _zeros_of(jax.eval_shape(train_step, model_state, observations[:config.vae_batch_size], rng)[1])
-    model_state, metric_sums = jax.lax.fori_loop(0, num_batches, train_batch, (model_state, metric_sums))
+        metric_sums = _zeros_of(jax.eval_shape(train_step, model_state, observations[:config.vae_batch_size], rng)[1])
+        model_state, metric_sums = jax.lax.fori_loop(0, num_batches // unroll, train_batches,
+                                                     (model_state, metric_sums))
     metrics = {name if name.startswith("vae_") else f"vae_{name}": value / jnp.maximum(num_batches, 1)
                for name, value in metric_sums.items()}
     metrics["vae_batches"] = num_batches.astype(jnp.float32)
@@ -223,10 +234,18 @@ def train_vae(spec: LearnerSpec, run: RunState, clock: Clock, rng, num_batches) 
 
 
 def refresh_run_latents(spec: LearnerSpec, run: RunState) -> RunState:
-    """The buffer's latents, and those the comparison methods hold, from the current encoder."""
-    buffer = replay_lib.refresh_latents(run.replay, lambda obs: spec.model.encode(run.model, obs),
-                                        spec.config.encode_chunk_size)
-    return baselines.refresh_latents(spec, run.replace(replay=buffer))
+    """The buffer's latents (and, for a model with a posterior, its log-variances, which the
+    density pass reads: `goal_distribution.buffer_log_densities`), and those the comparison
+    methods hold, from the current encoder, at `refresh_matmul_precision`."""
+    model = spec.model
+    with runtime.matmul_precision_scope(spec.config.refresh_matmul_precision):
+        if model.encode_posterior is not None:
+            buffer = replay_lib.refresh_latents(run.replay, lambda obs: model.encode_posterior(run.model, obs),
+                                                spec.config.full_buffer_chunk_size, with_log_vars=True)
+        else:
+            buffer = replay_lib.refresh_latents(run.replay, lambda obs: model.encode(run.model, obs),
+                                                spec.config.full_buffer_chunk_size)
+        return baselines.refresh_latents(spec, run.replace(replay=buffer))
 
 
 # ----------------------------------------------------------------------------- iteration
