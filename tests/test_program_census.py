@@ -98,3 +98,31 @@ def test_instructions_are_attributed_to_the_phase_and_part_they_came_from():
     assert sum(phases.values()) == census["instructions"]
     assert parts["rollout/env_step"] > 0 and parts["other/env_step"] > 0 and "sac/env_step" not in parts
     assert program_census.scope_names("jit(a)/vmap(jvp(jit(sac)))/while/add") == ["jit(a)", "jit(sac)", "while", "add"]
+
+
+def sequential_updates(x, unroll: int):
+    """An outer scan of 3 (its own work: a multiply) around a scan of 6 "sac_update" steps,
+    each a matrix product and an elementwise tail, `unroll` steps per loop iteration."""
+    def update(carry, _):
+        with jax.named_scope("sac_update"):
+            return jnp.tanh(carry @ carry) + 1.0, None
+
+    def outer(carry, _):
+        return jax.lax.scan(update, carry * 2.0, None, length=6, unroll=unroll)[0], None
+
+    return jax.lax.scan(outer, x, None, length=3)[0]
+
+
+def test_the_loop_body_of_a_named_step_is_found_and_its_kernels_counted():
+    """The body picked is the inner scan's (the one holding the step's ops), not the outer one;
+    unrolling by 2 puts two steps in it: twice the step's kernels, the loop counter once."""
+    bodies = {}
+    for unroll in (1, 2):
+        text = jax.jit(lambda x: sequential_updates(x, unroll)).lower(jnp.ones((4, 4))).compile().as_text()
+        bodies[unroll] = program_census.loop_body_kernels(text)
+        assert bodies[unroll]["vae_step"] is None  # no such scope in this program
+        assert bodies[unroll]["sac_update"]["bodies_found"] == 1
+    one, two = bodies[1]["sac_update"], bodies[2]["sac_update"]
+    assert one["kernels"] == one["fusions"] + one["custom_calls"] + one["other_ops"] >= 2  # a dot and its tail
+    step_kernels = two["kernels"] - one["kernels"]  # the second step's
+    assert step_kernels >= 2 and one["kernels"] - step_kernels <= 1  # the counter's add, if not fused
