@@ -210,6 +210,9 @@ def make_train(
         raise ValueError(f"config must be a LearnerConfig, got {type(config).__name__}")
     if not isinstance(sac_config, SACConfig):
         raise ValueError(f"sac_config must be an SACConfig, got {type(sac_config).__name__}")
+    if (model.encode_posterior is None) != (model.posterior_log_density is None):
+        raise ValueError(f"model {model.name!r}: encode_posterior and posterior_log_density come together (the "
+                         f"refresh stores what the density pass reads); got only one of them")
     if env.config.episode_length != config.episode_length:
         raise ValueError(f"LearnerConfig.episode_length={config.episode_length} must equal the env's "
                          f"episode_length={env.config.episode_length}")
