@@ -45,6 +45,8 @@ def test_options_are_not_abbreviated():
     (["--alpha", "0.5"], "outside the allowed range"),
     (["--seeds", "0"], "--seeds=0 must be >= 1"),
     (["--pre-collection-steps", "-1"], "--pre-collection-steps=-1 must be >= 0"),
+    (["--full-buffer-chunk-size", "0"], "--full-buffer-chunk-size=0 must be >= 1"),
+    (["--scan-unroll", "0"], "--scan-unroll=0 must be >= 1"),
     ([], "--out DIR is required"),
 ])
 def test_bad_values_are_refused_with_the_field_and_value(flags, message, capsys):
@@ -84,3 +86,31 @@ def test_resume_takes_no_other_option_and_only_its_own_task(tmp_path, capsys):
         cli.parse_args(presets.parser("door", ""), ["--resume", str(tmp_path / "missing")])
     assert "does not exist (not a run folder)" in capsys.readouterr().err
     assert cli.parse_args(presets.parser("pusher", ""), ["--resume", str(run)]).preset == "quick"
+
+
+def test_the_speed_and_precision_options_reach_the_configs_and_summary_json():
+    """--full-buffer-chunk-size, --scan-unroll, --flat-optimizer-state and the per-phase
+    precisions land in the LearnerConfig / SACConfig / density options the task is built
+    from (summary.json records those configs and `records.precision_policy`); left out, the
+    preset's values and the process's precision."""
+    from experiments.runner import records
+
+    parser = presets.parser("door", "")
+    settings = presets.IMAGE_TASKS["door"]
+    given = cli.parse_args(parser, ["--out", "x", "--full-buffer-chunk-size", "4096", "--scan-unroll", "4",
+                                    "--flat-optimizer-state", "on", "--vae-matmul-precision", "tensorfloat32",
+                                    "--refresh-matmul-precision", "bfloat16", "--sac-matmul-precision", "high"])
+    for args, chunk, unroll, flat, vae, refresh, sac in ((given, 4096, 4, True, "tensorfloat32", "bfloat16", "high"),
+                                                         (cli.parse_args(parser, ["--out", "x"]),
+                                                          1024, 1, False, None, None, None)):
+        config, sac_config, density, _ = presets.image_task_configs(settings, "paper", None)
+        config, sac_config, density = presets.apply_speed_options(config, sac_config, density, args)
+        assert (config.full_buffer_chunk_size, density["density_chunk_size"]) == (chunk, chunk)
+        assert (config.vae_loop_unroll, sac_config.scan_unroll, sac_config.flat_optimizer_state) == (unroll, unroll,
+                                                                                                     flat)
+        assert records.precision_policy("highest", config, sac_config) == {
+            "process": "highest", "vae_training": vae or "highest", "refresh_and_density": refresh or "highest",
+            "sac_networks": sac or "highest", "rollout_encoder_and_renderer": "highest"}
+    with pytest.raises(SystemExit, match="vae_loop_unroll=3 must divide vae_schedule.mle_batches=1000"):
+        presets.apply_speed_options(config, sac_config, density, cli.parse_args(parser, ["--out", "x", "--scan-unroll",
+                                                                                         "3"]))
