@@ -38,6 +38,8 @@ LATENT_ATOL, LOG_DENSITY_RTOL = 1e-5, 1e-6
 
 VAE_CONFIG = vae_conv.ConvVAEConfig(latent_dim=LATENT_DIM)
 VAE = vae_conv.make_conv_vae(VAE_CONFIG)
+image_log_density = jax.jit(VAE.image_log_density, static_argnums=3, static_argnames="chunk_size")
+posterior_log_density = jax.jit(VAE.posterior_log_density, static_argnums=6)
 
 
 @functools.lru_cache(maxsize=None)
@@ -53,7 +55,7 @@ def spec_with(chunk_size: int) -> LearnerSpec:
                        eval_goals=None, eval_goal_sampler=None, skewed_rows=(0,), buffer_metrics=None)
 
 
-def one_run(key, alpha: float, spec: LearnerSpec) -> RunState:
+def one_run(key, alpha, spec: LearnerSpec) -> RunState:
     frames_key, model_key, run_key = jax.random.split(key, 3)
     buffer = replay.init_replay_buffer(spec.replay_config)
     frames = jax.random.randint(frames_key, buffer.frames.shape, 0, 256).astype(jnp.uint8)
@@ -63,12 +65,12 @@ def one_run(key, alpha: float, spec: LearnerSpec) -> RunState:
                     replay=buffer, skew=SkewCache.empty(buffer.frames.shape[0] * NUM_ENVS), model=model, sac=None)
 
 
+@functools.lru_cache(maxsize=None)
 def grid(spec: LearnerSpec) -> RunState:
-    """[A, S] runs, each with its own frames, VAE and key."""
-    runs = [[one_run(jax.random.PRNGKey(10 * a + s), alpha, spec) for s in range(NUM_SEEDS)]
-            for a, alpha in enumerate(ALPHAS)]
-    return jax.tree.map(lambda *leaves: jnp.stack(leaves).reshape((len(ALPHAS), NUM_SEEDS) + leaves[0].shape),
-                        *[run for row in runs for run in row])
+    """[A, S] runs, each with its own frames, VAE and key (one compiled program)."""
+    keys = jax.random.split(jax.random.PRNGKey(0), len(ALPHAS) * NUM_SEEDS).reshape(len(ALPHAS), NUM_SEEDS, -1)
+    alphas = jnp.broadcast_to(jnp.asarray(ALPHAS, jnp.float32)[:, None], (len(ALPHAS), NUM_SEEDS))
+    return jax.jit(jax.vmap(jax.vmap(lambda key, alpha: one_run(key, alpha, spec))))(keys, alphas)
 
 
 @functools.lru_cache(maxsize=None)
@@ -88,8 +90,8 @@ def density_pass(chunk_size: int):
 def two_pass_log_density(run: RunState) -> np.ndarray:
     """[WRITTEN]: the density of the written slots with its own encoder pass, the same keys."""
     frames = replay.flat_frames(run.replay)[:WRITTEN]
-    return np.asarray(VAE.image_log_density(run.model.params, frames, jax.random.fold_in(run.rng, 2), NUM_SAMPLES,
-                                            chunk_size=None))
+    return np.asarray(image_log_density(run.model.params, frames, jax.random.fold_in(run.rng, 2), NUM_SAMPLES,
+                                        chunk_size=None))
 
 
 def run_at(runs: RunState, a: int, s: int) -> RunState:
@@ -117,7 +119,7 @@ def test_the_density_pass_takes_the_refresh_posterior_and_equals_the_two_pass_de
     for s in range(NUM_SEEDS):
         run = run_at(moved, 0, s)
         assert np.all(np.abs(moved_density[0, s, :WRITTEN] - shared[0, s, :WRITTEN]) > 0.5)
-        expected = VAE.posterior_log_density(
+        expected = posterior_log_density(
             run.model.params, replay.flat_frames(run.replay)[:WRITTEN], replay.flat_latents(run.replay)[:WRITTEN],
             replay.flat_latent_log_vars(run.replay)[:WRITTEN], jnp.arange(WRITTEN), jax.random.fold_in(run.rng, 2),
             NUM_SAMPLES)
@@ -156,20 +158,21 @@ def spec_changed(model_changes: dict | None = None, **config_changes) -> Learner
     return spec._replace(config=dataclasses.replace(spec.config, **config_changes), model=model)
 
 
-def trained(spec: LearnerSpec, num_batches: int = 4):
-    """The first run's VAE after `num_batches` batches of `train_vae` (and its refresh)."""
+@functools.lru_cache(maxsize=None)
+def trained(unroll: int = 1, flat: bool = False, num_batches: int = 4):
+    """The first run after `num_batches` batches of `train_vae` (and its refresh), with
+    vae_loop_unroll=unroll and Adam over a flat vector or not; and its metrics."""
+    spec = spec_changed(dict(flat_optimizer_state=flat) if flat else None, vae_loop_unroll=unroll)
     run = run_at(grid(spec), 0, 0)
-    result, metrics = jax.jit(lambda r: train_vae(spec, r, None, jax.random.PRNGKey(5), jnp.asarray(num_batches)))(run)
-    return result, metrics
+    return jax.jit(lambda r: train_vae(spec, r, None, jax.random.PRNGKey(5), jnp.asarray(num_batches)))(run)
 
 
-@pytest.mark.parametrize("changes", [dict(vae_loop_unroll=2), dict(model_changes=dict(flat_optimizer_state=True))],
-                         ids=["unroll_2", "flat_adam"])
+@pytest.mark.parametrize("changes", [dict(unroll=2), dict(flat=True)], ids=["unroll_2", "flat_adam"])
 def test_the_vae_loop_unrolled_or_on_a_flat_adam_state_trains_the_same_vae(changes):
     """4 batches: 2 loop iterations of 2, or Adam over one raveled vector: the same parameters
     (1e-5 relative, 1e-7 absolute: float rounding) and the same batch count."""
-    reference, reference_metrics = trained(spec_changed())
-    result, metrics = trained(spec_changed(**changes))
+    reference, reference_metrics = trained()
+    result, metrics = trained(**changes)
     assert float(metrics["vae_batches"]) == float(reference_metrics["vae_batches"]) == 4.0
     jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7),
                  result.model.params, reference.model.params)
