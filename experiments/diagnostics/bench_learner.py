@@ -294,7 +294,11 @@ def set_xla_command_buffer(value: str) -> str:
     raises RuntimeError once a backend is running (the value would be silently ignored)."""
     from jax._src import xla_bridge
 
-    if xla_bridge.backends_are_initialized():
+    started = getattr(xla_bridge, "backends_are_initialized", None)  # private: say so where a jax lacks it
+    if started is None:
+        print(f"[bench_learner] this jax {jax.__version__} cannot tell whether its backend started; "
+              f"--xla-command-buffer is set before any device work here", flush=True)
+    elif started():
         raise RuntimeError(f"--xla-command-buffer={value!r}: JAX's backend already started, so XLA would ignore "
                            f"the flag; set it before anything runs on a device")
     kept = [flag for flag in os.environ.get("XLA_FLAGS", "").split()
