@@ -67,15 +67,17 @@ def buffer_goal_latents(buffer, cdf, rng, n: int) -> tuple[jax.Array, jax.Array]
     return replay_lib.flat_latents(buffer)[indices], indices
 
 
-def method_goals(spec: LearnerSpec, run: RunState, rng, n: int):
+def method_goals(spec: LearnerSpec, run: RunState, rng, n: int, for_episodes: bool):
     """(latents [n, Z], observations [n, *O], available []) from DISCERN's goal buffer (uniform
-    over its entries; not available while empty) or the goal GAN's set (uniform over it)."""
+    over its entries; not available while empty) or the goal GAN's set: for_episodes, the
+    goals the next n episodes take (`goal_gan.episode_goal_ids`: the set without replacement,
+    rng unused), else uniform over the set (relabelled goals)."""
     if spec.config.goal_source == "diverse_buffer":
         buffer = run.baseline["goal_buffer"]
         latents, observations = diverse_goals.sample_goals(buffer, rng, n)
         return latents, observations, buffer.count > 0
     state = run.baseline["goal_gan"]
-    ids = goal_gan.sample_goal_ids(state, rng, n)
+    ids = goal_gan.episode_goal_ids(state, n) if for_episodes else goal_gan.sample_goal_ids(state, rng, n)
     return state.goals[ids], state.goal_observations[ids], jnp.ones((), bool)
 
 
@@ -88,7 +90,7 @@ def exploration_goals(spec: LearnerSpec, run: RunState, clock: Clock, buffer, rn
     if config.goal_source == "prior":
         return prior_latents, prior_observations
     if config.goal_source in ("diverse_buffer", "goal_gan"):
-        latents, observations, available = method_goals(spec, run, buffer_key, n)
+        latents, observations, available = method_goals(spec, run, buffer_key, n, for_episodes=True)
         use_prior = ~available | (clock.env_steps < config.pre_collection_env_steps)
     else:
         latents, indices = buffer_goal_latents(buffer, goal_sampling_cdf(run, clock, buffer), buffer_key, n)
@@ -106,7 +108,7 @@ def relabel_goal_sampler(spec: LearnerSpec, run: RunState, clock: Clock) -> Call
     if spec.config.relabel_goal_source == "prior" or spec.config.goal_source == "prior":
         return lambda rng, n: spec.model.sample_prior_goals(run.model, rng, n)
     if spec.config.goal_source in ("diverse_buffer", "goal_gan"):
-        return lambda rng, n: method_goals(spec, run, rng, n)[0]
+        return lambda rng, n: method_goals(spec, run, rng, n, for_episodes=False)[0]
     cdf = goal_sampling_cdf(run, clock)  # once per SAC phase, not per batch
     return lambda rng, n: buffer_goal_latents(run.replay, cdf, rng, n)[0]
 

@@ -260,6 +260,15 @@ class LearnerConfig:
                            ("discern", DiscernConfig), ("goal_gan", GoalGANConfig)):
             if not isinstance(getattr(self, name), kind):
                 raise ValueError(f"{owner}.{name}={getattr(self, name)!r} must be a {kind.__name__}")
+        if self.goal_source == "goal_gan" and self.goal_gan.goal_set_size * self.goal_gan.min_attempts > \
+                self.episodes_per_goal_set:
+            gan = self.goal_gan
+            raise ValueError(
+                f"{owner}.goal_gan: gan_goals + replayed_goals = {gan.goal_set_size} goals × min_attempts="
+                f"{gan.min_attempts} needs more than the {self.episodes_per_goal_set} episodes a goal set gets "
+                f"(num_envs={self.num_envs} · episodes_per_iteration={self.episodes_per_iteration} · "
+                f"goal_gan.iterations_per_goal_set={gan.iterations_per_goal_set}); at most "
+                f"{self.episodes_per_goal_set // gan.min_attempts} goals (goal_gan.goal_set_sizes)")
         if not isinstance(self.vae_schedule, VAESchedule):
             raise ValueError(f"{owner}.vae_schedule={self.vae_schedule!r} must be a VAESchedule")
         if self.replay_capacity % self.num_envs or self.replay_capacity // self.num_envs < 2:
@@ -289,6 +298,11 @@ class LearnerConfig:
     @property
     def env_steps_per_iteration(self) -> int:
         return self.num_envs * self.episodes_per_iteration * self.episode_length
+
+    @property
+    def episodes_per_goal_set(self) -> int:
+        """Episodes (over the E envs) between two of the goal GAN's label rounds."""
+        return self.num_envs * self.episodes_per_iteration * self.goal_gan.iterations_per_goal_set
 
     @property
     def sac_updates_per_iteration(self) -> int:

@@ -401,13 +401,15 @@ def refresh_latents(
 
 
 class RLBatch(NamedTuple):
-    """B relabelled latent transitions. z_*: [B, Z] float32; action [B, A]; reward [B]."""
+    """B relabelled latent transitions. z_*: [B, Z] float32; action [B, A]; reward [B];
+    next_is_final [B] bool: z_next is its episode's last frame (it has no successor)."""
 
     z_obs: jax.Array
     action: jax.Array
     z_next: jax.Array
     z_goal: jax.Array
     reward: jax.Array
+    next_is_final: jax.Array
 
 
 def sample_transition_slots(buffer: ReplayBuffer, rng: jax.Array, batch_size: int) -> tuple[jax.Array, jax.Array]:
@@ -486,4 +488,5 @@ def sample_rl_batch(
         jnp.where(positions < n_rollout + n_sampled, sampled_goal_latents.astype(jnp.float32), z_future),
     )
     reward = -jnp.linalg.norm(z_goal - z_next, axis=-1)
-    return RLBatch(z_obs=z_obs, action=buffer.actions[rows, envs], z_next=z_next, z_goal=z_goal, reward=reward)
+    return RLBatch(z_obs=z_obs, action=buffer.actions[rows, envs], z_next=z_next, z_goal=z_goal, reward=reward,
+                   next_is_final=~buffer.has_successor[next_rows, envs])

@@ -273,7 +273,7 @@ def build_image_task(name: str, args):
         eval_goal_sampler=eval_goal_sampler, **task_options,
         protocol={**protocol_lib.as_record(protocol_settings, args),
                   "pre_collection_steps": config.pre_collection_env_steps},
-        notes={"paper_settings": jsonable(settings), "method": methods.record(args), **model_notes,
+        notes={"paper_settings": jsonable(settings), "method": methods.record(args, config), **model_notes,
                "eval_goals": eval_note},
     )
 

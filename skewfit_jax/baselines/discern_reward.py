@@ -7,11 +7,13 @@
     loss        −log softmax(…)_0  (mean over the batch)
     reward      r(z′, g) = max(0, ξ(z′)·ξ(g)) ∈ [0, 1],  1 at z′ = g
 
-The reward replaces the latent distance of every relabelled transition (z′ its next latent,
-g its goal, whatever the relabelling chose); the DISCERN paper rewards an episode's final
-step only, the relabelled SAC here rewards every transition, as it does the latent distance. The embedding trains on (final latent, rollout
-goal) pairs of stored episodes, one Adam step per SAC update; the rewards of a block of SAC
-updates come from the embedding as it was at the block's start.
+The reward replaces the latent distance of the relabelled transitions (z′ its next latent, g
+its goal, whatever the relabelling chose). reward_steps="final" (default): on the transitions
+into an episode's last frame only, 0 on the others, as DISCERN rewards an episode's final step
+(Warde-Farley et al. 2019: r_T = max(0, ξ(s_T)·ξ(g)), no reward before T); reward_steps="every":
+on every transition, as the latent distance is. The embedding trains on (final latent,
+rollout goal) pairs of stored episodes, one Adam step per SAC update; the rewards of a block
+of SAC updates come from the embedding as it was at the block's start.
 
 Shapes: B batch, K decoys, Z latent dim, D embedding dim.
 """
@@ -27,16 +29,19 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from skewfit_jax._validate import check_float, check_int
+from skewfit_jax._validate import check_choice, check_float, check_int
+
+REWARD_STEPS: tuple[str, ...] = ("final", "every")
 
 
 @dataclasses.dataclass(frozen=True)
 class DiscernConfig:
     """embedding_dim D and hidden width (32, 256), decoys K (31), learning_rate (3e-4, SAC's),
     batch (256 pairs per embedding step): chosen here for 16-d latents, the DISCERN paper's
-    embedding being a head on its policy's conv torso. inverse_temperature β = K + 1, as
-    DISCERN sets it (as a reimplementation of it does; not checked here against the paper's
-    text)."""
+    embedding being a head on its policy's conv torso. inverse_temperature β = 32 = K + 1:
+    NOT checked against the DISCERN paper (no copy of it was at hand); K + 1 is the value a
+    reimplementation uses. reward_steps: "final" (the DISCERN paper: the final step only) or
+    "every" (module docstring)."""
 
     embedding_dim: int = 32
     hidden: int = 256
@@ -44,10 +49,12 @@ class DiscernConfig:
     inverse_temperature: float = 32.0
     learning_rate: float = 3e-4
     batch: int = 256
+    reward_steps: str = "final"
 
     def __post_init__(self):
         for name in ("embedding_dim", "hidden", "decoys", "batch"):
             check_int("DiscernConfig", name, getattr(self, name))
+        check_choice("DiscernConfig", "reward_steps", self.reward_steps, REWARD_STEPS)
         check_float("DiscernConfig", "inverse_temperature", self.inverse_temperature, 0.0, low_open=True)
         check_float("DiscernConfig", "learning_rate", self.learning_rate, 0.0, low_open=True)
 

@@ -6,14 +6,18 @@
              incumbent i is replaced when the candidate c is farther from the other entries,
                  Σ_{j≠i} ‖c − l_j‖ > Σ_{j≠i} ‖l_i − l_j‖,
              or, failing that, with probability p_add_non_diverse
-    goals    uniform over the held entries (exploration goals, and DISCERN-g's relabelled goals)
+    goals    uniform over the held entries (exploration goals, and the relabelled goals where
+             relabel_goal_source="exploration", as experiments/runner/methods.py chooses)
 
-This is the rule as the DISCERN paper states it. The authors' Skew-Fit export
-(jcoreyes/erl, `rlkit/torch/vae/discern_diverse_algorithm.py`) differs in two places: it
-measures the incumbent from `goal_dist - cur_goal` instead of its own latent, and it
-replaces when `random() > p_add_non_diverse`, i.e. 95 % of the time. With p_add_non_diverse
-= 0 the summed pairwise distance of the entries never decreases (tests/test_baselines.py):
-a replacement changes it by exactly the difference of the two sums above.
+This is the rule the authors' Skew-Fit export codes (jcoreyes/erl,
+`rlkit/torch/vae/discern_diverse_algorithm.py`, class DiverseGoals, which nothing in that
+export constructs), with two slips fixed: it measures the incumbent from `goal_dist - cur_goal`
+instead of its own latent, and it replaces when `random() > p_add_non_diverse`, i.e. 95 % of
+the time. The DISCERN paper's own wording of the rule was not checked here; the Skew-Fit
+paper's E.1 calls DISCERN's goal sampling "a non-parametric approach based on clustering",
+and no clustering is done here. With p_add_non_diverse = 0 the summed pairwise distance of
+the entries never decreases (tests/test_baselines.py): a replacement changes it by exactly the
+difference of the two sums above.
 
 Candidates are the frames an iteration's rollout wrote, in the order written. Shapes: M
 entries, Z latent dim, *O observation shape, n candidates.
@@ -32,8 +36,9 @@ from skewfit_jax._validate import check_float, check_int
 
 @dataclasses.dataclass(frozen=True)
 class GoalBufferConfig:
-    """size M (the authors' config: 1024); p_replace (0.01) and p_add_non_diverse (0.05),
-    the authors' config."""
+    """size M (1024), p_replace (0.01) and p_add_non_diverse (0.05): the values of the authors'
+    DISCERN config (jcoreyes/erl, experiments/references/discern/door.py, p_replace from its
+    sweep), which nothing in that export reads."""
 
     size: int = 1024
     p_replace: float = 0.01

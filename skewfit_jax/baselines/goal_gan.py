@@ -1,29 +1,47 @@
 """AutoGoal GAN (Florensa et al. 2018): a least-squares GAN of goals "of intermediate difficulty".
 
 A run holds a goal set of `gan_goals` generated + `replayed_goals` old goals (2 : 1, as in the
-original's 200 + 100). Exploration episodes draw their goal uniformly from it; at the end of an
-episode, success is ‖z_T − g‖ < success_threshold (the final latent distance; a threshold the
-latent space needs, chosen here). Every `iterations_per_goal_set` iterations (the original's 5
-policy iterations per outer iteration) a label round:
+original's 200 + 100). Exploration episodes take the set's goals WITHOUT replacement, in a
+random order drawn with the set and cycled (`episode_goal_ids`; the original's
+UniformListStateGenerator(with_replacement=False) draws without replacement until its list is
+used up), so every goal of the set is pursued equally often. An episode succeeds when its
+latent comes within success_threshold of the goal at ANY of its steps 1 … H (the original:
+its goal env sets `goal_reached` = distance < terminal_eps at each step, ends the episode
+there (terminate_env=True), and labels with the path's sum of `goal_reached`, i.e. 1 if reached
+at any step) or, with success_at="final_step", at its last step only. Every
+`iterations_per_goal_set` iterations (the original's 5 policy iterations per outer iteration)
+a label round:
 
-    label y_g = 1  exactly when  R_min ≤ R_g ≤ R_max   (R_g: the goal's success rate over its
-                                                       episodes; goals never tried are left out)
-    discriminator  min E_goals[y (D − b)² + (1 − y)(D − a)²] + E_noise[(D(G(n)) − a)²]
+    labelled       goals pursued in at least `min_attempts` episodes (the original's
+                   label_states_from_paths keeps only goals with >= n_traj = 2 paths);
+                   the others take no part in the round
+    label y_g = 1  exactly when  R_min ≤ R_g ≤ R_max   (R_g: the goal's success rate)
+    discriminator  min E_labelled[y (D − b)² + (1 − y)(D − a)²] + E_noise[(D(G(n)) − a)²]
     generator      min E_noise[(D(G(n)) − c)²],        a = −1, b = 1, c = 0 (the paper)
     old goals      the good goals at least `old_goal_min_distance` from every old goal join them
-    new set        G(noise) + N(0, goal_noise²) and old goals drawn uniformly (GAN goals while
-                   there are none); their observations are the decoded images
+    new set        G(noise) + jitter and old goals drawn uniformly (GAN goals while there are
+                   none); their observations are the decoded images. The jitter is
+                   N(0, σ² I_Z) with σ = goal_noise_norm / √Z, so its RMS norm is
+                   goal_noise_norm whatever the latent dimension
+
+Only episodes that pursued the set's goals count: the release's pre-collection explores
+towards prior goals, and its episodes are credited to no goal (`record_episodes` takes a mask).
+`goal_set_sizes` sizes the set from the episodes it gets (LearnerConfig checks that every goal
+can have min_attempts of them).
 
 The first set is drawn from the VAE prior (the original pretrains its GAN on 10,000 states
-its initial policy visits). Latents change coordinates when the VAE retrains: the set's and the old goals' latents are
-re-encoded from their (decoded) observations at every latent refresh.
+its initial policy visits). Latents change coordinates when the VAE retrains: the set's and
+the old goals' latents are re-encoded from their (decoded) observations at every latent
+refresh.
 
-Shapes: G goal-set size, M old-goal capacity, Z latent dim, *O observation shape, n noise dim.
+Shapes: G goal-set size, M old-goal capacity, Z latent dim, *O observation shape, n noise dim,
+E episodes (envs) at a time, H episode length.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any
 
 import flax.linen as nn
@@ -32,38 +50,56 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from skewfit_jax._validate import check_float, check_int
+from skewfit_jax._validate import check_choice, check_float, check_int
 
 LSGAN_A, LSGAN_B, LSGAN_C = -1.0, 1.0, 0.0  # the paper's labels for fake, real and the generator's target
+SUCCESS_AT: tuple[str, ...] = ("any_step", "final_step")
 
 
 @dataclasses.dataclass(frozen=True)
 class GoalGANConfig:
-    """Where each value comes from (the original code: florensacc/rllab-curriculum):
-    gan_goals, replayed_goals   20 and 10, chosen here: the original's 200 + 100 (2 : 1), scaled
-                                to the ~250 episodes of 5 Door iterations (about 8 per goal)
-    r_min, r_max                0.1 and 0.9, the paper (inclusive; the code's test is strict)
-    success_threshold           1.0 in latent units, chosen here (the original: 0.3-1 in its
-                                goal space's metres)
+    """Where each value comes from (the original code: florensacc/rllab-curriculum, its maze
+    and ant-maze goal experiments):
+    gan_goals, replayed_goals   16 and 8 by default (LearnerConfig's default 50 episodes a set,
+                                2 each); a run sizes them from the episodes a set gets
+                                (`goal_set_sizes`, experiments/runner/methods.py): the
+                                original's 200 + 100 (2 : 1), as many as min_attempts
+                                episodes each allow
+    min_attempts                2, the original's n_traj (label_states_from_paths keeps goals
+                                with at least n_traj paths)
+    r_min, r_max                0.1 and 0.9, the paper (inclusive). The original's maze code
+                                labels with label_states_from_paths' own defaults 0 and 1,
+                                strictly: 0 < R < 1; with 2-9 attempts the two agree
+    success_threshold           1.0 in latent units, chosen here (the original's terminal_eps:
+                                0.3 m in its point maze, 1 m in its ant maze)
+    success_at                  "any_step" (the original, module docstring) or "final_step"
     iterations_per_goal_set     5, the original's policy iterations per outer iteration
     gan_steps                   250, the original's ant tasks (300 for its point maze)
-    goal_noise                  0.5, the original's maze tasks
+    goal_noise_norm             0.71, the RMS norm of the jitter added to generated goals,
+                                in latent units: the original's goal_noise_level 0.5 per
+                                coordinate of its 2-D goal space (RMS norm 0.5·√2 = 0.71)
+                                against the ant maze's terminal_eps 1, kept relative to
+                                success_threshold 1 (0.5 per latent dimension would be a
+                                norm of 2 in 16 dimensions)
     noise_dim, hidden sizes     4; generator 256-256 ReLU, discriminator 128-128 leaky ReLU (0.1),
                                 the original (its generator's tanh output, scaled to the goal
                                 space's range, is left out: latents have no range)
     learning_rate               1e-3 with RMSProp, the original
     old_goal_capacity           1024, chosen here (the original's list has no cap)
-    old_goal_min_distance       0.3, the original's coll_eps
+    old_goal_min_distance       0.3 in latent units: the original's coll_eps 0.3 against its
+                                ant maze's terminal_eps 1, kept relative to success_threshold 1
     """
 
-    gan_goals: int = 20
-    replayed_goals: int = 10
+    gan_goals: int = 16
+    replayed_goals: int = 8
+    min_attempts: int = 2
     r_min: float = 0.1
     r_max: float = 0.9
     success_threshold: float = 1.0
+    success_at: str = "any_step"
     iterations_per_goal_set: int = 5
     gan_steps: int = 250
-    goal_noise: float = 0.5
+    goal_noise_norm: float = 0.71
     noise_dim: int = 4
     generator_hidden: int = 256
     discriminator_hidden: int = 128
@@ -73,19 +109,33 @@ class GoalGANConfig:
 
     def __post_init__(self):
         owner = "GoalGANConfig"
-        for name in ("gan_goals", "replayed_goals", "iterations_per_goal_set", "gan_steps", "noise_dim",
-                     "generator_hidden", "discriminator_hidden", "old_goal_capacity"):
+        for name in ("gan_goals", "replayed_goals", "min_attempts", "iterations_per_goal_set", "gan_steps",
+                     "noise_dim", "generator_hidden", "discriminator_hidden", "old_goal_capacity"):
             check_int(owner, name, getattr(self, name))
         check_float(owner, "r_min", self.r_min, 0.0, 1.0)
         check_float(owner, "r_max", self.r_max, self.r_min, 1.0)
+        check_choice(owner, "success_at", self.success_at, SUCCESS_AT)
         for name in ("success_threshold", "learning_rate"):
             check_float(owner, name, getattr(self, name), 0.0, low_open=True)
-        for name in ("goal_noise", "old_goal_min_distance"):
+        for name in ("goal_noise_norm", "old_goal_min_distance"):
             check_float(owner, name, getattr(self, name), 0.0)
 
     @property
     def goal_set_size(self) -> int:
         return self.gan_goals + self.replayed_goals
+
+
+def goal_set_sizes(episodes_per_set: int, min_attempts: int) -> tuple[int, int]:
+    """(gan_goals, replayed_goals): as many goals as `episodes_per_set` episodes can each give
+    `min_attempts` (G = episodes_per_set // min_attempts), split 2 : 1 like the original's
+    200 + 100 (gan_goals = round(2G / 3)). Needs G >= 2."""
+    check_int("goal_set_sizes", "min_attempts", min_attempts)
+    size = episodes_per_set // min_attempts if isinstance(episodes_per_set, int) else 0
+    if size < 2:
+        raise ValueError(f"goal_set_sizes: episodes_per_set={episodes_per_set!r} must be an int >= "
+                         f"{2 * min_attempts} (2 goals × min_attempts={min_attempts})")
+    gan = min(size - 1, max(1, int(math.floor(2 * size / 3 + 0.5))))
+    return gan, size - gan
 
 
 class MLP(nn.Module):
@@ -111,6 +161,8 @@ class GoalGANState:
     discriminator_opt: Any
     goals: jax.Array  # [G, Z] the goal set's latents
     goal_observations: jax.Array  # [G, *O]
+    order: jax.Array  # [G] int32, a permutation of the set: the order episodes take its goals in
+    drawn: jax.Array  # [] int32, episodes that took a goal from the set since it was drawn
     attempts: jax.Array  # [G] float32 episodes that pursued each goal since the set was drawn
     successes: jax.Array  # [G] float32
     old_goals: jax.Array  # [M, Z]
@@ -127,7 +179,7 @@ def init_goal_gan(rng, config: GoalGANConfig, goals, goal_observations) -> GoalG
     source, the VAE prior)."""
     latent_dim = goals.shape[-1]
     generator_net, discriminator_net = _networks(config, latent_dim)
-    generator_key, discriminator_key = jax.random.split(rng)
+    generator_key, discriminator_key, order_key = jax.random.split(rng, 3)
     generator = generator_net.init(generator_key, jnp.zeros((1, config.noise_dim)))
     discriminator = discriminator_net.init(discriminator_key, jnp.zeros((1, latent_dim)))
     optimizer = optax.rmsprop(config.learning_rate)
@@ -135,35 +187,54 @@ def init_goal_gan(rng, config: GoalGANConfig, goals, goal_observations) -> GoalG
     return GoalGANState(
         generator=generator, discriminator=discriminator, generator_opt=optimizer.init(generator),
         discriminator_opt=optimizer.init(discriminator), goals=goals.astype(jnp.float32),
-        goal_observations=goal_observations, attempts=jnp.zeros((size,), jnp.float32),
+        goal_observations=goal_observations, order=jax.random.permutation(order_key, size).astype(jnp.int32),
+        drawn=jnp.zeros((), jnp.int32), attempts=jnp.zeros((size,), jnp.float32),
         successes=jnp.zeros((size,), jnp.float32),
         old_goals=jnp.zeros((config.old_goal_capacity, latent_dim), jnp.float32),
         old_observations=jnp.zeros((config.old_goal_capacity,) + goal_observations.shape[1:], goal_observations.dtype),
         old_count=jnp.zeros((), jnp.int32))
 
 
-def intermediate_difficulty_labels(attempts, successes, r_min: float, r_max: float) -> tuple[jax.Array, jax.Array]:
-    """(labels [G] float32: 1 exactly where r_min ≤ successes / attempts ≤ r_max, tried [G] bool)."""
-    tried = attempts > 0
+def intermediate_difficulty_labels(attempts, successes, r_min: float, r_max: float,
+                                   min_attempts: int) -> tuple[jax.Array, jax.Array]:
+    """(labels [G] float32: 1 exactly where r_min ≤ successes / attempts ≤ r_max among the
+    labelled goals, labelled [G] bool: attempts ≥ min_attempts)."""
+    labelled = attempts >= min_attempts
     rate = successes / jnp.maximum(attempts, 1.0)
-    return (tried & (rate >= r_min) & (rate <= r_max)).astype(jnp.float32), tried
+    return (labelled & (rate >= r_min) & (rate <= r_max)).astype(jnp.float32), labelled
 
 
 def sample_goal_ids(state: GoalGANState, rng, n: int) -> jax.Array:
+    """[n] int32 uniform over the set (with replacement): the relabelled goals."""
     return jax.random.randint(rng, (n,), 0, state.goals.shape[0])
 
 
-def record_episodes(state: GoalGANState, goal_latents, final_latents, threshold: float) -> GoalGANState:
-    """Count the episodes that pursued set goals (goal_latents [n, Z], each equal to a set entry;
-    final_latents [n, Z]): attempts += 1, successes += (‖z_T − g‖ < threshold) per entry."""
-    ids = jnp.argmin(jnp.sum(jnp.square(goal_latents[:, None] - state.goals[None]), axis=-1), axis=-1)
-    success = (jnp.linalg.norm(final_latents - goal_latents, axis=-1) < threshold).astype(jnp.float32)
-    return state.replace(attempts=state.attempts.at[ids].add(1.0), successes=state.successes.at[ids].add(success))
+def episode_goal_ids(state: GoalGANState, n: int) -> jax.Array:
+    """[n] int32: the goals the next n episodes take, the set's order cycled from `drawn` on."""
+    return state.order[(state.drawn + jnp.arange(n)) % state.goals.shape[0]]
+
+
+def episode_success(distances, threshold: float, success_at: str) -> jax.Array:
+    """distances [H, E] (latent distance to the goal after each of the H actions) -> [E] float32
+    1 where the goal was reached: below threshold at any step, or at the last one."""
+    check_choice("episode_success", "success_at", success_at, SUCCESS_AT)
+    reached = distances < threshold
+    return (jnp.any(reached, axis=0) if success_at == "any_step" else reached[-1]).astype(jnp.float32)
+
+
+def record_episodes(state: GoalGANState, ids, success, counted) -> GoalGANState:
+    """The episodes that took goals ids [E] (`episode_goal_ids`) with success [E] float32:
+    attempts += 1, successes += success per goal, drawn += E, where counted [] bool (an episode
+    of the pre-collection pursued a prior goal and counts for nothing)."""
+    weight = counted.astype(jnp.float32)
+    return state.replace(attempts=state.attempts.at[ids].add(weight),
+                         successes=state.successes.at[ids].add(weight * success),
+                         drawn=state.drawn + counted.astype(jnp.int32) * ids.shape[0])
 
 
 def discriminator_loss(config: GoalGANConfig, discriminator, goals, labels, weights, fake) -> jax.Array:
-    """E_goals[y (D − b)² + (1 − y)(D − a)²] (weights [G]: 1 for the goals that were tried, the
-    mean over those) + E_fake[(D − a)²]: goals [G, Z], labels [G], fake [G, Z] generated goals."""
+    """E_goals[y (D − b)² + (1 − y)(D − a)²] (weights [G]: 1 for the labelled goals, the mean
+    over those) + E_fake[(D − a)²]: goals [G, Z], labels [G], fake [G, Z] generated goals."""
     _, discriminator_net = _networks(config, goals.shape[-1])
     d_real = discriminator_net.apply(discriminator, goals)[:, 0]
     d_fake = discriminator_net.apply(discriminator, fake)[:, 0]
@@ -227,35 +298,41 @@ def keep_good_goals(state: GoalGANState, config: GoalGANConfig, labels) -> GoalG
 
 
 def new_goal_set(state: GoalGANState, config: GoalGANConfig, decode_fn, rng) -> GoalGANState:
-    """gan_goals from the generator (plus goal_noise) and replayed_goals from the old goals
-    (generator goals while there are none); decode_fn: latents [n, Z] -> observations [n, *O]."""
-    noise_key, jitter_key, old_key = jax.random.split(rng, 3)
-    generator_net, _ = _networks(config, state.goals.shape[-1])
+    """gan_goals from the generator (plus the jitter, σ = goal_noise_norm / √Z per dimension) and
+    replayed_goals from the old goals (generator goals while there are none), in a new random
+    order; decode_fn: latents [n, Z] -> observations [n, *O]."""
+    noise_key, jitter_key, old_key, order_key = jax.random.split(rng, 4)
+    latent_dim = state.goals.shape[-1]
+    generator_net, _ = _networks(config, latent_dim)
     size = config.goal_set_size
-
-    def generated(key, jitter):
-        noise = jax.random.normal(key, (size, config.noise_dim))
-        return generator_net.apply(state.generator, noise) + config.goal_noise * jax.random.normal(jitter, (size, state.goals.shape[-1]))
-
-    fresh = generated(noise_key, jitter_key)  # [G, Z]: the first gan_goals, and the fallback for old goals
-    fresh_observations = decode_fn(fresh)
+    sigma = config.goal_noise_norm / math.sqrt(latent_dim)
+    noise = jax.random.normal(noise_key, (size, config.noise_dim))
+    fresh = generator_net.apply(state.generator, noise) + sigma * jax.random.normal(jitter_key, (size, latent_dim))
+    fresh_observations = decode_fn(fresh)  # [G, *O]: the first gan_goals, and the fallback for old goals
     old_ids = jax.random.randint(old_key, (size,), 0, jnp.maximum(state.old_count, 1))
     use_old = (jnp.arange(size) >= config.gan_goals) & (state.old_count > 0)
     mask = use_old.reshape((size,) + (1,) * (fresh_observations.ndim - 1))
     goals = jnp.where(use_old[:, None], state.old_goals[old_ids], fresh)
     observations = jnp.where(mask, state.old_observations[old_ids], fresh_observations)
-    return state.replace(goals=goals, goal_observations=observations, attempts=jnp.zeros_like(state.attempts),
+    return state.replace(goals=goals, goal_observations=observations,
+                         order=jax.random.permutation(order_key, size).astype(jnp.int32),
+                         drawn=jnp.zeros((), jnp.int32), attempts=jnp.zeros_like(state.attempts),
                          successes=jnp.zeros_like(state.successes))
 
 
 def label_round(state: GoalGANState, config: GoalGANConfig, decode_fn, rng) -> tuple[GoalGANState, dict]:
-    """Labels, the GAN's training, the old goals and a new goal set (module docstring)."""
+    """Labels, the GAN's training, the old goals and a new goal set (module docstring). Metrics
+    of []: gan_labelled_fraction (goals with min_attempts), gan_good_fraction and
+    gan_success_rate (over the labelled goals)."""
     train_key, set_key = jax.random.split(rng)
-    labels, tried = intermediate_difficulty_labels(state.attempts, state.successes, config.r_min, config.r_max)
-    state, metrics = train_gan(state, config, labels, tried.astype(jnp.float32), train_key)
+    labels, labelled = intermediate_difficulty_labels(state.attempts, state.successes, config.r_min, config.r_max,
+                                                      config.min_attempts)
+    state, metrics = train_gan(state, config, labels, labelled.astype(jnp.float32), train_key)
     rate = state.successes / jnp.maximum(state.attempts, 1.0)
-    metrics = dict(metrics, gan_good_fraction=jnp.sum(labels) / jnp.maximum(jnp.sum(tried), 1),
-                   gan_success_rate=jnp.sum(jnp.where(tried, rate, 0.0)) / jnp.maximum(jnp.sum(tried), 1))
+    count = jnp.maximum(jnp.sum(labelled), 1)
+    metrics = dict(metrics, gan_good_fraction=jnp.sum(labels) / count,
+                   gan_labelled_fraction=jnp.mean(labelled.astype(jnp.float32)),
+                   gan_success_rate=jnp.sum(jnp.where(labelled, rate, 0.0)) / count)
     state = keep_good_goals(state, config, labels)
     state = new_goal_set(state, config, decode_fn, set_key)
     return state, dict(metrics, gan_old_goals=state.old_count.astype(jnp.float32))

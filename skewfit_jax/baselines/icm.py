@@ -32,14 +32,21 @@ from skewfit_jax._validate import check_float, check_int
 @dataclasses.dataclass(frozen=True)
 class ICMConfig:
     """feature_dim F and hidden width (the original: 288 conv features, 256 hidden units; here
-    the input is a 16-d latent, so F = 32, chosen); eta η; forward_weight β; learning_rate (the
-    original: 1e-3 = its 1e-4 policy rate × PREDICTION_LR_SCALE 10)."""
+    the input is a 16-d latent, so F = 32, chosen); eta η; forward_weight β.
+
+    learning_rate: 1e-4, the step size the original ran with. Its constants.py calls
+    PREDICTION_LR_SCALE 10 the predictor's learning-rate scale, but a3c.py multiplies the
+    predictor's LOSS by it (and by 20) and updates the predictor with the policy's Adam at
+    LEARNING_RATE 1e-4, after clipping the predictor's gradient to global norm 40; Adam's step
+    does not depend on the loss's scale, so the step size stays about 1e-4. 1e-3 (1e-4 × 10,
+    the constant as its comment describes it) is the alternative: ICMConfig(learning_rate=1e-3).
+    The clipping is left out here."""
 
     feature_dim: int = 32
     hidden: int = 256
     eta: float = 0.01
     forward_weight: float = 0.2
-    learning_rate: float = 1e-3
+    learning_rate: float = 1e-4
 
     def __post_init__(self):
         check_int("ICMConfig", "feature_dim", self.feature_dim)

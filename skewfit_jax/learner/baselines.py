@@ -11,10 +11,10 @@ Skew-Fit, RIG and RIG + HER:
 
 Where each step runs in an iteration (`skewfit_jax.learner.iteration`):
     rollout      the episodes' goals (`goal_distribution.exploration_goals`); after each
-                 episode the goal GAN counts its goals' successes (`after_episode`)
+                 episode the goal GAN counts its goals' attempts and successes (`after_episode`)
     after it     candidates into the goal buffer; the GAN's label round when due (`after_rollout`)
     SAC          every block of updates: rewards (`reward_function`: the latent distance or
-                 DISCERN's reward, plus the count or ICM bonus), then the ICM / DISCERN steps
+                 DISCERN's reward at episode ends, plus the count or ICM bonus), then the ICM / DISCERN steps
                  on the same block (`train_on_block`)
     refresh      the latents these hold re-encoded with the new encoder (`refresh_latents`)
 """
@@ -52,13 +52,21 @@ def init_baseline_state(spec: LearnerSpec, model_state, rng) -> dict:
     return state
 
 
-def after_episode(spec: LearnerSpec, run: RunState, goal_latents, z_final) -> RunState:
-    """The goal GAN counts the episodes that pursued its set's goals (goal_latents, z_final [E, Z])."""
-    if spec.config.goal_source != "goal_gan":
-        return run
-    state = goal_gan.record_episodes(run.baseline["goal_gan"], goal_latents, z_final,
-                                     spec.config.goal_gan.success_threshold)
-    return run.replace(baseline={**run.baseline, "goal_gan": state})
+def tracks_episode_distances(spec: LearnerSpec) -> bool:
+    """Whether the rollout hands `after_episode` each step's latent distance to the goal."""
+    return spec.config.goal_source == "goal_gan"
+
+
+def after_episode(spec: LearnerSpec, run: RunState, clock: Clock, distances) -> RunState:
+    """The goal GAN counts the episode each env just ran: it took the set's goals
+    `episode_goal_ids` (the ones `exploration_goals` gave it), succeeded per
+    `goal_gan.episode_success` on distances [H, E] (the latent distance to the goal after each
+    action), and counts only once the pre-collection, whose episodes pursue prior goals, is over."""
+    settings, state = spec.config.goal_gan, run.baseline["goal_gan"]
+    ids = goal_gan.episode_goal_ids(state, distances.shape[1])
+    success = goal_gan.episode_success(distances, settings.success_threshold, settings.success_at)
+    counted = clock.env_steps >= spec.config.pre_collection_env_steps
+    return run.replace(baseline={**run.baseline, "goal_gan": goal_gan.record_episodes(state, ids, success, counted)})
 
 
 def iteration_frames(spec: LearnerSpec, buffer: replay_lib.ReplayBuffer):
@@ -95,8 +103,9 @@ def after_rollout(spec: LearnerSpec, run: RunState, clock: Clock, rng) -> tuple[
 
 def reward_function(spec: LearnerSpec, run: RunState):
     """(baseline state, block of batches [k, B]) -> (rewards [k, B], metrics of []): reward_scale ×
-    (−latent distance, or DISCERN's reward) plus the exploration bonus. The counts of the count
-    bonus are taken once, from the buffer as the SAC phase finds it."""
+    base + the exploration bonus. base: −latent distance (`batches.reward`), or DISCERN's
+    reward (`base_reward`). The counts of the count bonus are taken once, from the buffer as
+    the SAC phase finds it."""
     config = spec.config
     counts = None
     if config.exploration_bonus == "count":
@@ -104,10 +113,7 @@ def reward_function(spec: LearnerSpec, run: RunState):
                                            replay_lib.written_mask(run.replay).reshape(-1))
 
     def rewards(state: dict, batches: replay_lib.RLBatch):
-        if config.reward == "discern":
-            base = discern_reward.discern_reward(state["discern"], batches.z_next, batches.z_goal)
-        else:
-            base = batches.reward
+        base = base_reward(spec, state, batches)
         reward, metrics = config.reward_scale * base, {"relabelled_reward": jnp.mean(base)}
         if config.exploration_bonus == "count":
             bonus = count_bonus.count_bonus(state["count_projection"], counts, batches.z_next, config.count.scale)
@@ -118,6 +124,19 @@ def reward_function(spec: LearnerSpec, run: RunState):
         return reward + bonus, dict(metrics, exploration_bonus=jnp.mean(bonus))
 
     return rewards
+
+
+def base_reward(spec: LearnerSpec, state: dict, batches: replay_lib.RLBatch) -> jax.Array:
+    """[...] the reward before the bonus: −‖z_goal − z_next‖ (`batches.reward`), or with
+    reward="discern" DISCERN's max(0, ξ(z′)·ξ(g)) on the transitions into an episode's last
+    frame and 0 on the others (discern.reward_steps="final", the DISCERN paper), or on every
+    transition (reward_steps="every")."""
+    if spec.config.reward != "discern":
+        return batches.reward
+    learned = discern_reward.discern_reward(state["discern"], batches.z_next, batches.z_goal)
+    if spec.config.discern.reward_steps == "every":
+        return learned
+    return jnp.where(batches.next_is_final, learned, 0.0)
 
 
 def discern_pairs(spec: LearnerSpec, run: RunState, goal_buffer, rng):

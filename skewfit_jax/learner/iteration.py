@@ -108,9 +108,11 @@ def run_episode(spec: LearnerSpec, run: RunState, clock: Clock, rng,
         actions = policy_actions_mixed(run.sac.policy_params, z_obs, policy_goals, key, num_envs, spec.sac_config)
         buffer = replay_lib.add_step(buffer, observations[explorers], actions[explorers], z_obs[explorers],
                                      goal_latents, goal_observations, jnp.full((num_envs,), t == 0))
-        return (jax.vmap(traced_once(env.step))(env_state, actions), buffer), None
+        distance = jnp.linalg.norm(z_obs[explorers] - goal_latents, axis=-1) if tracks_distances else None  # [E]
+        return (jax.vmap(traced_once(env.step))(env_state, actions), buffer), distance
 
-    (env_state, buffer), _ = jax.lax.scan(
+    tracks_distances = baselines.tracks_episode_distances(spec)
+    (env_state, buffer), distances = jax.lax.scan(
         env_step, (env_state, run.replay), (jnp.arange(config.episode_length),
                                             jax.random.split(step_key, config.episode_length)))
     z_final_all = model.encode(run.model, env_state.obs)
@@ -120,7 +122,9 @@ def run_episode(spec: LearnerSpec, run: RunState, clock: Clock, rng,
     metrics = {f"exploration_final_{name}": jnp.mean(value[explorers].astype(jnp.float32))
                for name, value in env_state.metrics.items()}
     metrics["exploration_final_latent_distance"] = jnp.mean(jnp.linalg.norm(z_final - goal_latents, axis=-1))
-    run = baselines.after_episode(spec, run, goal_latents, z_final)
+    if tracks_distances:  # frames 1 … H: the scan's frames 1 … H − 1 and the final one, [H, E]
+        final_distance = jnp.linalg.norm(z_final - goal_latents, axis=-1)
+        run = baselines.after_episode(spec, run, clock, jnp.concatenate([distances[1:], final_distance[None]]))
     evaluated = None
     if lanes is not None:
         evaluators = slice(num_envs, None)
