@@ -50,13 +50,33 @@ def test_each_method_changes_only_its_mechanism_and_names_a_source_for_each_sett
     changed = methods.apply(config, args)
     assert isinstance(changed, lc.LearnerConfig)
     definition = methods.DEFINITIONS[method]
-    assert dataclasses_equal_but(config, changed, set(definition.changes))
-    assert all(getattr(changed, field) == value for field, value in definition.changes.items())
+    changes = methods.changes_of(definition, config)
+    assert dataclasses_equal_but(config, changed, set(changes))
+    assert all(getattr(changed, field) == value for field, value in changes.items())
     if method == "rig":
         assert changed == config  # RIG is Skew-Fit's α = 0 run
-    assert all(any(source.startswith(field) for source in definition.sources) for field in definition.changes)
-    record = methods.record(args)
+    assert all(any(source.startswith(field) for source in definition.sources) for field in changes)
+    record = methods.record(args, changed)
     assert record["name"] == method and record["title"].startswith("RIG")
+    assert set(record["settings"]) == set(changes)
+    if method == "autogoal-gan":  # every goal of a set gets the original's 2 attempts, and not many more
+        gan = changed.goal_gan
+        assert gan.min_attempts == 2 and gan.iterations_per_goal_set == 5
+        assert 2 * gan.goal_set_size <= changed.episodes_per_goal_set < 2 * gan.goal_set_size + 2
+        assert record["settings"]["goal_gan"]["gan_goals"] == gan.gan_goals
+
+
+@pytest.mark.parametrize("task, episodes, sizes", [("door", 25, (8, 4)), ("pusher", 50, (17, 8)),
+                                                   ("pickup", 50, (17, 8))])
+def test_the_goal_gans_set_is_sized_from_the_episodes_of_the_paper_preset(task, episodes, sizes):
+    args = parse("--preset", "paper", "--method", "autogoal-gan")
+    config = presets.image_task_configs(presets.IMAGE_TASKS[task], "paper", None, protocol.resolve(args))[0]
+    gan = methods.apply(config, args).goal_gan
+    assert methods.apply(config, args).episodes_per_goal_set == episodes
+    assert (gan.gan_goals, gan.replayed_goals) == sizes
+    with pytest.raises(ValueError, match="needs more than the 25 episodes a goal set gets"):
+        lc.LearnerConfig(num_envs=1, episodes_per_iteration=5, episode_length=100, replay_capacity=1000,
+                         sac_updates_per_block=100, goal_source="goal_gan")  # 30 goals × 2 attempts
 
 
 def test_discerns_reward_needs_its_goal_buffer():
