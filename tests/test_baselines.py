@@ -208,7 +208,8 @@ def test_the_gans_generated_goals_move_to_the_intermediate_difficulty_region_wit
     goals lie mostly in the easy disc, four label rounds (labels, LSGAN training, old goals,
     a new set) put most generated goals in the intermediate ring. Over 8 initialisations and
     XLA's level 0 and default optimisation the fraction after four rounds was 0.53-0.99 (mean
-    0.86; 0.83-0.98 for the two used here), from 0.03-0.39 before."""
+    0.86; 0.83-0.98 for the three used here, mean 0.9), from 0.03-0.39 before. A GAN that
+    labels every labelled goal good imitates the goal set instead (0.52-0.61)."""
     config = goal_gan.GoalGANConfig(gan_goals=30, replayed_goals=15, gan_steps=150)
     ids = jnp.arange(config.goal_set_size)
 
@@ -221,7 +222,7 @@ def test_the_gans_generated_goals_move_to_the_intermediate_difficulty_region_wit
         return goal_gan.label_round(state, config, lambda z: z, key)[0]
 
     after = []
-    for seed in (0, 1):
+    for seed in (0, 1, 2):
         keys = jax.random.split(jax.random.PRNGKey(seed), 6)
         first_set = 1.5 * jax.random.normal(keys[0], (config.goal_set_size, 2))  # the "prior"
         state = goal_gan.init_goal_gan(keys[1], config, first_set, first_set)
@@ -230,8 +231,8 @@ def test_the_gans_generated_goals_move_to_the_intermediate_difficulty_region_wit
         for key in keys[2:]:
             state = one_round(state, key)
         after.append(_generated_fractions(state, config))
-        assert after[-1][1] > 0.4, (seed, after[-1])
-    assert np.mean([fractions[1] for fractions in after]) > 0.6, after
+        assert after[-1][1] > 0.5, (seed, after[-1])
+    assert np.mean([fractions[1] for fractions in after]) > 0.75, after
 
 
 # ----------------------------------------------------------------------------- in the learner
@@ -422,6 +423,9 @@ def test_discerns_reward_replaces_the_distance_on_the_transitions_into_an_episod
                    goal_buffer=diverse_goals.GoalBufferConfig(size=16))
     spec, run, clock = _one_run(pointmass_run, reward="discern",
                                 discern=discern_reward.DiscernConfig(reward_steps=reward_steps), **changes)
+    entries = jax.random.normal(jax.random.PRNGKey(3), (16, 2))  # the decoys of the embedding's steps
+    run = run.replace(baseline={**run.baseline, "goal_buffer": diverse_goals.consider_all(
+        run.baseline["goal_buffer"], entries, entries, jax.random.PRNGKey(4), spec.config.goal_buffer)})
     state = run.baseline["discern"]
     assert spec.config.sac_updates_per_block == spec.config.sac_updates_per_iteration  # one block, ξ as initialised
 
@@ -434,6 +438,7 @@ def test_discerns_reward_replaces_the_distance_on_the_transitions_into_an_episod
                 "learned_elsewhere": jnp.sum(jnp.where(final, 0.0, learned)) / jnp.maximum(jnp.sum(~final), 1)}
 
     metrics = _probe_sac_phase(monkeypatch, spec, run, clock, probe)
+    assert np.isfinite(metrics["sac_discern_loss"]), metrics
     assert metrics["sac_error"] < 1e-6, metrics
     assert 0.0 < metrics["sac_final"] < 0.2, metrics  # 1 in 25 transitions of an episode, plus future goals' rows
     assert metrics["sac_learned_at_final"] > 0.05 and metrics["sac_learned_elsewhere"] > 0.05, metrics  # nonzero ξ·ξ

@@ -60,7 +60,8 @@ class DiscernConfig:
 
 
 class Embedding(nn.Module):
-    """z [..., Z] -> ξ(z) [..., D], unit norm."""
+    """z [..., Z] -> ξ(z) [..., D], unit norm (0 where e(z) = 0: the zero latent of a fresh
+    network, whose ‖e‖ would have a NaN gradient; here the gradient is finite)."""
 
     embedding_dim: int
     hidden: int
@@ -68,7 +69,7 @@ class Embedding(nn.Module):
     @nn.compact
     def __call__(self, z):
         e = nn.Dense(self.embedding_dim)(nn.relu(nn.Dense(self.hidden)(z)))
-        return e / jnp.maximum(jnp.linalg.norm(e, axis=-1, keepdims=True), 1e-12)
+        return e * jax.lax.rsqrt(jnp.maximum(jnp.sum(jnp.square(e), axis=-1, keepdims=True), 1e-24))
 
 
 @struct.dataclass
