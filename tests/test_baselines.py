@@ -383,7 +383,8 @@ def test_the_exploration_bonus_adds_to_the_sac_batchs_reward_exactly_what_the_me
     config = spec.config
     if bonus == "count":
         projection = np.asarray(run.baseline["count_projection"])
-        latents = np.asarray(replay_lib.flat_latents(run.replay))[np.asarray(replay_lib.written_mask(run.replay)).reshape(-1)]
+        written = np.asarray(replay_lib.written_mask(run.replay)).reshape(-1)
+        latents = np.asarray(replay_lib.flat_latents(run.replay))[written]
         signs = [tuple(row) for row in (latents @ projection.T > 0)]
         table = {code: signs.count(code) for code in set(signs)}
         codes = list(table)
@@ -498,4 +499,5 @@ def test_a_methods_goals_are_the_rollouts_goals_and_the_relabelled_batch_rows_go
     if method == "goal_gan":  # the same iteration inside the pre-collection: prior goals, nothing counted
         rolled, _, _ = rollout(run, pointmass_run[1], jax.random.PRNGKey(6))
         assert not _goal_rows(np.asarray(rolled.replay.goal_latents[:2]).reshape(-1, 2), source).any()
-        assert float(jnp.sum(rolled.baseline["goal_gan"].attempts)) == 0.0 and int(rolled.baseline["goal_gan"].drawn) == 0
+        uncounted = rolled.baseline["goal_gan"]
+        assert float(jnp.sum(uncounted.attempts)) == 0.0 and int(uncounted.drawn) == 0

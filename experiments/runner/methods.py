@@ -103,8 +103,10 @@ DEFINITIONS = {
         sources={
             "relabel_fractions": f"HER (Andrychowicz et al. 2017), 'future' with k = {HER_FUTURE_K}: a transition "
                                  "keeps its own goal with probability 1 / (1 + k) = 0.2 and is relabelled with a "
-                                 "later state of its episode otherwise (0.8); none from p_phi or the prior, as the "
-                                 "Skew-Fit paper's E.1 describes the baseline (no public config of it exists)",
+                                 "later state of its episode otherwise (0.8); none from p_phi or the prior: the "
+                                 "reading chosen here of the Skew-Fit paper's E.1, which says HER 'relabels goals "
+                                 "based on states seen in the rest of the trajectory' and gives no fractions (no "
+                                 "public config of it exists)",
             "goal_source": "RIG (Nair et al. 2018): exploration goals from the VAE prior N(0, I), decoded",
         },
         skews=False),

@@ -12,7 +12,8 @@ One ITERATION of one run (`learner_config` module docstring has the counts):
      env.step, or the 2-D state) is encoded (z_obs = encoder mean), the stochastic policy
      acts on (z_obs, z_goal), and the frame, action and z_obs are written to the replay
      buffer, the goal latent and the goal's observation once per episode; after H steps
-     the final frame is written (H + 1 frames per episode).
+     the final frame is written (H + 1 frames per episode). The goal GAN's success count
+     (`baselines.after_episode`) gets the latent distance to the goal after each action.
   2. SAC (`sac_phase`): `sac_updates_per_env_step` updates per env step, as
      `sac_update_block` over presampled [k, B] blocks of relabelled batches (20 % rollout
      goal, 50 % sampled goal from `relabel_goal_source`, 30 % future state of the same
