@@ -12,7 +12,8 @@ One ITERATION of one run (`learner_config` module docstring has the counts):
      env.step, or the 2-D state) is encoded (z_obs = encoder mean), the stochastic policy
      acts on (z_obs, z_goal), and the frame, action and z_obs are written to the replay
      buffer, the goal latent and the goal's observation once per episode; after H steps
-     the final frame is written (H + 1 frames per episode).
+     the final frame is written (H + 1 frames per episode). The goal GAN's success count
+     (`baselines.after_episode`) gets the latent distance to the goal after each action.
   2. SAC (`sac_phase`): `sac_updates_per_env_step` updates per env step, as
      `sac_update_block` over presampled [k, B] blocks of relabelled batches (20 % rollout
      goal, 50 % sampled goal from `relabel_goal_source`, 30 % future state of the same
@@ -110,9 +111,11 @@ def run_episode(spec: LearnerSpec, run: RunState, clock: Clock, rng,
         actions = policy_actions_mixed(run.sac.policy_params, z_obs, policy_goals, key, num_envs, spec.sac_config)
         buffer = replay_lib.add_step(buffer, observations[explorers], actions[explorers], z_obs[explorers],
                                      goal_latents, goal_observations, jnp.full((num_envs,), t == 0))
-        return (jax.vmap(traced_once(env.step))(env_state, actions), buffer), None
+        distance = jnp.linalg.norm(z_obs[explorers] - goal_latents, axis=-1) if tracks_distances else None  # [E]
+        return (jax.vmap(traced_once(env.step))(env_state, actions), buffer), distance
 
-    (env_state, buffer), _ = jax.lax.scan(
+    tracks_distances = baselines.tracks_episode_distances(spec)
+    (env_state, buffer), distances = jax.lax.scan(
         env_step, (env_state, run.replay), (jnp.arange(config.episode_length),
                                             jax.random.split(step_key, config.episode_length)))
     z_final_all = model.encode(run.model, env_state.obs)
@@ -122,7 +125,9 @@ def run_episode(spec: LearnerSpec, run: RunState, clock: Clock, rng,
     metrics = {f"exploration_final_{name}": jnp.mean(value[explorers].astype(jnp.float32))
                for name, value in env_state.metrics.items()}
     metrics["exploration_final_latent_distance"] = jnp.mean(jnp.linalg.norm(z_final - goal_latents, axis=-1))
-    run = baselines.after_episode(spec, run, goal_latents, z_final)
+    if tracks_distances:  # frames 1 … H: the scan's frames 1 … H − 1 and the final one, [H, E]
+        final_distance = jnp.linalg.norm(z_final - goal_latents, axis=-1)
+        run = baselines.after_episode(spec, run, clock, jnp.concatenate([distances[1:], final_distance[None]]))
     evaluated = None
     if lanes is not None:
         evaluators = slice(num_envs, None)
