@@ -51,6 +51,14 @@ def parser() -> argparse.ArgumentParser:
                              "a FixedRateLoop at that period")
     result.add_argument("--gymnasium-id", default="FetchPush-v4",
                         help="--env gymnasium: the env id (default FetchPush-v4, from Gymnasium-Robotics)")
+    result.add_argument("--goal-set", choices=("reached", "placed"), default=None,
+                        help="--env gymnasium: evaluation goal images from states the env reaches (episodes from "
+                             "its reset distribution, a farthest-point subset) or from the env's goal sampler with "
+                             "each goal placed into the scene (Fetch's object); default placed where a placer is "
+                             "known, else reached")
+    result.add_argument("--goal-policy", default=None, metavar="MODULE:FUNCTION",
+                        help="--goal-set reached: the policy of the collection episodes, FUNCTION(observation dict, "
+                             "numpy Generator) -> action in [-1, 1] (default: uniform random actions)")
     robot = result.add_argument_group("simulated-robot")
     robot.add_argument("--control-hz", type=float, default=10.0, help="the control loop's rate (10 Hz)")
     robot.add_argument("--robots", type=int, default=1, help="drivers that exist (one per env slot of the run)")
@@ -70,7 +78,10 @@ def make_driver_factory(args):
     """() -> HostEnv of --env, and the bridge's max_drivers."""
     if args.env == "gymnasium":
         from envs_mjx.host.gymnasium_env import GymnasiumGoalEnv
-        return (lambda: GymnasiumGoalEnv(args.gymnasium_id)), None
+
+        goal_set, policy_spec = getattr(args, "goal_set", None), getattr(args, "goal_policy", None)  # older runs: none
+        policy = None if policy_spec is None else load_object(policy_spec, "--goal-policy")
+        return (lambda: GymnasiumGoalEnv(args.gymnasium_id, goal_set=goal_set, goal_policy=policy)), None
     if args.env == "driver":
         return driver_factory(args.driver), args.robots
     from envs_mjx.door import DoorConfig
@@ -91,16 +102,21 @@ def make_driver_factory(args):
     return make, args.robots
 
 
-def driver_factory(spec: str):
-    """() -> HostEnv for `--driver MODULE:FACTORY`: FACTORY's driver, in a `FixedRateLoop` at its
-    control_period_s when it has one."""
+def load_object(spec: str, flag: str):
+    """The object NAME of `MODULE:NAME`, or a ValueError naming flag, module and name."""
     import importlib
 
     module_name, _, name = spec.partition(":")
     try:
-        factory = getattr(importlib.import_module(module_name), name)
+        return getattr(importlib.import_module(module_name), name)
     except (ImportError, AttributeError, ValueError) as error:
-        raise ValueError(f"--driver {spec}: cannot load {name!r} from module {module_name!r} ({error})") from None
+        raise ValueError(f"{flag} {spec}: cannot load {name!r} from module {module_name!r} ({error})") from None
+
+
+def driver_factory(spec: str):
+    """() -> HostEnv for `--driver MODULE:FACTORY`: FACTORY's driver, in a `FixedRateLoop` at its
+    control_period_s when it has one."""
+    factory = load_object(spec, "--driver")
 
     def make():
         from envs_mjx.host.control_loop import FixedRateLoop
@@ -143,7 +159,11 @@ def build_task(args):
     task.notes["external_env"] = {"env": args.env, "settable": task.env.settable,
                                   "control_period_s": task.env.config.control_period_s}
     if args.env == "gymnasium":
-        task.notes["external_env"]["gymnasium_id"] = args.gymnasium_id
+        prototype = task.env.prototype
+        task.notes["external_env"].update(gymnasium_id=args.gymnasium_id, goal_set=prototype.goal_set,
+                                          render_path=prototype.render_path, mujoco_parts=prototype.parts.where,
+                                          hidden_sites=list(prototype.hidden_sites), reset_seed=prototype.reset_seed)
+    task.notes["external_env"]["goal_sets"] = task.env.goal_records  # the pool, then the evaluation set
     return task
 
 
@@ -156,6 +176,10 @@ def main(argv=None) -> dict:
         task_parser.error("--env driver and --driver MODULE:FACTORY go together")
     if args.driver is not None and ":" not in args.driver:
         task_parser.error(f"--driver {args.driver}: need MODULE:FACTORY, e.g. my_robot:make_driver")
+    if (args.goal_set is not None or args.goal_policy is not None) and args.env != "gymnasium":
+        task_parser.error("--goal-set and --goal-policy are options of --env gymnasium")
+    if args.goal_policy is not None and (":" not in args.goal_policy or args.goal_set == "placed"):
+        task_parser.error(f"--goal-policy {args.goal_policy}: need MODULE:FUNCTION, for --goal-set reached")
     argv_list = sys.argv[1:] if argv is None else list(argv)
     if args.episode_length is None:
         args.episode_length = 50 if args.env == "gymnasium" else 100

@@ -258,7 +258,10 @@ def test_skewfit_trains_on_mujoco_c_door_from_pixels_and_resumes_bit_identically
     for name in ("metrics.jsonl", "summary.json", "learning_curve.png", "goal_samples.png", "reached_goals.png"):
         assert os.path.exists(os.path.join(out, name)), name
     assert os.listdir(os.path.join(out, "videos", "final")) and os.listdir(os.path.join(out, "tensorboard"))
-    assert summary["notes"]["external_env"] == {"env": "mujoco-door", "settable": True, "control_period_s": None}
+    notes = summary["notes"]["external_env"]
+    assert {key: notes[key] for key in ("env", "settable", "control_period_s")} == \
+        {"env": "mujoco-door", "settable": True, "control_period_s": None}
+    assert [record["use"] for record in notes["goal_sets"]] == ["goal_pool", "eval_goal_set"]
     rows = _rows(out)
     assert {row["chunk"] for row in rows} == {0, 1, 2} and all("final_angle_difference" in row for row in rows)
     # experiments.evaluate repeats the last evaluation from the exports (the simulator's state
@@ -309,7 +312,7 @@ def test_fetch_push_through_gymnasium_is_settable_hides_its_goal_and_renders_pla
 
     env = GymnasiumGoalEnv("FetchPush-v4")
     assert env.observation_shape == (48, 48, 3) and env.action_size == 4 and env.sim_state_size == 3
-    assert np.all(env.env.model.site_rgba[:, 3] == 0)  # Fetch's own goal marker is not drawn
+    assert env.hidden_sites == ("target0",) and env.goal_set == "placed"  # Fetch's own goal marker is not drawn
     start = env.reset()
     saved = env.get_state()
     first = env.step(np.array([1.0, 0.0, 0.0, 0.0]))
@@ -321,6 +324,8 @@ def test_fetch_push_through_gymnasium_is_settable_hides_its_goal_and_renders_pla
     states, frames = env.goals(3, seed=4)
     assert states.shape == (3, 3) and frames.shape == (3, 48, 48, 3)
     assert len({tuple(np.round(s, 4)) for s in states}) == 3  # three goals, the object at each
+    assert _distinct(frames) == 3
+    assert env.last_goals["goal_set"] == "placed" and env.last_goals["seed"] == 4
     np.testing.assert_array_equal(env.reset().frame, start.frame)  # every episode starts alike
     assert env.metrics(states[0], states[0]) == {"goal_distance": 0.0, "success": 1.0}
     env.close()
@@ -386,3 +391,147 @@ def test_a_driver_of_your_own_loads_by_module_and_name_and_runs_at_its_control_p
     made = external.driver_factory("my_robot:Robot")()
     assert isinstance(made, FixedRateLoop) and made.period_s == 0.05  # hardware: at its own rate
     assert type(external.driver_factory("tests.test_host_envs:CounterDriver")()).__name__ == "CounterDriver"
+
+
+# ----- Gymnasium envs without a placer, nested MuJoCo envs, refusals (issue 64) -------------------
+
+def _distinct(frames):
+    return len({frame.tobytes() for frame in frames})
+
+
+def test_farthest_point_picks_spread_points_and_refuses_too_few_distinct_ones():
+    from envs_mjx.host.gymnasium_env import farthest_point_indices
+
+    rng = np.random.default_rng(0)
+    corners = np.array([[0, 0], [0, 1], [1, 0], [1, 1]], np.float64)
+    points = np.concatenate([rng.normal(0.5, 0.02, (200, 2)), corners + rng.normal(0, 0.01, (4, 2))])  # [204, 2]
+    picked = farthest_point_indices(points, 5)
+    assert set(picked[:4].tolist()) == {200, 201, 202, 203}  # the four corners before the crowded centre
+    assert len(set(picked.tolist())) == 5
+    np.testing.assert_array_equal(picked, farthest_point_indices(points, 5))  # deterministic
+    with pytest.raises(ValueError, match="only 2 distinct points among 3; need 3"):
+        farthest_point_indices(np.array([[0.0], [1.0], [1.0]]), 3)
+    with pytest.raises(ValueError, match=r"count=0: need 1 <= count <= 3"):
+        farthest_point_indices(np.zeros((3, 1)), 0)
+
+
+def _goal_env_round_trip(env):
+    """Steps change the frame; set_state then the same action repeats it bit for bit; goals()
+    leaves the env as it was and repeats for the same seed. Returns goals(12, seed=5)."""
+    start = env.reset()
+    saved = env.get_state()
+    action = np.ones(env.action_size) * 0.8
+    moved = [env.step(action) for _ in range(5)][-1]
+    assert not np.array_equal(moved.frame, start.frame)
+    env.set_state(saved)
+    again = [env.step(action) for _ in range(5)][-1]
+    np.testing.assert_array_equal(moved.frame, again.frame)
+    before = env.get_state()
+    states, frames = env.goals(12, seed=5)
+    np.testing.assert_array_equal(env.get_state(), before)
+    assert states.shape == (12, env.sim_state_size) and frames.shape == (12, 48, 48, 3)
+    repeat_states, repeat_frames = env.goals(12, seed=5)
+    np.testing.assert_array_equal(states, repeat_states)
+    np.testing.assert_array_equal(frames, repeat_frames)
+    assert _distinct(frames) == 12  # every goal image differs
+    record = env.last_goals
+    assert record["goal_set"] == "reached" and record["seed"] == 5 and len(record["reset_seeds"]) == env.goal_episodes
+    assert record["candidates"] == env.goal_episodes * (env.goal_steps + 1)
+    return states, frames
+
+
+def test_fetch_reach_has_no_object_to_place_so_its_goals_are_reached_states_spread_over_the_workspace():
+    from envs_mjx.host.gymnasium_env import GymnasiumGoalEnv
+
+    env = GymnasiumGoalEnv("FetchReach-v4", goal_episodes=6, goal_steps=30)  # 186 visited states (default 408)
+    assert env.goal_set == "reached" and env.place_goal is None and env.render_path == "mujoco_renderer"
+    assert env.hidden_sites == ("target0",)  # the env's own goal marker
+    states, _ = _goal_env_round_trip(env)
+    # The gripper's xyz: the goals span at least 20 cm on every axis (measured 0.45 / 0.64 /
+    # 0.29 m); the start alone would span 0.
+    assert np.all(states.max(axis=0) - states.min(axis=0) > 0.2), states
+    with pytest.raises(ValueError, match="FetchReach-v4: goal_set='placed' needs a placer"):
+        GymnasiumGoalEnv("FetchReach-v4", goal_set="placed")
+    env.close()
+
+
+def test_point_maze_is_found_inside_its_wrapper_env_and_its_goals_cover_the_maze():
+    from envs_mjx.host.gymnasium_env import GymnasiumGoalEnv
+
+    env = GymnasiumGoalEnv("PointMaze_UMaze-v3", goal_episodes=8, goal_steps=30)
+    assert env.parts.where == "env; renderer env.point_env.mujoco_renderer"  # PointMazeEnv wraps a PointEnv
+    assert env.hidden_sites == ("target",)  # the goal marker hidden, the ball (particle_site) drawn
+    states, _ = _goal_env_round_trip(env)
+    maze = env.env.maze
+    cells = {tuple(maze.cell_xy_to_rowcol(state)) for state in states}
+    free = {(i, j) for i, row in enumerate(maze.maze_map) for j, cell in enumerate(row) if cell != 1}
+    # U-maze: 7 free 1 m cells, centres from -1 to 1 m on both axes; the goals lie in them, in
+    # both arms and at both ends (4 cells and 2.2 m / 2.3 m measured; one reset cell alone: 1 cell).
+    assert cells <= free and len(cells) >= 4, (cells, free)
+    assert np.all(states.max(axis=0) - states.min(axis=0) > 1.5), states
+    env.close()
+
+
+class FakeGoalEnv:
+    """A gymnasium-like env for the refusals: a dot moved by the action (frames [H, W, 3])."""
+
+    def __init__(self, render_mode=None, width=48, height=48, modes=("rgb_array",), dict_observations=True,
+                 frozen=False):
+        import gymnasium
+
+        self.metadata = {"render_modes": list(modes)}
+        self.render_mode, self.size = render_mode, (height, width)
+        self.dict_observations, self.frozen = dict_observations, frozen
+        self.action_space = gymnasium.spaces.Box(-1.0, 1.0, (2,), np.float32)
+        self.position = np.zeros(2)
+
+    def _observation(self):
+        if not self.dict_observations:
+            return self.position.copy()
+        return {"observation": self.position.copy(), "achieved_goal": self.position.copy(),
+                "desired_goal": np.zeros(2)}
+
+    def reset(self, seed=None):
+        self.position = np.zeros(2)
+        return self._observation(), {}
+
+    def step(self, action):
+        self.position = np.clip(self.position + 0.1 * np.asarray(action), -1, 1)
+        return self._observation(), 0.0, False, False, {}
+
+    def render(self):
+        frame = np.zeros((*self.size, 3), np.uint8)
+        if not self.frozen:
+            row, col = ((self.position + 1) / 2 * (np.array(self.size) - 1)).astype(int)
+            frame[row, col] = 255
+        return frame
+
+    def close(self):
+        pass
+
+
+def test_envs_the_adapter_cannot_train_on_are_refused_at_construction_naming_what_is_missing():
+    from envs_mjx.host.gymnasium_env import GymnasiumGoalEnv
+
+    def make(**options):
+        return lambda **kwargs: FakeGoalEnv(**kwargs, **options)
+
+    fake = GymnasiumGoalEnv("Fake-v0", make_env=make())  # the fake itself is fine: not MuJoCo, not settable
+    assert fake.render_path == "env.render()" and fake.get_state is None and fake.goal_set == "reached"
+    assert _distinct(fake.goals(4, seed=0)[1]) == 4
+    with pytest.raises(ValueError, match=r"^Reacher-v5: observations are ndarray, need a dict with 'observation', "
+                                         r"'achieved_goal', 'desired_goal'"):
+        GymnasiumGoalEnv("Reacher-v5")  # a real MuJoCo env without goals in its observations
+    with pytest.raises(ValueError, match=r"^Fake-v0: no rgb_array rendering \(metadata render_modes \['human'\]\)"):
+        GymnasiumGoalEnv("Fake-v0", make_env=make(modes=("human",)))
+    with pytest.raises(ValueError, match=r"^Fake-v0: frames are \(32, 32, 3\) uint8, need \(48, 48, 3\)"):
+        GymnasiumGoalEnv("Fake-v0", make_env=lambda **kwargs: FakeGoalEnv(**{**kwargs, "width": 32, "height": 32}))
+    with pytest.raises(ValueError, match=r"^Fake-v0: the frames did not change over 10 random steps while its "
+                                         r"observation did: the camera does not show what moves"):
+        GymnasiumGoalEnv("Fake-v0", make_env=make(frozen=True))
+    # A real one: FetchReach with a camera that looks up into the empty sky.
+    sky = {"distance": 0.3, "elevation": 80.0, "azimuth": 180.0, "lookat": np.array([1.3, 0.75, 2.0])}
+    with pytest.raises(ValueError, match="FetchReach-v4: the frames did not change over 10 random steps while"):
+        GymnasiumGoalEnv("FetchReach-v4", camera=sky)
+    with pytest.raises(ValueError, match=r"goal_set='all': one of reached, placed"):
+        GymnasiumGoalEnv("Fake-v0", make_env=make(), goal_set="all")

@@ -109,7 +109,8 @@ class HostGoalEnv:
         if self.settable:
             state_words = self._on_driver_thread("get_state", lambda: _bits(prototype.get_state()).size)
         self._state_words = state_words
-        sim_states, frames = self._goals(goal_pool_size, goal_pool_seed)
+        self.goal_records: list[dict] = []  # one per goal set made: use, count, seed, the driver's `last_goals`
+        sim_states, frames = self._goals(goal_pool_size, goal_pool_seed, "goal_pool")
         self._sample_goal = goal_set_source(Goal(sim_state=jnp.asarray(sim_states), image=jnp.asarray(frames)))
         atexit.register(self.close)
 
@@ -124,7 +125,7 @@ class HostGoalEnv:
     def eval_goal_set(self, rng: jax.Array, num_goals: int) -> Goal:
         """The driver's goals [num_goals], seeded from rng (called outside jit)."""
         seed = int(np.asarray(jax.random.randint(rng, (), 0, 2**31 - 1)))
-        sim_states, frames = self._goals(num_goals, seed)
+        sim_states, frames = self._goals(num_goals, seed, "eval_goal_set")
         return Goal(sim_state=jnp.asarray(sim_states), image=jnp.asarray(frames))
 
     def reset(self, rng: jax.Array) -> GoalEnvState:
@@ -234,13 +235,17 @@ class HostGoalEnv:
             self._new_driver()
         return self._drivers[instance]
 
-    def _goals(self, num_goals: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    def _goals(self, num_goals: int, seed: int, use: str) -> tuple[np.ndarray, np.ndarray]:
+        """The driver's goals: states [G, S] float32, frames [G, *O]; recorded in goal_records
+        with `use` (goal_pool: what sample_goal draws from; eval_goal_set)."""
         sim_states, frames = self._on_driver_thread("goals", lambda: self.prototype.goals(num_goals, seed))
         sim_states, frames = np.asarray(sim_states, np.float32), np.asarray(frames)
         if sim_states.shape != (num_goals, self.sim_state_size) or frames.shape != (num_goals, *self.observation_shape):
             raise ValueError(f"{type(self.prototype).__name__}.goals({num_goals}, {seed}) gave states "
                              f"{sim_states.shape} and frames {frames.shape}; need ({num_goals}, "
                              f"{self.sim_state_size}) and ({num_goals}, *{self.observation_shape})")
+        record = getattr(self.prototype, "last_goals", None)
+        self.goal_records.append({"use": use, "num_goals": int(num_goals), "seed": int(seed), **(record or {})})
         return sim_states, frames.astype(self.observation_dtype)
 
     def _on_driver_thread(self, operation: str, fn: Callable):

@@ -25,6 +25,10 @@ With them a run resumes bit-identically and an evaluation can be repeated exactl
 the env continues from wherever it is on --resume, and a repeated evaluation runs new
 episodes on it.
 
+A driver may also keep `last_goals`, a dict saying how its latest `goals` call made them (a
+collection's seeds and counts); the bridge records it with each goal set (`HostGoalEnv.
+goal_records`, in summary.json's notes for `experiments.external`).
+
 Failures. A driver raises `FrameDropped` when a step's frame did not arrive (the fixed-rate
 loop, `envs_mjx.host.control_loop.FixedRateLoop`, holds the previous frame and counts it) and
 any other exception for a fault it cannot recover from: the run then stops with the
