@@ -2,6 +2,8 @@
 
     python -m experiments.external --env mujoco-door --preset quick --out runs/mujoco_door
     python -m experiments.external --env gymnasium --gymnasium-id FetchPush-v4 --preset quick --out runs/fetch
+    python -m experiments.external --env gymnasium --gymnasium-id FetchReach-v4 --preset quick --out runs/reach
+    python -m experiments.external --env metaworld --metaworld-task door-open-v3 --preset quick --out runs/mw_door
     python -m experiments.external --env simulated-robot --preset quick --alpha -0.5 --seeds 1 \
         --num-envs 1 --episode-length 20 --env-steps 1000 --out runs/robot
 
@@ -10,7 +12,14 @@
   outputs and bit-identical --resume as `python -m experiments.door`.
 --env gymnasium --gymnasium-id ID: a Gymnasium goal env (`envs_mjx.host.gymnasium_env`), by
   default Gymnasium-Robotics' FetchPush-v4 (`pip install -e ".[external]"`), with Pusher's
-  settings and its metric goal_distance (the object's distance to the goal).
+  settings and its metric goal_distance (achieved_goal's distance to the goal). Evaluation goal
+  images: --goal-set placed (the env's goal sampler, each goal put into the scene: Fetch with an
+  object) or reached (states visited by episodes from the env's reset distribution, a
+  farthest-point subset; the default where no placer is known, e.g. FetchReach, PointMaze);
+  summary.json's notes.external_env.goal_sets records each set's seeds and collection.
+--env metaworld --metaworld-task TASK: a Meta-World task (`envs_mjx.host.metaworld_env`; `pip
+  install --no-deps metaworld==3.1.2`), the object's position as achieved_goal, goals reached
+  by the task's scripted policy with action noise; Pusher's settings, episodes of 100 steps.
 --env simulated-robot: that door behind a robot driver's interface (`envs_mjx.host.
   simulated_robot`): no state access, stepped at --control-hz by `envs_mjx.host.control_loop.
   FixedRateLoop`, with the injected latency, slow steps, dropped frames and fault below. One
@@ -36,7 +45,7 @@ import sys
 
 from experiments.runner import cli, methods
 
-ENVS = ("mujoco-door", "simulated-robot", "gymnasium", "driver")
+ENVS = ("mujoco-door", "simulated-robot", "gymnasium", "metaworld", "driver")
 TASK_NAME = "external"
 
 
@@ -44,13 +53,15 @@ def parser() -> argparse.ArgumentParser:
     result = cli.add_image_task_arguments(cli.build_parser(TASK_NAME, __doc__, [-0.5, 0.0]))
     result.add_argument("--env", choices=ENVS, help="the env outside JAX (module docstring); required")
     result.add_argument("--episode-length", type=int, default=None,
-                        help="steps per episode (default: Door's 100; Gymnasium: 50, Fetch's)")
+                        help="steps per episode (default: Door's 100; Gymnasium: 50, Fetch's; Meta-World 100)")
     result.add_argument("--driver", default=None, metavar="MODULE:FACTORY",
                         help="--env driver: your driver, `FACTORY()` -> an envs_mjx.host.interface.HostEnv imported "
                              "from MODULE (run from the folder that holds it); one with a control_period_s runs in "
                              "a FixedRateLoop at that period")
     result.add_argument("--gymnasium-id", default="FetchPush-v4",
                         help="--env gymnasium: the env id (default FetchPush-v4, from Gymnasium-Robotics)")
+    result.add_argument("--metaworld-task", default="door-open-v3",
+                        help="--env metaworld: the task (default door-open-v3, like the paper's real-world door)")
     result.add_argument("--goal-set", choices=("reached", "placed"), default=None,
                         help="--env gymnasium: evaluation goal images from states the env reaches (episodes from "
                              "its reset distribution, a farthest-point subset) or from the env's goal sampler with "
@@ -82,6 +93,10 @@ def make_driver_factory(args):
         goal_set, policy_spec = getattr(args, "goal_set", None), getattr(args, "goal_policy", None)  # older runs: none
         policy = None if policy_spec is None else load_object(policy_spec, "--goal-policy")
         return (lambda: GymnasiumGoalEnv(args.gymnasium_id, goal_set=goal_set, goal_policy=policy)), None
+    if args.env == "metaworld":
+        from envs_mjx.host.metaworld_env import metaworld_goal_env
+
+        return (lambda: metaworld_goal_env(args.metaworld_task)), None
     if args.env == "driver":
         return driver_factory(args.driver), args.robots
     from envs_mjx.door import DoorConfig
@@ -130,10 +145,10 @@ def driver_factory(spec: str):
 
 def task_settings(args):
     """Door's settings for the door envs; Pusher's (latent 4, alpha -1, prior goals) for a
-    Gymnasium env, with its metric `goal_distance` as the headline."""
+    Gymnasium or Meta-World env, with its metric `goal_distance` as the headline."""
     from experiments.runner import presets
 
-    if args.env == "gymnasium":
+    if args.env in ("gymnasium", "metaworld"):
         return dataclasses.replace(presets.IMAGE_TASKS["pusher"], name=TASK_NAME, episode_length=args.episode_length,
                                    headline_metric="final_goal_distance")
     return dataclasses.replace(presets.IMAGE_TASKS["door"], name=TASK_NAME, episode_length=args.episode_length)
@@ -158,9 +173,10 @@ def build_task(args):
                                                   num_eval_envs=rounds * config.num_envs)
     task.notes["external_env"] = {"env": args.env, "settable": task.env.settable,
                                   "control_period_s": task.env.config.control_period_s}
-    if args.env == "gymnasium":
+    if args.env in ("gymnasium", "metaworld"):
         prototype = task.env.prototype
-        task.notes["external_env"].update(gymnasium_id=args.gymnasium_id, goal_set=prototype.goal_set,
+        task.notes["external_env"].update(**({"gymnasium_id": args.gymnasium_id} if args.env == "gymnasium" else
+                                             {"metaworld_task": args.metaworld_task}), goal_set=prototype.goal_set,
                                           render_path=prototype.render_path, mujoco_parts=prototype.parts.where,
                                           hidden_sites=list(prototype.hidden_sites), reset_seed=prototype.reset_seed)
     task.notes["external_env"]["goal_sets"] = task.env.goal_records  # the pool, then the evaluation set
@@ -180,10 +196,17 @@ def main(argv=None) -> dict:
         task_parser.error("--goal-set and --goal-policy are options of --env gymnasium")
     if args.goal_policy is not None and (":" not in args.goal_policy or args.goal_set == "placed"):
         task_parser.error(f"--goal-policy {args.goal_policy}: need MODULE:FUNCTION, for --goal-set reached")
+    if args.env == "metaworld":
+        from envs_mjx.host.metaworld_env import import_metaworld
+
+        try:
+            import_metaworld()
+        except ImportError as error:
+            task_parser.error(str(error))
     argv_list = sys.argv[1:] if argv is None else list(argv)
     if args.episode_length is None:
         args.episode_length = 50 if args.env == "gymnasium" else 100
-    if args.env == "gymnasium" and not args.resume and "--alpha" not in argv_list:
+    if args.env in ("gymnasium", "metaworld") and not args.resume and "--alpha" not in argv_list:
         args.alpha = [-1.0, 0.0]  # Pusher's alpha, as its other settings
     cli.refuse_conv_vae_options_for_states(task_parser, args)
     if getattr(args, "observation", "image") != "image":

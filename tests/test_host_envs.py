@@ -535,3 +535,49 @@ def test_envs_the_adapter_cannot_train_on_are_refused_at_construction_naming_wha
         GymnasiumGoalEnv("FetchReach-v4", camera=sky)
     with pytest.raises(ValueError, match=r"goal_set='all': one of reached, placed"):
         GymnasiumGoalEnv("Fake-v0", make_env=make(), goal_set="all")
+
+
+@pytest.mark.slow
+def test_metaworld_door_open_runs_on_this_mujoco_and_its_scripted_goals_open_the_door():
+    """Meta-World 3.1.2 installed with --no-deps beside MuJoCo 3.17 (docs/external_envs.md);
+    skipped where it is not installed (it is no dependency of the project)."""
+    pytest.importorskip("metaworld")
+    from envs_mjx.host.metaworld_env import metaworld_goal_env
+
+    env = metaworld_goal_env("door-open-v3", goal_episodes=2, goal_steps=100)
+    assert env.action_size == 4 and env.sim_state_size == 3 and env.render_path == "env.render()"
+    assert "goal" in env.hidden_sites and env.goal_set == "reached"
+    start = env.reset()
+    saved = env.get_state()
+    moved = [env.step(np.array([0.5, -0.5, 0.0, 1.0])) for _ in range(5)][-1]
+    assert not np.array_equal(moved.frame, start.frame)
+    env.set_state(saved)
+    again = [env.step(np.array([0.5, -0.5, 0.0, 1.0])) for _ in range(5)][-1]
+    np.testing.assert_array_equal(moved.frame, again.frame)
+    states, frames = env.goals(8, seed=0)
+    assert _distinct(frames) == 8
+    # The handle's x: shut at 0.25 m, the task's target at -0.25 m; the scripted episodes open
+    # the door most of the way (measured -0.28 m at step 100).
+    assert states[:, 0].max() > 0.2 and states[:, 0].min() < -0.1, states
+    assert "SawyerDoorOpenV3Policy" in env.last_goals["policy"]
+    env.close()
+
+
+def test_goal_set_options_belong_to_gymnasium_and_a_missing_metaworld_says_how_to_install_it(tmp_path, capsys,
+                                                                                           monkeypatch):
+    import sys
+
+    from experiments import external
+
+    with pytest.raises(SystemExit):
+        external.main(["--env", "mujoco-door", "--goal-set", "reached", "--out", str(tmp_path / "a")])
+    assert "--goal-set and --goal-policy are options of --env gymnasium" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        external.main(["--env", "gymnasium", "--goal-policy", "nocolon", "--out", str(tmp_path / "b")])
+    assert "--goal-policy nocolon: need MODULE:FUNCTION, for --goal-set reached" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="--goal-policy tests.test_host_envs:missing: cannot load 'missing'"):
+        external.load_object("tests.test_host_envs:missing", "--goal-policy")
+    monkeypatch.setitem(sys.modules, "metaworld", None)  # as where it is not installed
+    with pytest.raises(SystemExit):
+        external.main(["--env", "metaworld", "--out", str(tmp_path / "c")])
+    assert "--env metaworld needs Meta-World: pip install --no-deps metaworld==3.1.2" in capsys.readouterr().err

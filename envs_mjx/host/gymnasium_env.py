@@ -299,7 +299,8 @@ class GymnasiumGoalEnv:
     """`HostEnv` over `gymnasium.make(env_id, render_mode="rgb_array", ...)` (module docstring).
 
     make_env: instead of gymnasium.make, `make_env(render_mode=, width=, height=, **make_options)`
-    -> the env to step (it is stepped as it is, not `.unwrapped`). goal_set: "reached",
+    -> the env to step (it is stepped as it is, not `.unwrapped`). use_env_render: frames from
+    env.render() even where a mujoco_renderer is found (an env that draws its own frames). goal_set: "reached",
     "placed" or None (placed where a placer is known). goal_policy: `fn(observation dict, rng)
     -> action [A] in [-1, 1]` for reached goals (None: uniform random)."""
 
@@ -311,7 +312,7 @@ class GymnasiumGoalEnv:
     def __init__(self, env_id: str, image_size: int = 48, camera: dict | None = None, success_threshold: float = 0.05,
                  reset_seed: int = 0, make_options: dict | None = None, place_goal=None, goal_set: str | None = None,
                  goal_policy: GoalPolicy | None = None, goal_episodes: int = 8, goal_steps: int = 50,
-                 goal_action_hold: int = 5, make_env: Callable | None = None):
+                 goal_action_hold: int = 5, make_env: Callable | None = None, use_env_render: bool = False):
         if goal_set is not None and goal_set not in GOAL_SETS:
             raise ValueError(f"goal_set={goal_set!r}: one of {', '.join(GOAL_SETS)} (or None: placed where known)")
         for name, value in (("goal_episodes", goal_episodes), ("goal_steps", goal_steps),
@@ -328,6 +329,8 @@ class GymnasiumGoalEnv:
         self.action_size = int(np.prod(self.env.action_space.shape))
         self._action_low, self._action_high = self.env.action_space.low, self.env.action_space.high
         self.parts = find_mujoco_parts(self.env)
+        if use_env_render:
+            self.parts = dataclasses.replace(self.parts, renderer=None, where=f"{self.parts.where}; frames env.render()")
         self._mujoco = self.parts.model is not None
         self.render_path = "mujoco_renderer" if self.parts.renderer is not None else "env.render()"
         if self._mujoco:
