@@ -346,6 +346,27 @@ def test_skewfit_and_rig_train_on_gymnasium_fetch_push_from_pixels(tmp_path):
     assert os.listdir(os.path.join(out, "videos", "final"))
 
 
+@pytest.mark.slow
+def test_skewfit_trains_on_fetch_reach_with_reached_goal_images_and_evaluate_repeats_the_run(tmp_path):
+    from experiments import evaluate, external
+
+    out = str(tmp_path / "reach")
+    summary = external.main(["--env", "gymnasium", "--gymnasium-id", "FetchReach-v4", "--preset", "quick",
+                             "--seeds", "1", "--env-steps", "1000", "--out", out])
+    for name in ("metrics.jsonl", "summary.json", "learning_curve.png", "goal_samples.png", "reached_goals.png"):
+        assert os.path.exists(os.path.join(out, name)), name
+    assert os.listdir(os.path.join(out, "videos", "final")) and os.listdir(os.path.join(out, "tensorboard"))
+    notes = summary["notes"]["external_env"]
+    assert notes["gymnasium_id"] == "FetchReach-v4" and notes["goal_set"] == "reached"
+    pool, eval_set = notes["goal_sets"]
+    assert (pool["use"], eval_set["use"]) == ("goal_pool", "eval_goal_set")
+    assert eval_set["goal_set"] == "reached" and len(eval_set["reset_seeds"]) == eval_set["episodes"] == 8
+    rows = _rows(out)
+    assert {row["chunk"] for row in rows} == {0, 1, 2} and all(np.isfinite(row["final_goal_distance"]) for row in rows)
+    result = evaluate.main([out])  # the same goal set from the recorded seeds, the same episodes
+    assert result["comparison"]["agrees_with_the_run"], result["comparison"]
+
+
 def test_the_external_command_refuses_what_it_cannot_run_before_any_work(tmp_path, capsys):
     from experiments import external
 

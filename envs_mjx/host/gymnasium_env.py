@@ -145,7 +145,7 @@ def _held_envs(obj, path: str):
     inner = getattr(obj, "env", None) if isinstance(obj, gymnasium.Wrapper) else None
     if inner is not None:
         held.append((f"{path}.env", inner))
-    for name, value in vars(obj).items():
+    for name, value in getattr(obj, "__dict__", {}).items():
         if isinstance(value, gymnasium.Env) and value is not inner:
             held.append((f"{path}.{name}", value))
     return held
@@ -168,13 +168,15 @@ def find_mujoco_parts(env, max_depth: int = 4) -> MujocoParts:
             if model is None and isinstance(getattr(obj, "model", None), mujoco.MjModel) \
                     and isinstance(getattr(obj, "data", None), mujoco.MjData):
                 model, data, where = obj.model, obj.data, path
-            candidate = vars(obj).get("mujoco_renderer")  # gymnasium's MujocoEnv sets it in __init__
+            candidate = getattr(obj, "__dict__", {}).get("mujoco_renderer")  # MujocoEnv sets it in __init__
             if renderer is None and candidate is not None and getattr(candidate, "model", None) is not None:
                 renderer = (path, candidate)
             following.extend(_held_envs(obj, path))
         level = following
     if renderer is not None and (model is None or renderer[1].model is not model):
-        renderer = None  # a renderer of another model than the env's does not show its state
+        # a renderer of another model than the env's does not show its state: frames from env.render()
+        return MujocoParts(model=model, data=data, renderer=None,
+                           where=f"{where}; {renderer[0]}.mujoco_renderer draws another model, not used")
     return MujocoParts(model=model, data=data, renderer=None if renderer is None else renderer[1],
                        where=where if renderer is None else f"{where}; renderer {renderer[0]}.mujoco_renderer")
 
@@ -298,11 +300,13 @@ def check_frames_move(env_id: str, frames: np.ndarray, observations: np.ndarray)
 class GymnasiumGoalEnv:
     """`HostEnv` over `gymnasium.make(env_id, render_mode="rgb_array", ...)` (module docstring).
 
-    make_env: instead of gymnasium.make, `make_env(render_mode=, width=, height=, **make_options)`
-    -> the env to step (it is stepped as it is, not `.unwrapped`). use_env_render: frames from
-    env.render() even where a mujoco_renderer is found (an env that draws its own frames). goal_set: "reached",
-    "placed" or None (placed where a placer is known). goal_policy: `fn(observation dict, rng)
-    -> action [A] in [-1, 1]` for reached goals (None: uniform random)."""
+    camera: MuJoCo free-camera attributes (None: CAMERAS for the env's family, else its own).
+    goal_set: "reached", "placed" or None (placed where a placer is known). goal_policy:
+    `fn(observation dict, rng) -> action [A] in [-1, 1]` for reached goals (None: uniform random
+    actions, each held goal_action_hold steps); goal_episodes x goal_steps: the collection.
+    make_env: instead of gymnasium.make, `make_env(render_mode=, width=, height=,
+    **make_options)` -> the env to step (stepped as it is, not `.unwrapped`). use_env_render:
+    frames from env.render() even where a mujoco_renderer is found (an env that draws its own)."""
 
     observation_dtype = np.uint8
     metric_names = ("goal_distance", "success")
@@ -454,8 +458,8 @@ class GymnasiumGoalEnv:
         try:
             chosen = farthest_point_indices(achieved, num_goals)
         except ValueError as error:
-            raise ValueError(f"{self.env_id}: reached goals: {error} visited achieved_goals; raise goal_episodes "
-                             f"({self.goal_episodes}) or goal_steps ({self.goal_steps})") from None
+            raise ValueError(f"{self.env_id}: reached goals from the visited states' achieved_goals: {error}; "
+                             f"raise goal_episodes ({self.goal_episodes}) or goal_steps ({self.goal_steps})") from None
         policy = f"uniform random actions in [-1, 1], each held {self.goal_action_hold} steps" \
             if self.goal_policy is None else \
             getattr(self.goal_policy, "__qualname__", repr(self.goal_policy))
