@@ -178,6 +178,7 @@ def build_task(args):
         task.notes["external_env"].update(**({"gymnasium_id": args.gymnasium_id} if args.env == "gymnasium" else
                                              {"metaworld_task": args.metaworld_task}), goal_set=prototype.goal_set,
                                           render_path=prototype.render_path, mujoco_parts=prototype.parts.where,
+                                          success_threshold=prototype.success_threshold,
                                           hidden_sites=list(prototype.hidden_sites), reset_seed=prototype.reset_seed)
     task.notes["external_env"]["goal_sets"] = task.env.goal_records  # the pool, then the evaluation set
     return task

@@ -482,6 +482,7 @@ def test_point_maze_is_found_inside_its_wrapper_env_and_its_goals_cover_the_maze
     env = GymnasiumGoalEnv("PointMaze_UMaze-v3", goal_episodes=8, goal_steps=30)
     assert env.parts.where == "env; renderer env.point_env.mujoco_renderer"  # PointMazeEnv wraps a PointEnv
     assert env.hidden_sites == ("target",)  # the goal marker hidden, the ball (particle_site) drawn
+    assert env.success_threshold == 0.45  # PointMaze's own
     states, _ = _goal_env_round_trip(env)
     maze = env.env.maze
     cells = {tuple(maze.cell_xy_to_rowcol(state)) for state in states}

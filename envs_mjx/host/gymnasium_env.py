@@ -10,7 +10,8 @@ What the learner sees and what is measured:
   FETCH_CAMERA looks down at the table), with every MuJoCo site hidden (sites are markers:
   Fetch draws its own goal as one, which would show the env's goal in every frame);
 - sim_state: `achieved_goal` (FetchPush: the object's xyz); metrics `goal_distance` =
-  ‖achieved − goal‖ and `success` (below `success_threshold`, Fetch's 0.05 m);
+  ‖achieved − goal‖ and `success` (below `success_threshold`: the family's own, Fetch's
+  0.05 m, PointMaze's 0.45 m);
 - goal frames (`goals`), two ways (`goal_set`):
   "placed": the env's own goal sampler (`_sample_goal`), each goal put into the scene by a
     placer (`place_goal`; known: PLACERS, the Fetch object) and rendered;
@@ -56,6 +57,8 @@ GOAL_SETS = ("reached", "placed")
 FRAME_CHECK_STEPS = 10  # random steps at construction; frames that never change are refused
 GOAL_KEYS = ("observation", "achieved_goal", "desired_goal")
 GOAL_SITE_WORDS = ("target", "goal")  # sites named so mark the env's own goal: hidden
+SUCCESS_THRESHOLDS = {"Fetch": 0.05, "PointMaze": 0.45, "AntMaze": 0.45}  # id prefix -> the family's own (m)
+DEFAULT_SUCCESS_THRESHOLD = 0.05  # any other env, unless success_threshold says
 
 GoalPolicy = Callable[[dict, np.random.Generator], np.ndarray]  # (observation dict, rng) -> action [A] in [-1, 1]
 
@@ -301,6 +304,7 @@ class GymnasiumGoalEnv:
     """`HostEnv` over `gymnasium.make(env_id, render_mode="rgb_array", ...)` (module docstring).
 
     camera: MuJoCo free-camera attributes (None: CAMERAS for the env's family, else its own).
+    success_threshold: metres (None: SUCCESS_THRESHOLDS for the env's family, else 0.05).
     goal_set: "reached", "placed" or None (placed where a placer is known). goal_policy:
     `fn(observation dict, rng) -> action [A] in [-1, 1]` for reached goals (None: uniform random
     actions, each held goal_action_hold steps); goal_episodes x goal_steps: the collection.
@@ -313,7 +317,8 @@ class GymnasiumGoalEnv:
     reset_free = False
     control_period_s = None
 
-    def __init__(self, env_id: str, image_size: int = 48, camera: dict | None = None, success_threshold: float = 0.05,
+    def __init__(self, env_id: str, image_size: int = 48, camera: dict | None = None,
+                 success_threshold: float | None = None,
                  reset_seed: int = 0, make_options: dict | None = None, place_goal=None, goal_set: str | None = None,
                  goal_policy: GoalPolicy | None = None, goal_episodes: int = 8, goal_steps: int = 50,
                  goal_action_hold: int = 5, make_env: Callable | None = None, use_env_render: bool = False):
@@ -326,6 +331,9 @@ class GymnasiumGoalEnv:
         self.env_id, self.image_size = env_id, int(image_size)
         self.env = self._make(env_id, image_size, make_options, make_env)
         check_rgb_array(env_id, self.env)
+        if success_threshold is None:
+            success_threshold = next((value for prefix, value in SUCCESS_THRESHOLDS.items()
+                                      if env_id.startswith(prefix)), DEFAULT_SUCCESS_THRESHOLD)
         self.success_threshold, self.reset_seed = float(success_threshold), int(reset_seed)
         first, _ = self.env.reset(seed=self.reset_seed)
         check_goal_dict(env_id, first)
