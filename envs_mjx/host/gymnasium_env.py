@@ -7,8 +7,9 @@
 
 What the learner sees and what is measured:
 - frames: the env's own renders at `image_size`² from `camera` (a MuJoCo free camera;
-  FETCH_CAMERA looks down at the table), with every MuJoCo site hidden (sites are markers:
-  Fetch draws its own goal as one, which would show the env's goal in every frame);
+  CAMERAS by family: FETCH_CAMERA looks down at the table, FetchReach's from farther, PointMaze's
+  straight down), with the sites that mark the env's own goal hidden (`hide_goal_sites`: Fetch
+  draws its goal as site `target0`, which would show the env's goal in every frame);
 - sim_state: `achieved_goal` (FetchPush: the object's xyz); metrics `goal_distance` =
   ‖achieved − goal‖ and `success` (below `success_threshold`: the family's own, Fetch's
   0.05 m, PointMaze's 0.45 m);
@@ -52,6 +53,9 @@ import numpy as np
 from envs_mjx.host.interface import Observation
 
 FETCH_CAMERA = {"distance": 1.1, "azimuth": 180.0, "elevation": -55.0, "lookat": np.array([1.3, 0.75, 0.42])}
+# FetchReach's reached states take the gripper off the table and up to 0.8 m: FETCH_CAMERA
+# loses it in about a third of them, this one shows the whole arm in every one.
+FETCH_REACH_CAMERA = {"distance": 1.9, "azimuth": 180.0, "elevation": -40.0, "lookat": np.array([1.3, 0.75, 0.55])}
 JOINT_WIDTHS = {0: (7, 6), 1: (4, 3), 2: (1, 1), 3: (1, 1)}  # mjtJoint free, ball, slide, hinge: (qpos, qvel)
 GOAL_SETS = ("reached", "placed")
 FRAME_CHECK_STEPS = 10  # random steps at construction; frames that never change are refused
@@ -225,7 +229,8 @@ def point_maze_camera(env) -> dict:
     return {"distance": float(extent), "elevation": -90.0, "azimuth": 90.0, "lookat": np.zeros(3)}
 
 
-CAMERAS = {"Fetch": FETCH_CAMERA, "PointMaze": point_maze_camera}  # id prefix -> camera, or fn(env) -> camera
+CAMERAS = {"FetchReach": FETCH_REACH_CAMERA, "Fetch": FETCH_CAMERA,  # id prefix (the first that matches) ->
+           "PointMaze": point_maze_camera}                            # camera, or fn(env) -> camera
 
 
 def default_camera(env_id: str, env) -> dict | None:
