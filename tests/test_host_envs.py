@@ -603,3 +603,21 @@ def test_goal_set_options_belong_to_gymnasium_and_a_missing_metaworld_says_how_t
     with pytest.raises(SystemExit):
         external.main(["--env", "metaworld", "--out", str(tmp_path / "c")])
     assert "--env metaworld needs Meta-World: pip install --no-deps metaworld==3.1.2" in capsys.readouterr().err
+
+
+def scripted_right(observation, rng):
+    """A --goal-policy: always right, a little noise up and down."""
+    return np.array([rng.uniform(-0.1, 0.1), 1.0])
+
+
+def test_a_scripted_goal_policy_decides_the_reached_goals_and_is_recorded():
+    from envs_mjx.host.gymnasium_env import GymnasiumGoalEnv
+
+    env = GymnasiumGoalEnv("Fake-v0", make_env=lambda **kwargs: FakeGoalEnv(**kwargs), goal_policy=scripted_right,
+                           goal_episodes=2, goal_steps=10)
+    states, _ = env.goals(5, seed=0)
+    assert np.all(states[:, 1] >= 0) and states[:, 1].max() == pytest.approx(1.0)  # only to the right
+    assert env.last_goals["policy"] == "scripted_right" and env.last_goals["candidates"] == 22
+    env.goal_policy = lambda observation, rng: np.zeros(3)
+    with pytest.raises(ValueError, match=r"goal_policy returned an action of shape \(3,\), need \(2,\)"):
+        env.goals(5, seed=0)
