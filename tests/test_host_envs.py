@@ -555,6 +555,8 @@ def test_envs_the_adapter_cannot_train_on_are_refused_at_construction_naming_wha
     sky = {"distance": 0.3, "elevation": 80.0, "azimuth": 180.0, "lookat": np.array([1.3, 0.75, 2.0])}
     with pytest.raises(ValueError, match="FetchReach-v4: the frames did not change over 10 random steps while"):
         GymnasiumGoalEnv("FetchReach-v4", camera=sky)
+    with pytest.raises(ValueError, match=r"^Fake-v0: goal_set='placed' samples goals with the env's _sample_goal"):
+        GymnasiumGoalEnv("Fake-v0", make_env=make(), goal_set="placed", place_goal=lambda env, goal: None)
     with pytest.raises(ValueError, match=r"goal_set='all': one of reached, placed"):
         GymnasiumGoalEnv("Fake-v0", make_env=make(), goal_set="all")
 

@@ -377,6 +377,10 @@ class GymnasiumGoalEnv:
                              f"{known}; or pass place_goal=fn(env, goal)); use goal_set='reached'")
         self.place_goal = place_goal
         self.goal_set = goal_set or ("placed" if place_goal is not None else "reached")
+        missing = [name for name in ("_sample_goal", "_get_obs") if not callable(getattr(self.env, name, None))]
+        if self.goal_set == "placed" and missing:
+            raise ValueError(f"{env_id}: goal_set='placed' samples goals with the env's _sample_goal and reads them "
+                             f"with _get_obs; it lacks {', '.join(missing)}: use goal_set='reached'")
         self.goal_policy = goal_policy
         self.goal_episodes, self.goal_steps, self.goal_action_hold = int(goal_episodes), int(goal_steps), \
             int(goal_action_hold)
