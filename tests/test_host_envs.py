@@ -498,14 +498,16 @@ class FakeGoalEnv:
     """A gymnasium-like env for the refusals: a dot moved by the action (frames [H, W, 3])."""
 
     def __init__(self, render_mode=None, width=48, height=48, modes=("rgb_array",), dict_observations=True,
-                 frozen=False):
+                 frozen=False, frame_shows_steps=False, samples_goals=True):
         import gymnasium
 
         self.metadata = {"render_modes": list(modes)}
         self.render_mode, self.size = render_mode, (height, width)
-        self.dict_observations, self.frozen = dict_observations, frozen
+        self.dict_observations, self.frozen, self.frame_shows_steps = dict_observations, frozen, frame_shows_steps
         self.action_space = gymnasium.spaces.Box(-1.0, 1.0, (2,), np.float32)
-        self.position = np.zeros(2)
+        self.position, self.steps = np.zeros(2), 0
+        if not samples_goals:
+            self._sample_goal = None
 
     def _observation(self):
         if not self.dict_observations:
@@ -514,16 +516,25 @@ class FakeGoalEnv:
                 "desired_goal": np.zeros(2)}
 
     def reset(self, seed=None):
-        self.position = np.zeros(2)
+        self.position, self.steps = np.zeros(2), 0
         return self._observation(), {}
 
     def step(self, action):
         self.position = np.clip(self.position + 0.1 * np.asarray(action), -1, 1)
+        self.steps += 1
         return self._observation(), 0.0, False, False, {}
+
+    def _sample_goal(self):
+        return self.np_random.uniform(-1, 1, 2)
+
+    def _get_obs(self):
+        return self._observation()
 
     def render(self):
         frame = np.zeros((*self.size, 3), np.uint8)
-        if not self.frozen:
+        if self.frame_shows_steps:  # a camera that sees a clock, not the dot
+            frame[0, self.steps % self.size[1]] = 255
+        elif not self.frozen:
             row, col = ((self.position + 1) / 2 * (np.array(self.size) - 1)).astype(int)
             frame[row, col] = 255
         return frame
@@ -556,7 +567,16 @@ def test_envs_the_adapter_cannot_train_on_are_refused_at_construction_naming_wha
     with pytest.raises(ValueError, match="FetchReach-v4: the frames did not change over 10 random steps while"):
         GymnasiumGoalEnv("FetchReach-v4", camera=sky)
     with pytest.raises(ValueError, match=r"^Fake-v0: goal_set='placed' samples goals with the env's _sample_goal"):
-        GymnasiumGoalEnv("Fake-v0", make_env=make(), goal_set="placed", place_goal=lambda env, goal: None)
+        GymnasiumGoalEnv("Fake-v0", make_env=make(samples_goals=False), goal_set="placed",
+                         place_goal=lambda env, goal: None)
+    def place(env, goal):
+        env.position = np.asarray(goal)
+
+    clock = GymnasiumGoalEnv("Fake-v0", make_env=make(frame_shows_steps=True), place_goal=place)
+    assert clock.goal_set == "placed"
+    with pytest.raises(ValueError, match=r"^Fake-v0: the 4 placed goal images are all alike \(their achieved_goals "
+                                         r"are not\): the camera does not show where the goals differ"):
+        clock.goals(4, seed=0)
     with pytest.raises(ValueError, match=r"goal_set='all': one of reached, placed"):
         GymnasiumGoalEnv("Fake-v0", make_env=make(), goal_set="all")
 

@@ -35,7 +35,8 @@ replayable and --resume exact. Frames come from the renderer found (`mujoco_rend
 Refused at construction, one line naming what is missing: observations that are not the goal
 dict, no rgb_array rendering, frames of another size than `image_size`², frames that do not
 change when the env moves (`FRAME_CHECK_STEPS` random steps), goal_set="placed" without a
-placer.
+placer. A goal set whose images are all alike is refused when it is made (at construction
+for the bridge's goal pool).
 
 Gymnasium-Robotics 1.4.2 compares MuJoCo 3.17's joint-type enums with numpy integers in
 `utils.mujoco_utils` and fails an assertion for every Fetch env; `patch_gymnasium_robotics`
@@ -411,6 +412,9 @@ class GymnasiumGoalEnv:
             states, frames, record = self._reached_goals(num_goals, seed)
         if saved is not None:
             self.set_state(saved)
+        if num_goals > 1 and np.all(frames == frames[:1]):
+            raise ValueError(f"{self.env_id}: the {num_goals} {self.goal_set} goal images are all alike (their "
+                             f"achieved_goals are not): the camera does not show where the goals differ")
         self.last_goals = {"goal_set": self.goal_set, "num_goals": int(num_goals), "seed": int(seed), **record}
         return states, frames
 
