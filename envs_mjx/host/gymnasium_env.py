@@ -223,15 +223,15 @@ def hide_goal_sites(model) -> tuple[str, ...]:
 
 
 def point_maze_camera(env) -> dict:
-    """Straight down at the maze's centre, its whole width in view (PointMaze's own camera looks
-    at it from the side, where the 0.2 m ball is hidden behind the walls)."""
+    """Straight down at the maze's centre, its whole width in view (PointMaze's and AntMaze's
+    own cameras look from the side and show the agent in few of its states)."""
     maze = env.maze
     extent = max(maze.map_length, maze.map_width) * maze.maze_size_scaling
     return {"distance": float(extent), "elevation": -90.0, "azimuth": 90.0, "lookat": np.zeros(3)}
 
 
 CAMERAS = {"FetchReach": FETCH_REACH_CAMERA, "Fetch": FETCH_CAMERA,  # id prefix (the first that matches) ->
-           "PointMaze": point_maze_camera}                            # camera, or fn(env) -> camera
+           "PointMaze": point_maze_camera, "AntMaze": point_maze_camera}  # camera, or fn(env) -> camera
 
 
 def default_camera(env_id: str, env) -> dict | None:
