@@ -1,6 +1,8 @@
 """Envs outside JAX (`envs_mjx.host`): the bridge's callbacks against the driver called directly,
 settable and stateful drivers, the fixed-rate loop's timing and dropped frames, Visual Door on
-MuJoCo's C simulator against MJX, and (slow) both external envs trained end to end."""
+MuJoCo's C simulator against MJX, Gymnasium goal envs (FetchPush's placed goals, FetchReach's and
+PointMaze's reached ones, the refusals at construction, Meta-World where installed), and (slow)
+the external envs trained end to end."""
 
 import json
 import os
