@@ -1,6 +1,8 @@
 """Envs outside JAX (`envs_mjx.host`): the bridge's callbacks against the driver called directly,
 settable and stateful drivers, the fixed-rate loop's timing and dropped frames, Visual Door on
-MuJoCo's C simulator against MJX, and (slow) both external envs trained end to end."""
+MuJoCo's C simulator against MJX, Gymnasium goal envs (FetchPush's placed goals, FetchReach's and
+PointMaze's reached ones, the refusals at construction, Meta-World where installed), and (slow)
+the external envs trained end to end."""
 
 import json
 import os
@@ -258,7 +260,10 @@ def test_skewfit_trains_on_mujoco_c_door_from_pixels_and_resumes_bit_identically
     for name in ("metrics.jsonl", "summary.json", "learning_curve.png", "goal_samples.png", "reached_goals.png"):
         assert os.path.exists(os.path.join(out, name)), name
     assert os.listdir(os.path.join(out, "videos", "final")) and os.listdir(os.path.join(out, "tensorboard"))
-    assert summary["notes"]["external_env"] == {"env": "mujoco-door", "settable": True, "control_period_s": None}
+    notes = summary["notes"]["external_env"]
+    assert {key: notes[key] for key in ("env", "settable", "control_period_s")} == \
+        {"env": "mujoco-door", "settable": True, "control_period_s": None}
+    assert [record["use"] for record in notes["goal_sets"]] == ["goal_pool", "eval_goal_set"]
     rows = _rows(out)
     assert {row["chunk"] for row in rows} == {0, 1, 2} and all("final_angle_difference" in row for row in rows)
     # experiments.evaluate repeats the last evaluation from the exports (the simulator's state
@@ -309,7 +314,7 @@ def test_fetch_push_through_gymnasium_is_settable_hides_its_goal_and_renders_pla
 
     env = GymnasiumGoalEnv("FetchPush-v4")
     assert env.observation_shape == (48, 48, 3) and env.action_size == 4 and env.sim_state_size == 3
-    assert np.all(env.env.model.site_rgba[:, 3] == 0)  # Fetch's own goal marker is not drawn
+    assert env.hidden_sites == ("target0",) and env.goal_set == "placed"  # Fetch's own goal marker is not drawn
     start = env.reset()
     saved = env.get_state()
     first = env.step(np.array([1.0, 0.0, 0.0, 0.0]))
@@ -321,6 +326,8 @@ def test_fetch_push_through_gymnasium_is_settable_hides_its_goal_and_renders_pla
     states, frames = env.goals(3, seed=4)
     assert states.shape == (3, 3) and frames.shape == (3, 48, 48, 3)
     assert len({tuple(np.round(s, 4)) for s in states}) == 3  # three goals, the object at each
+    assert _distinct(frames) == 3
+    assert env.last_goals["goal_set"] == "placed" and env.last_goals["seed"] == 4
     np.testing.assert_array_equal(env.reset().frame, start.frame)  # every episode starts alike
     assert env.metrics(states[0], states[0]) == {"goal_distance": 0.0, "success": 1.0}
     env.close()
@@ -339,6 +346,27 @@ def test_skewfit_and_rig_train_on_gymnasium_fetch_push_from_pixels(tmp_path):
     assert any("train/exploration_final_goal_distance" in row for row in rows)
     assert summary["notes"]["external_env"]["gymnasium_id"] == "FetchPush-v4"
     assert os.listdir(os.path.join(out, "videos", "final"))
+
+
+@pytest.mark.slow
+def test_skewfit_trains_on_fetch_reach_with_reached_goal_images_and_evaluate_repeats_the_run(tmp_path):
+    from experiments import evaluate, external
+
+    out = str(tmp_path / "reach")
+    summary = external.main(["--env", "gymnasium", "--gymnasium-id", "FetchReach-v4", "--preset", "quick",
+                             "--seeds", "1", "--env-steps", "1000", "--out", out])
+    for name in ("metrics.jsonl", "summary.json", "learning_curve.png", "goal_samples.png", "reached_goals.png"):
+        assert os.path.exists(os.path.join(out, name)), name
+    assert os.listdir(os.path.join(out, "videos", "final")) and os.listdir(os.path.join(out, "tensorboard"))
+    notes = summary["notes"]["external_env"]
+    assert notes["gymnasium_id"] == "FetchReach-v4" and notes["goal_set"] == "reached"
+    pool, eval_set = notes["goal_sets"]
+    assert (pool["use"], eval_set["use"]) == ("goal_pool", "eval_goal_set")
+    assert eval_set["goal_set"] == "reached" and len(eval_set["reset_seeds"]) == eval_set["episodes"] == 8
+    rows = _rows(out)
+    assert {row["chunk"] for row in rows} == {0, 1, 2} and all(np.isfinite(row["final_goal_distance"]) for row in rows)
+    result = evaluate.main([out])  # the same goal set from the recorded seeds, the same episodes
+    assert result["comparison"]["agrees_with_the_run"], result["comparison"]
 
 
 def test_the_external_command_refuses_what_it_cannot_run_before_any_work(tmp_path, capsys):
@@ -386,3 +414,234 @@ def test_a_driver_of_your_own_loads_by_module_and_name_and_runs_at_its_control_p
     made = external.driver_factory("my_robot:Robot")()
     assert isinstance(made, FixedRateLoop) and made.period_s == 0.05  # hardware: at its own rate
     assert type(external.driver_factory("tests.test_host_envs:CounterDriver")()).__name__ == "CounterDriver"
+
+
+# ----- Gymnasium envs without a placer, nested MuJoCo envs, refusals (issue 64) -------------------
+
+def _distinct(frames):
+    return len({frame.tobytes() for frame in frames})
+
+
+def test_farthest_point_picks_spread_points_and_refuses_too_few_distinct_ones():
+    from envs_mjx.host.gymnasium_env import farthest_point_indices
+
+    rng = np.random.default_rng(0)
+    corners = np.array([[0, 0], [0, 1], [1, 0], [1, 1]], np.float64)
+    points = np.concatenate([rng.normal(0.5, 0.02, (200, 2)), corners + rng.normal(0, 0.01, (4, 2))])  # [204, 2]
+    picked = farthest_point_indices(points, 5)
+    assert set(picked[:4].tolist()) == {200, 201, 202, 203}  # the four corners before the crowded centre
+    assert len(set(picked.tolist())) == 5
+    np.testing.assert_array_equal(picked, farthest_point_indices(points, 5))  # deterministic
+    with pytest.raises(ValueError, match="only 2 distinct points among 3; need 3"):
+        farthest_point_indices(np.array([[0.0], [1.0], [1.0]]), 3)
+    with pytest.raises(ValueError, match=r"count=0: need 1 <= count <= 3"):
+        farthest_point_indices(np.zeros((3, 1)), 0)
+
+
+def _goal_env_round_trip(env):
+    """Steps change the frame; set_state then the same action repeats it bit for bit; goals()
+    leaves the env as it was and repeats for the same seed. Returns goals(12, seed=5)."""
+    start = env.reset()
+    saved = env.get_state()
+    action = np.ones(env.action_size) * 0.8
+    moved = [env.step(action) for _ in range(5)][-1]
+    assert not np.array_equal(moved.frame, start.frame)
+    env.set_state(saved)
+    again = [env.step(action) for _ in range(5)][-1]
+    np.testing.assert_array_equal(moved.frame, again.frame)
+    before = env.get_state()
+    states, frames = env.goals(12, seed=5)
+    np.testing.assert_array_equal(env.get_state(), before)
+    assert states.shape == (12, env.sim_state_size) and frames.shape == (12, 48, 48, 3)
+    repeat_states, repeat_frames = env.goals(12, seed=5)
+    np.testing.assert_array_equal(states, repeat_states)
+    np.testing.assert_array_equal(frames, repeat_frames)
+    assert _distinct(frames) == 12  # every goal image differs
+    record = env.last_goals
+    assert record["goal_set"] == "reached" and record["seed"] == 5 and len(record["reset_seeds"]) == env.goal_episodes
+    assert record["candidates"] == env.goal_episodes * (env.goal_steps + 1)
+    return states, frames
+
+
+def test_fetch_reach_has_no_object_to_place_so_its_goals_are_reached_states_spread_over_the_workspace():
+    from envs_mjx.host.gymnasium_env import GymnasiumGoalEnv
+
+    env = GymnasiumGoalEnv("FetchReach-v4", goal_episodes=6, goal_steps=30)  # 186 visited states (default 408)
+    assert env.goal_set == "reached" and env.place_goal is None and env.render_path == "mujoco_renderer"
+    assert env.hidden_sites == ("target0",)  # the env's own goal marker
+    states, _ = _goal_env_round_trip(env)
+    # The gripper's xyz: the goals span at least 20 cm on every axis (measured 0.45 / 0.64 /
+    # 0.29 m); the start alone would span 0.
+    assert np.all(states.max(axis=0) - states.min(axis=0) > 0.2), states
+    with pytest.raises(ValueError, match="FetchReach-v4: goal_set='placed' needs a placer"):
+        GymnasiumGoalEnv("FetchReach-v4", goal_set="placed")
+    env.close()
+
+
+def test_point_maze_is_found_inside_its_wrapper_env_and_its_goals_cover_the_maze():
+    from envs_mjx.host.gymnasium_env import GymnasiumGoalEnv
+
+    env = GymnasiumGoalEnv("PointMaze_UMaze-v3", goal_episodes=8, goal_steps=30)
+    assert env.parts.where == "env; renderer env.point_env.mujoco_renderer"  # PointMazeEnv wraps a PointEnv
+    assert env.hidden_sites == ("target",)  # the goal marker hidden, the ball (particle_site) drawn
+    assert env.success_threshold == 0.45  # PointMaze's own
+    states, _ = _goal_env_round_trip(env)
+    maze = env.env.maze
+    cells = {tuple(maze.cell_xy_to_rowcol(state)) for state in states}
+    free = {(i, j) for i, row in enumerate(maze.maze_map) for j, cell in enumerate(row) if cell != 1}
+    # U-maze: 7 free 1 m cells, centres from -1 to 1 m on both axes; the goals lie in them, in
+    # both arms and at both ends (4 cells and 2.2 m / 2.3 m measured; one reset cell alone: 1 cell).
+    assert cells <= free and len(cells) >= 4, (cells, free)
+    assert np.all(states.max(axis=0) - states.min(axis=0) > 1.5), states
+    env.close()
+
+
+class FakeGoalEnv:
+    """A gymnasium-like env for the refusals: a dot moved by the action (frames [H, W, 3])."""
+
+    def __init__(self, render_mode=None, width=48, height=48, modes=("rgb_array",), dict_observations=True,
+                 frozen=False, frame_shows_steps=False, samples_goals=True):
+        import gymnasium
+
+        self.metadata = {"render_modes": list(modes)}
+        self.render_mode, self.size = render_mode, (height, width)
+        self.dict_observations, self.frozen, self.frame_shows_steps = dict_observations, frozen, frame_shows_steps
+        self.action_space = gymnasium.spaces.Box(-1.0, 1.0, (2,), np.float32)
+        self.position, self.steps = np.zeros(2), 0
+        if not samples_goals:
+            self._sample_goal = None
+
+    def _observation(self):
+        if not self.dict_observations:
+            return self.position.copy()
+        return {"observation": self.position.copy(), "achieved_goal": self.position.copy(),
+                "desired_goal": np.zeros(2)}
+
+    def reset(self, seed=None):
+        self.position, self.steps = np.zeros(2), 0
+        return self._observation(), {}
+
+    def step(self, action):
+        self.position = np.clip(self.position + 0.1 * np.asarray(action), -1, 1)
+        self.steps += 1
+        return self._observation(), 0.0, False, False, {}
+
+    def _sample_goal(self):
+        return self.np_random.uniform(-1, 1, 2)
+
+    def _get_obs(self):
+        return self._observation()
+
+    def render(self):
+        frame = np.zeros((*self.size, 3), np.uint8)
+        if self.frame_shows_steps:  # a camera that sees a clock, not the dot
+            frame[0, self.steps % self.size[1]] = 255
+        elif not self.frozen:
+            row, col = ((self.position + 1) / 2 * (np.array(self.size) - 1)).astype(int)
+            frame[row, col] = 255
+        return frame
+
+    def close(self):
+        pass
+
+
+def test_envs_the_adapter_cannot_train_on_are_refused_at_construction_naming_what_is_missing():
+    from envs_mjx.host.gymnasium_env import GymnasiumGoalEnv
+
+    def make(**options):
+        return lambda **kwargs: FakeGoalEnv(**kwargs, **options)
+
+    fake = GymnasiumGoalEnv("Fake-v0", make_env=make())  # the fake itself is fine: not MuJoCo, not settable
+    assert fake.render_path == "env.render()" and fake.get_state is None and fake.goal_set == "reached"
+    assert _distinct(fake.goals(4, seed=0)[1]) == 4
+    with pytest.raises(ValueError, match=r"^Reacher-v5: observations are ndarray, need a dict with 'observation', "
+                                         r"'achieved_goal', 'desired_goal'"):
+        GymnasiumGoalEnv("Reacher-v5")  # a real MuJoCo env without goals in its observations
+    with pytest.raises(ValueError, match=r"^Fake-v0: no rgb_array rendering \(metadata render_modes \['human'\]\)"):
+        GymnasiumGoalEnv("Fake-v0", make_env=make(modes=("human",)))
+    with pytest.raises(ValueError, match=r"^Fake-v0: frames are \(32, 32, 3\) uint8, need \(48, 48, 3\)"):
+        GymnasiumGoalEnv("Fake-v0", make_env=lambda **kwargs: FakeGoalEnv(**{**kwargs, "width": 32, "height": 32}))
+    with pytest.raises(ValueError, match=r"^Fake-v0: the frames did not change over 10 random steps while its "
+                                         r"observation did: the camera does not show what moves"):
+        GymnasiumGoalEnv("Fake-v0", make_env=make(frozen=True))
+    # A real one: FetchReach with a camera that looks up into the empty sky.
+    sky = {"distance": 0.3, "elevation": 80.0, "azimuth": 180.0, "lookat": np.array([1.3, 0.75, 2.0])}
+    with pytest.raises(ValueError, match="FetchReach-v4: the frames did not change over 10 random steps while"):
+        GymnasiumGoalEnv("FetchReach-v4", camera=sky)
+    with pytest.raises(ValueError, match=r"^Fake-v0: goal_set='placed' samples goals with the env's _sample_goal"):
+        GymnasiumGoalEnv("Fake-v0", make_env=make(samples_goals=False), goal_set="placed",
+                         place_goal=lambda env, goal: None)
+    def place(env, goal):
+        env.position = np.asarray(goal)
+
+    clock = GymnasiumGoalEnv("Fake-v0", make_env=make(frame_shows_steps=True), place_goal=place)
+    assert clock.goal_set == "placed"
+    with pytest.raises(ValueError, match=r"^Fake-v0: the 4 placed goal images are all alike \(their achieved_goals "
+                                         r"are not\): the camera does not show where the goals differ"):
+        clock.goals(4, seed=0)
+    with pytest.raises(ValueError, match=r"goal_set='all': one of reached, placed"):
+        GymnasiumGoalEnv("Fake-v0", make_env=make(), goal_set="all")
+
+
+@pytest.mark.slow
+def test_metaworld_door_open_runs_on_this_mujoco_and_its_scripted_goals_open_the_door():
+    """Meta-World 3.1.2 installed with --no-deps beside MuJoCo 3.17 (docs/external_envs.md);
+    skipped where it is not installed (it is no dependency of the project)."""
+    pytest.importorskip("metaworld")
+    from envs_mjx.host.metaworld_env import metaworld_goal_env
+
+    env = metaworld_goal_env("door-open-v3", goal_episodes=2, goal_steps=100)
+    assert env.action_size == 4 and env.sim_state_size == 3 and env.render_path == "env.render()"
+    assert "goal" in env.hidden_sites and env.goal_set == "reached"
+    start = env.reset()
+    saved = env.get_state()
+    moved = [env.step(np.array([0.5, -0.5, 0.0, 1.0])) for _ in range(5)][-1]
+    assert not np.array_equal(moved.frame, start.frame)
+    env.set_state(saved)
+    again = [env.step(np.array([0.5, -0.5, 0.0, 1.0])) for _ in range(5)][-1]
+    np.testing.assert_array_equal(moved.frame, again.frame)
+    states, frames = env.goals(8, seed=0)
+    assert _distinct(frames) == 8
+    # The handle's x: shut at 0.25 m, the task's target at -0.25 m; the scripted episodes open
+    # the door most of the way (measured -0.28 m at step 100).
+    assert states[:, 0].max() > 0.2 and states[:, 0].min() < -0.1, states
+    assert "SawyerDoorOpenV3Policy" in env.last_goals["policy"]
+    env.close()
+
+
+def test_goal_set_options_belong_to_gymnasium_and_a_missing_metaworld_says_how_to_install_it(tmp_path, capsys,
+                                                                                           monkeypatch):
+    import sys
+
+    from experiments import external
+
+    with pytest.raises(SystemExit):
+        external.main(["--env", "mujoco-door", "--goal-set", "reached", "--out", str(tmp_path / "a")])
+    assert "--goal-set and --goal-policy are options of --env gymnasium" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        external.main(["--env", "gymnasium", "--goal-policy", "nocolon", "--out", str(tmp_path / "b")])
+    assert "--goal-policy nocolon: need MODULE:FUNCTION, for --goal-set reached" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="--goal-policy tests.test_host_envs:missing: cannot load 'missing'"):
+        external.load_object("tests.test_host_envs:missing", "--goal-policy")
+    monkeypatch.setitem(sys.modules, "metaworld", None)  # as where it is not installed
+    with pytest.raises(SystemExit):
+        external.main(["--env", "metaworld", "--out", str(tmp_path / "c")])
+    assert "--env metaworld needs Meta-World: pip install --no-deps metaworld==3.1.2" in capsys.readouterr().err
+
+
+def scripted_right(observation, rng):
+    """A --goal-policy: always right, a little noise up and down."""
+    return np.array([rng.uniform(-0.1, 0.1), 1.0])
+
+
+def test_a_scripted_goal_policy_decides_the_reached_goals_and_is_recorded():
+    from envs_mjx.host.gymnasium_env import GymnasiumGoalEnv
+
+    env = GymnasiumGoalEnv("Fake-v0", make_env=lambda **kwargs: FakeGoalEnv(**kwargs), goal_policy=scripted_right,
+                           goal_episodes=2, goal_steps=10)
+    states, _ = env.goals(5, seed=0)
+    assert np.all(states[:, 1] >= 0) and states[:, 1].max() == pytest.approx(1.0)  # only to the right
+    assert env.last_goals["policy"] == "scripted_right" and env.last_goals["candidates"] == 22
+    env.goal_policy = lambda observation, rng: np.zeros(3)
+    with pytest.raises(ValueError, match=r"goal_policy returned an action of shape \(3,\), need \(2,\)"):
+        env.goals(5, seed=0)
