@@ -84,7 +84,10 @@ def test_every_figure_is_written_from_the_rows_a_run_produces(tmp_path_factory, 
         with open(os.path.join(folder, name), "rb") as f:
             assert f.read(8) == PNG, name
     # summary.json's numbers come from the last evaluated chunk and the first one
-    task = types.SimpleNamespace(name="door", headline_metric=run["headline"], learner_config=None, sac_config=None,
+    task = types.SimpleNamespace(name="door", headline_metric=run["headline"],
+                                 learner_config=types.SimpleNamespace(vae_matmul_precision=None,
+                                                                      refresh_matmul_precision=None),
+                                 sac_config=types.SimpleNamespace(network_precision=None),
                                  model=types.SimpleNamespace(name="m"), protocol=None,
                                  env=types.SimpleNamespace(config=None), notes={})
     args = types.SimpleNamespace(preset="quick")

@@ -162,14 +162,14 @@ def test_add_step_rejects_wrong_frames():
 
 
 def test_memory_report():
-    per_slot = 48 * 48 * 3 + 4 * ACTION_DIM + 4 * LATENT_DIM + 4 + 4 + 1 + 1
+    per_slot = 48 * 48 * 3 + 4 * ACTION_DIM + 4 * LATENT_DIM + 4 * LATENT_DIM + 4 + 4 + 1 + 1  # latents, log-vars
     per_episode = 48 * 48 * 3 + 4 * LATENT_DIM  # goal observation and latent
     expected = NUM_ENVS * ROWS * per_slot + NUM_ENVS * (ROWS + 2) * per_episode + NUM_ENVS * (4 + 4) + 4
     assert replay_memory_bytes(CONFIG) == expected
     assert replay_memory_bytes(init_replay_buffer(CONFIG)) == expected
     # The Pusher paper layout: 10 envs, episodes of 51 frames -> 10,000 // 51 + 2 = 198 goal slots per env.
     paper = ReplayConfig(capacity=100_000, num_envs=10, action_dim=2, latent_dim=4, min_episode_frames=51)
-    assert replay_memory_bytes(paper) == (100_000 * (6912 + 8 + 16 + 10) + 10 * 198 * (6912 + 16)
+    assert replay_memory_bytes(paper) == (100_000 * (6912 + 8 + 16 + 16 + 10) + 10 * 198 * (6912 + 16)
                                           + 10 * 8 + 4)
 
 
