@@ -22,7 +22,7 @@ the hand is servoed). Contact pairs: hand-panel, hook-{panel, bar, standoffs}.
 from __future__ import annotations
 
 import dataclasses
-from typing import Mapping
+from collections.abc import Mapping
 
 import jax
 import jax.numpy as jnp

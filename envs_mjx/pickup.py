@@ -25,7 +25,7 @@ are gravity-compensated (gravcomp). Contact pairs: finger-cube (x2), cube-table.
 from __future__ import annotations
 
 import dataclasses
-from typing import Mapping
+from collections.abc import Mapping
 
 import jax
 import jax.numpy as jnp

@@ -17,7 +17,7 @@ hand-puck contact pair exists; gravity is off (nothing here moves vertically).
 from __future__ import annotations
 
 import dataclasses
-from typing import Mapping
+from collections.abc import Mapping
 
 import jax
 import jax.numpy as jnp

@@ -30,7 +30,8 @@ Precision: float32, and no matmuls, so TF32 on GPUs does not touch the geometry.
 """
 
 import dataclasses
-from typing import Any, Callable, NamedTuple, Sequence
+from collections.abc import Callable, Sequence
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp

@@ -22,7 +22,6 @@ import argparse
 import csv
 import dataclasses
 import json
-import math
 import os
 import time
 
@@ -98,7 +97,7 @@ def build_config(args) -> oracle.OracleConfig:
 
 
 def run(args) -> dict:
-    from experiments.runner.run_folder import StopSignals, Stopped
+    from experiments.runner.run_folder import Stopped, StopSignals
 
     with StopSignals(report=lambda line: print(f"[pointmass_oracle] {line}", flush=True)) as stop:
         stop.at_once(lambda name: f"stopped by {name} while compiling; nothing was written")

@@ -9,7 +9,8 @@ value is refused when the config is built, before anything compiles.
 from __future__ import annotations
 
 import math
-from typing import Any, Iterable
+from collections.abc import Iterable
+from typing import Any
 
 
 def _is_int(value) -> bool:

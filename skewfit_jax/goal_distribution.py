@@ -23,12 +23,12 @@ the grid of runs with leading [A, S] axes (`skewfit_jax.learner`).
 
 from __future__ import annotations
 
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-
 from flax import struct
 
 from skewfit_jax import replay as replay_lib
@@ -48,7 +48,7 @@ class SkewCache:
     ready: jax.Array
 
     @classmethod
-    def empty(cls, num_slots: int) -> "SkewCache":
+    def empty(cls, num_slots: int) -> SkewCache:
         return cls(cdf=jnp.zeros((num_slots,), jnp.float32), ready=jnp.zeros((), bool))
 RunState = Any  # skewfit_jax.learner.RunState
 Clock = Any  # skewfit_jax.learner.Clock

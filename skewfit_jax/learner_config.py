@@ -125,7 +125,7 @@ def release_schedule(task: str) -> VAESchedule:
     raise ValueError(f"task={task!r} must be one of ('door', 'pickup', 'pusher')")
 
 
-def overlap_evaluation_misfit(config: "LearnerConfig") -> str | None:
+def overlap_evaluation_misfit(config: LearnerConfig) -> str | None:
     """Why the evaluation cannot run inside the next chunk's rollout (`overlap_evaluation`)
     under config's other settings, or None when it can."""
     if config.eval_on_exploration_envs:
@@ -141,7 +141,7 @@ def overlap_evaluation_misfit(config: "LearnerConfig") -> str | None:
     return None
 
 
-def overlap_evaluation_fits(config: "LearnerConfig") -> bool:
+def overlap_evaluation_fits(config: LearnerConfig) -> bool:
     return overlap_evaluation_misfit(config) is None
 
 

@@ -38,12 +38,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
+from typing import NamedTuple
 
 import flax.struct
 import jax
 import jax.numpy as jnp
-
-from typing import Callable, NamedTuple
 
 from skewfit_jax import skew, vae_mlp
 from skewfit_jax._validate import check_bool, check_choice, check_float, check_int

@@ -128,7 +128,7 @@ class CompileLog:
             name = str(kwargs.get("fun_name", "?"))
             self.events.append((COMPILE_EVENTS[event], name.removeprefix("jit(").removesuffix(")"), duration))
 
-    def __enter__(self) -> "CompileLog":
+    def __enter__(self) -> CompileLog:
         jax.monitoring.register_event_duration_secs_listener(self._listen)
         return self
 

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import flax.linen as nn
 import jax
@@ -25,7 +25,6 @@ import optax
 
 from skewfit_jax import distributions, skew
 from skewfit_jax._validate import check_float, check_int, check_sizes
-
 
 # Posterior log-variance range: numerical safety only (std 2.5e-3 .. 20 in standardised units).
 POSTERIOR_LOG_VAR_MIN = -12.0

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from skewfit_jax.baselines import count_bonus, diverse_goals, discern_reward, goal_gan, icm
 from tree_compare import assert_trees_equal
+
+from skewfit_jax.baselines import count_bonus, discern_reward, diverse_goals, goal_gan, icm
 
 LATENT_DIM = 16
 
@@ -267,8 +267,9 @@ def test_the_methods_state_trains_in_the_learner_and_resumes_bit_for_bit(tmp_pat
     """Three chunks straight against one, a checkpoint and two more: the same carry and rows
     bit for bit; the methods' state moved (the goal buffer filled, the embedding, ICM and the
     GAN trained, label rounds drew new goal sets), and their metrics are in the rows."""
-    from skewfit_jax import checkpoint
     from tree_compare import assert_trees_equal
+
+    from skewfit_jax import checkpoint
 
     trainer = _pointmass_trainer(**changes)
     start = trainer.init(jax.random.PRNGKey(0), 1)

@@ -69,7 +69,7 @@ def make_rollout(env: base.GoalEnv, scripted, num_steps: int):
     return jax.jit(rollout, compiler_options={"xla_backend_optimization_level": "0"})
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def task_run(name: str):
     """Runs the task's rollout three times: keys A, keys A again, keys B."""
     task = TASKS[name]
@@ -86,7 +86,7 @@ def task_run(name: str):
     return env, run_a, run_a_again, run_b
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def eval_goals(name: str, num_goals: int = 8):
     task = TASKS[name]
     env = task.make_env()
@@ -418,7 +418,7 @@ def test_door_arm_changes_the_images_and_not_the_physics():
         moved[:, axis] = np.clip(moved[:, axis] + 0.02, door.HAND_LOW[axis], door.HAND_HIGH[axis])
         changed = {}
         for name, env in (("plain", plain), ("arm", with_arm)):
-            frames = jax.jit(jax.vmap(lambda q: env.render(env.data_from_configuration(q, q[:3]))))
+            frames = jax.jit(jax.vmap(lambda q, env=env: env.render(env.data_from_configuration(q, q[:3]))))
             difference = np.abs(np.asarray(frames(jnp.asarray(moved)), int) - np.asarray(frames(jnp.asarray(qpos)), int))
             changed[name] = (difference.sum(-1) > 30).sum(axis=(1, 2)).mean()
         assert changed["arm"] > 1.3 * changed["plain"], (axis, changed)

@@ -7,10 +7,10 @@ import os
 
 import jax.numpy as jnp
 import pytest
+from tree_compare import assert_rows_close
 
 from experiments.runner import host_loop
 from skewfit_jax import checkpoint
-from tree_compare import assert_rows_close
 
 
 def test_a_fresh_run_into_a_dir_with_checkpoints_stops_before_any_work(tmp_path):

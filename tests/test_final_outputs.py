@@ -94,7 +94,7 @@ def test_every_figure_is_written_from_the_rows_a_run_produces(tmp_path_factory, 
     trainer = types.SimpleNamespace(spec=types.SimpleNamespace(devices=None))
     summary = records.make_summary(task, args, run["rows"], alphas, seeds, 1.0, 1.0, {}, 0, trainer)
     last = max(row["chunk"] for row in run["rows"] if row["evaluated"])
-    for a, alpha in enumerate(alphas):
+    for alpha in alphas:
         values = [row[run["headline"]] for row in run["rows"] if row["chunk"] == last and row["alpha"] == alpha]
         assert summary["final_headline"][f"{alpha:g}"]["mean"] == pytest.approx(np.mean(values))
 

@@ -42,7 +42,7 @@ image_log_density = jax.jit(VAE.image_log_density, static_argnums=3, static_argn
 posterior_log_density = jax.jit(VAE.posterior_log_density, static_argnums=6)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def spec_with(chunk_size: int) -> LearnerSpec:
     config = lc.LearnerConfig(
         num_envs=NUM_ENVS, episode_length=3, episodes_per_iteration=1, replay_capacity=NUM_ENVS * ROWS,
@@ -65,7 +65,7 @@ def one_run(key, alpha, spec: LearnerSpec) -> RunState:
                     replay=buffer, skew=SkewCache.empty(buffer.frames.shape[0] * NUM_ENVS), model=model, sac=None)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def grid(spec: LearnerSpec) -> RunState:
     """[A, S] runs, each with its own frames, VAE and key (one compiled program)."""
     keys = jax.random.split(jax.random.PRNGKey(0), len(ALPHAS) * NUM_SEEDS).reshape(len(ALPHAS), NUM_SEEDS, -1)
@@ -73,14 +73,14 @@ def grid(spec: LearnerSpec) -> RunState:
     return jax.jit(jax.vmap(jax.vmap(lambda key, alpha: one_run(key, alpha, spec))))(keys, alphas)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def refreshed(chunk_size: int) -> RunState:
     """The grid after the latent refresh in chunks of chunk_size (each compiled once)."""
     spec = spec_with(chunk_size)
     return jax.jit(jax.vmap(jax.vmap(lambda run: refresh_run_latents(spec, run))))(grid(spec))
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def density_pass(chunk_size: int):
     """runs -> log p̂ [A' = 1, S, N] in chunks of chunk_size (jitted once)."""
     spec = spec_with(chunk_size)
@@ -158,7 +158,7 @@ def spec_changed(model_changes: dict | None = None, **config_changes) -> Learner
     return spec._replace(config=dataclasses.replace(spec.config, **config_changes), model=model)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def trained(unroll: int = 1, flat: bool = False, num_batches: int = 4):
     """The first run after `num_batches` batches of `train_vae` (and its refresh), with
     vae_loop_unroll=unroll and Adam over a flat vector or not; and its metrics."""

@@ -128,7 +128,8 @@ def test_a_driver_that_breaks_its_declared_shapes_is_refused_naming_the_field():
     env = HostGoalEnv(lambda: CounterDriver(frame_shape=(4, 4, 3)), episode_length=5, goal_pool_size=4)
     env.prototype.observation_shape = (5, 5, 3)  # the driver now lies about its frames
     env.observation_shape = (5, 5, 3)
-    with pytest.raises(Exception):
+    # the driver's ValueError reaches the caller as jaxlib's runtime error; env.failure names it
+    with pytest.raises(Exception):  # noqa: B017
         jax.block_until_ready(jax.jit(env.reset)(jax.random.PRNGKey(0)))
     assert "Observation.frame is (4, 4, 3) uint8, declared (5, 5, 3)" in env.failure
 

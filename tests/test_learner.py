@@ -16,12 +16,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from tree_compare import assert_trees_close, assert_trees_equal
 
 from envs_mjx.pointmass_env import PointMassEnv
 from skewfit_jax import checkpoint, learner, observation_models, replay, skew
 from skewfit_jax import learner_config as lc
 from skewfit_jax.sac import SACConfig
-from tree_compare import assert_trees_close, assert_trees_equal
 
 ALPHAS = [-1.0, 0.0]
 NUM_SEEDS = 2
@@ -353,7 +353,7 @@ def test_the_evaluation_inside_the_next_rollout_equals_the_evaluation_on_its_own
     assert len(got) == 5 and all(outputs.evaluated for outputs in got)
 
     why = "the evaluation inside the rollout and on its own are two programs"
-    for chunk, (a, b) in enumerate(zip(got, expected)):
+    for a, b in zip(got, expected):
         assert_trees_close((a.iteration_metrics, a.phase_flags, a.snapshot, a.clock),
                            (b.iteration_metrics, b.phase_flags, b.snapshot, b.clock), rtol=1e-5, atol=1e-6, why=why)
         assert_trees_close(a.evaluation, b.evaluation, rtol=1e-5, atol=1e-6, why=why)
@@ -433,7 +433,7 @@ def test_image_pusher_smoke(tmp_path):
     # Right after a refresh (every iteration here ends with one) every stored goal latent is
     # the current encoder's mean of that goal's image, and so is every frame's latent.
     for a in range(2):
-        run = jax.tree.map(lambda leaf: leaf[a, 0], carry.runs)
+        run = jax.tree.map(lambda leaf, a=a: leaf[a, 0], carry.runs)
         goal_images = run.replay.goal_observations.reshape((-1, 48, 48, 3))
         np.testing.assert_allclose(np.asarray(model.encode(run.model, goal_images)),
                                    np.asarray(run.replay.goal_latents).reshape(goal_images.shape[0], -1),

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from experiments import pointmass_oracle
-from skewfit_jax import oracle, vae_mlp
+from skewfit_jax import oracle
 
 SMALL = dict(num_states=1000, buffer_capacity=10_000, epochs_per_iteration=100, batch_size=250)
 

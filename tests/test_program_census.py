@@ -118,7 +118,7 @@ def test_the_loop_body_of_a_named_step_is_found_and_its_kernels_counted():
     unrolling by 2 puts two steps in it: twice the step's kernels, the loop counter once."""
     bodies = {}
     for unroll in (1, 2):
-        text = jax.jit(lambda x: sequential_updates(x, unroll)).lower(jnp.ones((4, 4))).compile().as_text()
+        text = jax.jit(lambda x, unroll=unroll: sequential_updates(x, unroll)).lower(jnp.ones((4, 4))).compile().as_text()
         bodies[unroll] = program_census.loop_body_kernels(text)
         assert bodies[unroll]["vae_step"] is None  # no such scope in this program
         assert bodies[unroll]["sac_update"]["bodies_found"] == 1

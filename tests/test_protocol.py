@@ -71,7 +71,7 @@ def test_density_dtype_reaches_the_model_density_pass():
         model, _, recorded = presets.image_model(door.SETTINGS, args, protocol.resolve(args), density)
         assert recorded == {**density, "density_dtype": expected}  # what summary.json's notes record
         state = model.init(jax.random.PRNGKey(0))
-        assert dot_dtypes(lambda s, x: model.log_density(s, x, jax.random.PRNGKey(1)), state, images) == {expected}
+        assert dot_dtypes(lambda s, x, model=model: model.log_density(s, x, jax.random.PRNGKey(1)), state, images) == {expected}
         assert dot_dtypes(model.encode, state, images) == {"float32"}
     with pytest.raises(SystemExit):
         parse("--density-dtype", "float16")

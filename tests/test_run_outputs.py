@@ -7,10 +7,10 @@ import os
 import imageio.v2 as imageio
 import numpy as np
 import pytest
+from tree_compare import assert_rows_close
 
 from experiments import evaluate
 from experiments.runner import host_loop, tensorboard_log, videos
-from tree_compare import assert_rows_close
 
 
 def _frames(runs=(1, 2), episodes=2, steps=5, size=8):
@@ -164,7 +164,7 @@ def test_an_export_loads_back_bit_identical_and_acts_identically(tmp_path):
     act = jax.jit(lambda params: policy_action(params, z, z[::-1], None, True, trainer.sac_config))
     for a in range(2):
         for s in range(2):
-            pick = lambda tree: jax.tree.map(lambda leaf: leaf[a, s], tree)  # noqa: E731
+            pick = lambda tree, a=a, s=s: jax.tree.map(lambda leaf: leaf[a, s], tree)  # noqa: E731
             np.testing.assert_array_equal(np.asarray(act(pick(snapshots.policy_params))),
                                           np.asarray(act(pick(loaded.policy_params))))
     with pytest.raises(SystemExit, match="no export after chunk 5 .* available: 4"):

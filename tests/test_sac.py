@@ -400,7 +400,7 @@ def test_vmap_over_seeds_matches_separate_runs():
     vmapped_states, vmapped_metrics = jax.jit(jax.vmap(sac_update))(states, batches, rngs)
     assert not np.allclose(vmapped_metrics["q_loss"][0], vmapped_metrics["q_loss"][1])
     for i in range(2):
-        pick = lambda tree: jax.tree.map(lambda x: x[i], tree)
+        pick = lambda tree, i=i: jax.tree.map(lambda x: x[i], tree)  # noqa: E731
         single_state, single_metrics = update(pick(states), pick(batches), rngs[i])
         leaves_close(pick(vmapped_states), single_state, rtol=1e-5, atol=1e-6)
         leaves_close(pick(vmapped_metrics), single_metrics, rtol=1e-5, atol=1e-6)
@@ -414,7 +414,7 @@ def test_block_equals_sequential_updates_and_averages_metrics():
     sequential = state
     metrics_per_update = []
     for i, rng in enumerate(jax.random.split(jax.random.key(2), num_updates)):
-        sequential, metrics = update(sequential, jax.tree.map(lambda x: x[i], batches), rng)
+        sequential, metrics = update(sequential, jax.tree.map(lambda x, i=i: x[i], batches), rng)
         metrics_per_update.append(metrics)
     assert int(block_state.num_updates) == num_updates
     leaves_close(block_state, sequential, rtol=1e-5, atol=1e-6)

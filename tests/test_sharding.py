@@ -8,9 +8,9 @@ import sys
 import textwrap
 
 import pytest
+from tree_compare import assert_rows_close
 
 from skewfit_jax import sharding
-from tree_compare import assert_rows_close
 
 
 @pytest.mark.parametrize("alphas, seeds, devices, grid", [

@@ -1,9 +1,9 @@
 """experiments.diagnostics.solver_check: the setting parser, its refusals, and a tiny run's report."""
 
 import argparse
-import re
 import json
 import os
+import re
 
 import pytest
 

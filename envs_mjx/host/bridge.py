@@ -33,7 +33,7 @@ import atexit
 import concurrent.futures
 import dataclasses
 import threading
-from typing import Callable
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp

@@ -23,7 +23,7 @@ the previous step's action to this one's).
 from __future__ import annotations
 
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 

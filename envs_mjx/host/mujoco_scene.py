@@ -24,14 +24,22 @@ from __future__ import annotations
 
 import os
 
+import mujoco
 import numpy as np
 
-from envs_mjx.door import (ANGLE_RANGE, HAND_HIGH, HAND_LOW, HAND_START, SUCCESS_THRESHOLD, DoorConfig, DoorEnv,
-                           door_xml, make_eval_goal_set)
+from envs_mjx.door import (
+    ANGLE_RANGE,
+    HAND_HIGH,
+    HAND_LOW,
+    HAND_START,
+    SUCCESS_THRESHOLD,
+    DoorConfig,
+    DoorEnv,
+    door_xml,
+    make_eval_goal_set,
+)
 from envs_mjx.host.interface import Observation
 from envs_mjx.render import Camera
-
-import mujoco
 
 STATE_SPEC = mujoco.mjtState.mjSTATE_FULLPHYSICS | mujoco.mjtState.mjSTATE_WARMSTART | mujoco.mjtState.mjSTATE_CTRL
 CAMERA_NAME = "skewfit_camera"
@@ -77,8 +85,10 @@ class MuJoCoDoor:
     control_period_s = None
     observation_dtype = np.uint8
 
-    def __init__(self, config: DoorConfig = DoorConfig(), render: bool = True):
-        """render=False: no renderer (frames are zeros): the physics alone, without OpenGL."""
+    def __init__(self, config: DoorConfig | None = None, render: bool = True):
+        """render=False: no renderer (frames are zeros): the physics alone, without OpenGL.
+        config: the MJX Door's (default DoorConfig())."""
+        config = DoorConfig() if config is None else config
         if not isinstance(config, DoorConfig):
             raise ValueError(f"config={config!r}: need a DoorConfig")
         self.config = config

@@ -36,7 +36,7 @@ class SimulatedDoorRobot:
     control_period_s = None  # FixedRateLoop sets the rate
     observation_dtype = np.uint8
 
-    def __init__(self, config: DoorConfig = DoorConfig(), latency_s: float = 0.0, slow_steps: tuple[int, ...] = (),
+    def __init__(self, config: DoorConfig | None = None, latency_s: float = 0.0, slow_steps: tuple[int, ...] = (),
                  slow_step_s: float = 0.25, drop_frames_at: tuple[int, ...] = (), fault_at_step: int | None = None,
                  fault_file: str | None = None):
         for name, value in (("latency_s", latency_s), ("slow_step_s", slow_step_s)):

@@ -113,7 +113,7 @@ def run(args) -> dict:
     key, second_key = jax.random.PRNGKey(args.seed + 3), jax.random.PRNGKey(args.seed + 4)
     results = {}
     for estimator in ("logmeanexp", "mean_log_weight"):
-        passes = {dtype: jax.jit(lambda p, x, k, dtype=dtype: vae.image_log_density(
+        passes = {dtype: jax.jit(lambda p, x, k, dtype=dtype, estimator=estimator: vae.image_log_density(
             p, x, k, num_latent_samples=args.latent_samples, estimator=estimator, compute_dtype=dtype))
             for dtype in vae_conv.DENSITY_DTYPES}
         float32 = np.asarray(passes["float32"](params, images, key))

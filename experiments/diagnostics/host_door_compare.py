@@ -51,7 +51,7 @@ def main(argv=None) -> dict:
     state, observation = jax.jit(mjx_env.reset)(jax.random.PRNGKey(0)), c_door.reset()
     episodes = []
     for g in range(args.goals):
-        goal = jax.tree.map(lambda leaf: leaf[g], goals)
+        goal = jax.tree.map(lambda leaf, g=g: leaf[g], goals)
         state, observation = begin(state, goal), c_door.begin_episode()
         for _ in range(mjx_env.config.episode_length):
             state = step(state, act(state.sim_state, goal.sim_state))

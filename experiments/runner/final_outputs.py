@@ -22,7 +22,7 @@ a finished run writes every output again from its final checkpoint and newest ex
 from __future__ import annotations
 
 import os
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 

@@ -36,19 +36,26 @@ import argparse
 import json
 import os
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import jax
 import numpy as np
 
 from experiments.runner import final_outputs, plots, policy_export, videos
 from experiments.runner.records import check_finite, chunk_rows, format_evaluation, make_summary
-from experiments.runner.run_folder import (RunLock, StopSignals, Stopped, append_rows, read_rows, signal_name,
-                                           write_json, write_rows)
+from experiments.runner.run_folder import (
+    RunLock,
+    Stopped,
+    StopSignals,
+    append_rows,
+    read_rows,
+    signal_name,
+    write_json,
+    write_rows,
+)
 from experiments.runner.task import Task, checkpoint_every_of, overlap_evaluation_refusal
 from skewfit_jax import checkpoint, learner, replay, runtime
 from skewfit_jax.observation_models import ObservationModel
-
 
 DEFAULT_CHECKPOINT_MINUTES = 10.0  # paper presets: a checkpoint every 10 minutes of training
 DEFAULT_VIDEO_EVERY = {"quick": 1, "paper": 10}  # evaluations between videos

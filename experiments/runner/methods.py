@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-from typing import Callable
+from collections.abc import Callable
 
 METHODS = ("skewfit", "rig", "her", "count", "icm", "discern-g", "discern", "autogoal-gan")  # the --method choices (tests/test_methods.py checks they are all defined)
 

@@ -12,11 +12,9 @@
 from __future__ import annotations
 
 import math
-import os
 import warnings
 
 import numpy as np
-
 
 # One colour per method in every figure (the run's own and `experiments.plot_results`):
 # Skew-Fit blue (darker for a stronger skew), RIG orange, each comparison method its own.

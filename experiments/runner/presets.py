@@ -255,8 +255,8 @@ def build_image_task(name: str, args):
     import jax
 
     from experiments.runner import protocol as protocol_lib
-    from experiments.runner.task import Task, final_goal_set_of, jsonable, override_learner_config
     from experiments.runner.plots import plot_image_goal_samples, plot_state_goal_samples
+    from experiments.runner.task import Task, final_goal_set_of, jsonable, override_learner_config
     from skewfit_jax.eval_goals import make_eval_goal_set
 
     settings = IMAGE_TASKS[name]

@@ -47,7 +47,7 @@ class RunLock:
         self.path = path
 
     @classmethod
-    def acquire(cls, folder: str, report=print) -> "RunLock":
+    def acquire(cls, folder: str, report=print) -> RunLock:
         os.makedirs(folder, exist_ok=True)
         path = os.path.join(folder, LOCK_NAME)
         record = {"pid": os.getpid(), "host": socket.gethostname(), "started": time.strftime("%Y-%m-%d %H:%M:%S")}
@@ -258,7 +258,7 @@ class StopSignals:
                 if signum in self.SIGNALS:
                     self._on_signal(signum)
 
-    def __enter__(self) -> "StopSignals":
+    def __enter__(self) -> StopSignals:
         read_fd, write_fd = os.pipe()
         os.set_blocking(write_fd, False)
         self._pipe = (read_fd, write_fd)

@@ -49,17 +49,63 @@ Every name below is importable as `skewfit_jax.learner.<name>`.
 """
 
 from skewfit_jax.goal_distribution import goal_sampling_cdf, relabel_goal_sampler
-from skewfit_jax.learner.carry import (PHASES, ChunkOutputs, Clock, LearnerCarry, LearnerSpec, Metrics, RunState,
-                                       Trainer, TrainOutputs, keeping_layout, named, over_runs, run_mesh_of)
-from skewfit_jax.learner.evaluation import (PolicySnapshot, evaluate_all, evaluate_policy, evaluate_run,
-                                            evaluate_snapshots, evaluation_episode, evaluation_goals,
-                                            inference_model_state, policy_snapshot, run_policy)
-from skewfit_jax.learner.iteration import (EvaluationLanes, incoming_evaluation_lanes, iterate_all, iterate_run,
-                                           refresh_run_latents, rollout, run_episode, sac_phase, train_vae)
-from skewfit_jax.learner.pipeline import (ChunkPipeline, chunk_programs, chunk_runner, init_grid, init_run,
-                                          make_train, phase_alone, summarise_chunk, train_chunk)
-from skewfit_jax.learner.schedule import (advance_clock, batches_due, evaluation_due, phase_flags, traced_once,
-                                          vae_batches_due)
+from skewfit_jax.learner.carry import (
+                                       PHASES,
+                                       ChunkOutputs,
+                                       Clock,
+                                       LearnerCarry,
+                                       LearnerSpec,
+                                       Metrics,
+                                       RunState,
+                                       Trainer,
+                                       TrainOutputs,
+                                       keeping_layout,
+                                       named,
+                                       over_runs,
+                                       run_mesh_of,
+)
+from skewfit_jax.learner.evaluation import (
+                                       PolicySnapshot,
+                                       evaluate_all,
+                                       evaluate_policy,
+                                       evaluate_run,
+                                       evaluate_snapshots,
+                                       evaluation_episode,
+                                       evaluation_goals,
+                                       inference_model_state,
+                                       policy_snapshot,
+                                       run_policy,
+)
+from skewfit_jax.learner.iteration import (
+                                       EvaluationLanes,
+                                       incoming_evaluation_lanes,
+                                       iterate_all,
+                                       iterate_run,
+                                       refresh_run_latents,
+                                       rollout,
+                                       run_episode,
+                                       sac_phase,
+                                       train_vae,
+)
+from skewfit_jax.learner.pipeline import (
+                                       ChunkPipeline,
+                                       chunk_programs,
+                                       chunk_runner,
+                                       init_grid,
+                                       init_run,
+                                       make_train,
+                                       phase_alone,
+                                       summarise_chunk,
+                                       train_chunk,
+)
+from skewfit_jax.learner.schedule import (
+                                       advance_clock,
+                                       batches_due,
+                                       evaluation_due,
+                                       phase_flags,
+                                       traced_once,
+                                       vae_batches_due,
+)
 
 __all__ = [
     # carry.py

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 
 from skewfit_jax import replay as replay_lib
-from skewfit_jax.baselines import count_bonus, diverse_goals, discern_reward, goal_gan, icm
+from skewfit_jax.baselines import count_bonus, discern_reward, diverse_goals, goal_gan, icm
 from skewfit_jax.learner.carry import Clock, LearnerSpec, Metrics, RunState
 from skewfit_jax.learner.schedule import _phase_if, phase_flags
 

@@ -27,7 +27,6 @@ from skewfit_jax.learner.carry import Clock, LearnerCarry, LearnerSpec, Metrics,
 from skewfit_jax.learner.schedule import traced_once
 from skewfit_jax.sac import policy_action
 
-
 # ----------------------------------------------------------------------------- evaluation
 
 

@@ -54,10 +54,16 @@ from skewfit_jax.goal_distribution import exploration_goals, goal_sampling_cdf, 
 from skewfit_jax.learner import baselines
 from skewfit_jax.learner.carry import Clock, LearnerCarry, LearnerSpec, Metrics, RunState, over_runs
 from skewfit_jax.learner.evaluation import _buffer_metrics, evaluation_goals, inference_model_state
-from skewfit_jax.learner.schedule import (_phase_if, _zeros_of, advance_clock, batches_due, evaluation_due,
-                                          phase_flags, traced_once)
+from skewfit_jax.learner.schedule import (
+    _phase_if,
+    _zeros_of,
+    advance_clock,
+    batches_due,
+    evaluation_due,
+    phase_flags,
+    traced_once,
+)
 from skewfit_jax.sac import SACBatch, policy_actions_mixed, sac_update_block
-
 
 # ----------------------------------------------------------------------------- 1. rollout
 

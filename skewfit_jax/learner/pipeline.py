@@ -9,7 +9,7 @@ a finished chunk (`summarise_chunk`).
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
@@ -19,16 +19,28 @@ from envs_mjx.base import Goal
 from skewfit_jax import replay as replay_lib
 from skewfit_jax import sharding, skew
 from skewfit_jax.goal_distribution import SkewCache, skew_refresh
-from skewfit_jax.learner.carry import (PHASES, ChunkOutputs, Clock, LearnerCarry, LearnerSpec, Metrics, RunState,
-                                       Trainer, TrainOutputs, keeping_layout, named, over_runs, run_mesh_of)
 from skewfit_jax.learner import baselines
+from skewfit_jax.learner.carry import (
+    PHASES,
+    ChunkOutputs,
+    Clock,
+    LearnerCarry,
+    LearnerSpec,
+    Metrics,
+    RunState,
+    Trainer,
+    TrainOutputs,
+    keeping_layout,
+    named,
+    over_runs,
+    run_mesh_of,
+)
 from skewfit_jax.learner.evaluation import evaluate_all, evaluate_run, evaluate_snapshots, policy_snapshot, run_policy
 from skewfit_jax.learner.iteration import iterate_all, refresh_run_latents, rollout, sac_phase, train_vae
 from skewfit_jax.learner.schedule import evaluation_due
 from skewfit_jax.learner_config import LearnerConfig
 from skewfit_jax.observation_models import ObservationModel
 from skewfit_jax.sac import SACConfig, init_sac
-
 
 # ----------------------------------------------------------------------------- a chunk
 
@@ -46,7 +58,7 @@ def train_chunk(spec: LearnerSpec, carry: LearnerCarry) -> tuple[LearnerCarry, T
                                incoming_evaluated=evaluation_owed)
 
 
-def chunk_programs(trainer: "Trainer") -> dict[str, Callable]:
+def chunk_programs(trainer: Trainer) -> dict[str, Callable]:
     """The jitted programs a chunk of training runs, by name, in the order `chunk_runner` runs
     them: {"train_chunk": ..., "evaluate": ...} (compile them together, e.g.
     `runtime.compile_programs`)."""

@@ -10,7 +10,7 @@ own trace) and the one trace of an env's step and episode start (`traced_once`).
 from __future__ import annotations
 
 import functools
-from typing import Callable
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
