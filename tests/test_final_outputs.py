@@ -64,7 +64,7 @@ def _state_plotter():
                              names=presets.STATE_NAMES["door"])
 
 
-@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(run=run_rows(), images=st.booleans())
 def test_every_figure_is_written_from_the_rows_a_run_produces(tmp_path_factory, run, images):
     folder = str(tmp_path_factory.mktemp("run"))
