@@ -1,5 +1,5 @@
 """`experiments.diagnostics.bench_learner`'s --xla-command-buffer: XLA_FLAGS set before the
-backend starts, refused after (in a fresh process: this one's backend is running)."""
+backend starts, rejected after (in a fresh process: this one's backend is running)."""
 
 import os
 import subprocess

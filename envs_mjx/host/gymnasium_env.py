@@ -32,7 +32,7 @@ the env is settable: the physics state with the solver's warm start (`mj_getStat
 replayable and --resume exact. Frames come from the renderer found (`mujoco_renderer`), or from
 `env.render()` where none is (`render_path` says which).
 
-Refused at construction, one line naming what is missing: observations that are not the goal
+Rejected at construction, one line naming what is missing: observations that are not the goal
 dict, no rgb_array rendering, frames of another size than `image_size`², frames that do not
 change when the env moves (`FRAME_CHECK_STEPS` random steps), goal_set="placed" without a
 placer. A goal set whose images are all alike is refused when it is made (at construction
