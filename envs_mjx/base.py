@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import abc
 import dataclasses
+import functools
 from collections.abc import Callable, Mapping
 from typing import Any
 
@@ -367,7 +368,7 @@ def make_settled_goal_set(env: GoalEnv, key: jax.Array, group_sizes: tuple[int, 
     order, the first group_sizes[g] candidates that were valid and whose sim_state moved by
     at most `tolerance` (metres / radians) while settling. Each goal is the SETTLED state and
     its rendered image; groups follow each other in order. One compiled program for all
-    groups; deterministic for a fixed key. Raises ValueError when a group falls short.
+    groups and every set of the env (`SETTLE_BATCH` candidates a call); deterministic for a fixed key. Raises ValueError when a group falls short.
     """
     if not group_sizes or any(not isinstance(n, (int, np.integer)) or n < 0 for n in group_sizes) or sum(group_sizes) < 1:
         raise ValueError(f"group_sizes={group_sizes!r}: need ints >= 0 with a positive sum")
@@ -376,18 +377,20 @@ def make_settled_goal_set(env: GoalEnv, key: jax.Array, group_sizes: tuple[int, 
     if not isinstance(oversample, (int, np.integer)) or oversample < 1:
         raise ValueError(f"oversample={oversample!r}: need an int >= 1")
 
-    def settle_one(rng, group):
-        qpos, ctrl, valid = candidate_fn(rng, group)
-        data = env.data_from_configuration(qpos, ctrl)
-        before = env.sim_state_of(data)
-        data = jax.lax.fori_loop(0, settle_steps, lambda _, d: env.physics_step(d, d.ctrl), data)
-        moved = jnp.max(jnp.abs(env.sim_state_of(data) - before))
-        return valid & (moved <= tolerance), env.goal_from_data(data)
-
     groups = np.repeat(np.arange(len(group_sizes), dtype=np.int32), [oversample * n for n in group_sizes])
-    keys = jax.random.split(key, groups.size)
-    passed, goals = jax.jit(jax.vmap(settle_one))(keys, jnp.asarray(groups))
-    passed = np.asarray(passed)
+    keys = np.asarray(jax.random.split(key, groups.size))
+    try:
+        settle = _settle_program(env, candidate_fn, int(settle_steps), float(tolerance))
+    except TypeError:  # an env or candidate function that is not hashable: a program of its own
+        settle = _settle_program.__wrapped__(env, candidate_fn, int(settle_steps), float(tolerance))
+    passed, goals = [], []
+    for first in range(0, groups.size, SETTLE_BATCH):  # one compiled shape for every set size
+        ids = np.minimum(np.arange(first, first + SETTLE_BATCH), groups.size - 1)  # the last batch padded
+        batch_passed, batch_goals = jax.device_get(settle(keys[ids], groups[ids]))
+        passed.append(batch_passed)
+        goals.append(batch_goals)
+    passed = np.concatenate(passed)[:groups.size]
+    goals = jax.tree.map(lambda *parts: np.concatenate(parts)[:groups.size], *goals)
     chosen = []
     for group, size in enumerate(group_sizes):
         kept = np.flatnonzero(passed & (groups == group))
@@ -396,4 +399,22 @@ def make_settled_goal_set(env: GoalEnv, key: jax.Array, group_sizes: tuple[int, 
                              f"settled within tolerance={tolerance}; raise oversample={oversample}")
         chosen.append(kept[:size])
     chosen = np.concatenate(chosen)
-    return jax.tree.map(lambda leaf: leaf[chosen], goals)
+    return jax.tree.map(lambda leaf: jnp.asarray(leaf[chosen]), goals)
+
+
+SETTLE_BATCH = 200  # candidates per call of the settling program (a paper set: 100 goals × oversample 2)
+
+
+@functools.lru_cache(maxsize=16)
+def _settle_program(env: GoalEnv, candidate_fn: GoalCandidateFn, settle_steps: int, tolerance: float) -> Callable:
+    """jit(vmap(settle one candidate)): (keys [n], groups [n]) -> (passed [n], Goal [n]), one
+    program per env, candidate function and settling (both goal sets of a run share it)."""
+    def settle_one(rng, group):
+        qpos, ctrl, valid = candidate_fn(rng, group)
+        data = env.data_from_configuration(qpos, ctrl)
+        before = env.sim_state_of(data)
+        data = jax.lax.fori_loop(0, settle_steps, lambda _, d: env.physics_step(d, d.ctrl), data)
+        moved = jnp.max(jnp.abs(env.sim_state_of(data) - before))
+        return valid & (moved <= tolerance), env.goal_from_data(data)
+
+    return jax.jit(jax.vmap(settle_one))

@@ -220,17 +220,17 @@ class PickupEnv(base.GoalEnv):
         in_air = jax.random.uniform(kind_key) < AIR_GOAL_FRACTION
         return jax.tree.map(lambda a, g: jnp.where(in_air, a, g), air, ground)
 
+    def settle_candidate(self, rng: jax.Array, group) -> tuple[jax.Array, jax.Array, jax.Array]:
+        """(qpos, ctrl, valid) of a goal candidate to settle: group 0 the cube in the air, 1 on the table."""
+        air, ground = self.sample_air_goal(rng), self.sample_ground_goal(rng)
+        return jax.tree.map(lambda a, g: jnp.where(group == 0, a, g), air, ground)
+
     def eval_goal_set(self, rng: jax.Array, num_goals: int) -> base.Goal:
         """Settled, rendered evaluation goals [num_goals], exactly round(75%) in the air,
         in random order (see make_eval_goal_set)."""
         goal_key, order_key = jax.random.split(rng)
         num_air = int(round(AIR_GOAL_FRACTION * num_goals))
-
-        def candidate(key, group):  # group 0: cube in the air, 1: on the table
-            air, ground = self.sample_air_goal(key), self.sample_ground_goal(key)
-            return jax.tree.map(lambda a, g: jnp.where(group == 0, a, g), air, ground)
-
-        goals = base.make_settled_goal_set(self, goal_key, (num_air, num_goals - num_air), candidate)
+        goals = base.make_settled_goal_set(self, goal_key, (num_air, num_goals - num_air), self.settle_candidate)
         order = jax.random.permutation(order_key, num_goals)
         return jax.tree.map(lambda leaf: leaf[order], goals)
 

@@ -148,9 +148,13 @@ class PusherEnv(base.GoalEnv):
         """(qpos, ctrl, valid) of one evaluation-goal candidate (unsettled; see eval_goal_set)."""
         return self.sample_goal_configuration(rng)
 
+    def settle_candidate(self, rng: jax.Array, group) -> tuple[jax.Array, jax.Array, jax.Array]:
+        """(qpos, ctrl, valid) of a goal candidate to settle (one group: `group` is unused)."""
+        return self.sample_goal_configuration(rng)
+
     def eval_goal_set(self, rng: jax.Array, num_goals: int) -> base.Goal:
         """Settled, rendered evaluation goals [num_goals] (see make_eval_goal_set)."""
-        return base.make_settled_goal_set(self, rng, (num_goals,), lambda key, group: self.sample_goal_configuration(key))
+        return base.make_settled_goal_set(self, rng, (num_goals,), self.settle_candidate)
 
 
 EVAL_GOAL_SEED = 2020

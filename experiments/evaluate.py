@@ -9,12 +9,11 @@ trained on a GPU evaluates on a CPU) and the task's settings from RUN_DIR/args.j
 - Without --episodes and with --goals eval: repeats that chunk's evaluation of the run
   itself (the same goals, start states and deterministic policy) and compares every
   metric with the run's metrics.jsonl row (`buffer_*` metrics describe the replay buffer,
-  which exports do not hold, and are left out). Evaluations on envs of their own repeat
-  bit for bit on a CPU, also those that ran inside the next chunk's rollout
-  (`--overlap-evaluation`; tested on Door's quick preset); those on the exploration envs
-  (the release's Door protocol) have been seen to agree only to float rounding (1.3e-5 rad
-  on the Door quick preset with `--protocol release`), so the differences are printed.
-- With --episodes N: N episodes per run from fresh envs, towards the first N goals of
+  which exports do not hold, and are left out). The repeat runs the program the run
+  evaluated with (`learner.evaluate`), so on the same backend it repeats bit for bit; the
+  differences are printed either way.
+- With --episodes N: N episodes per run from fresh envs (episode i's reset from
+  fold_in(key of --seed, i)), towards the first N goals of
   the task's evaluation set (cycled; fresh goals of its sampler where the run drew fresh
   ones, as Pusher's release evaluation does) or, with --goals uniform, goals drawn from the
   task's goal space, or with --goals reach, goals only the hand has to reach (the object as
@@ -89,9 +88,8 @@ def parse_args(argv=None) -> tuple[argparse.Namespace, argparse.Namespace]:
     return args, saved
 
 
-# A repeat is another program than the run's evaluation (the evaluation alone, where the run
-# may have evaluated inside the next chunk's rollout; another device): XLA fuses it
-# differently, so a metric may differ in its last float32 places. Within this relative
+# A repeat on another device (a GPU run evaluated on a CPU) is another compiled program: XLA
+# fuses it differently, so a metric may differ in its last float32 places. Within this relative
 # tolerance (plus REPEAT_ATOL for metrics near zero) the repeat agrees with the run.
 REPEAT_RTOL = 1e-5
 REPEAT_ATOL = 1e-6
@@ -155,6 +153,7 @@ def _evaluate_task(args: argparse.Namespace, saved: argparse.Namespace, stop, ta
     from experiments.runner import host_loop, plots, policy_export, videos
     from experiments.runner.run_folder import read_rows
     from experiments.runner.task import jsonable
+    from skewfit_jax import learner, runtime
 
     if args.goals == "grid" and not hasattr(task.env, "goal_grid"):
         raise SystemExit(f"--goals grid: the {saved.task} env has no goal grid (only the point-mass has one)")
@@ -180,9 +179,10 @@ def _evaluate_task(args: argparse.Namespace, saved: argparse.Namespace, stop, ta
                  + (f" ({out} removed)" if created and os.path.exists(out) else ""))
     cell_ids = None
     if args.episodes is None and args.goals != "grid":
-        means, per_episode, frames, goal_images = trainer.evaluate_snapshots(
-            snapshots, np.int32(metadata["evaluation_index"]), args.video)
-        means = {k: np.asarray(v) for k, v in means.items()}
+        episodes = jax.device_get(trainer.evaluate(
+            snapshots, learner.own_evaluation(trainer.spec, int(metadata["evaluation_index"]))))
+        means = {k: np.asarray(v) for k, v in episodes.means.items()}
+        per_episode, frames, goal_images = episodes.metrics, episodes.frames, episodes.goal_observations
         rows = read_rows(os.path.join(args.run_dir, "metrics.jsonl"))
         differences, agrees = compare_with_run(means, rows, chunk, alphas, saved.seeds)
         matches = all(d == 0.0 for d in differences.values())
@@ -194,7 +194,7 @@ def _evaluate_task(args: argparse.Namespace, saved: argparse.Namespace, stop, ta
         comparison = {"identical_to_the_run": matches, "agrees_with_the_run": agrees,
                       "tolerance": {"rtol": REPEAT_RTOL, "atol": REPEAT_ATOL}, "largest_abs_difference": differences}
     else:
-        env_key, goal_key = jax.random.split(jax.random.PRNGKey(args.seed))
+        goal_key = jax.random.fold_in(runtime.raw_key(args.seed), 1)
         if args.goals == "grid":
             goals, cell_ids = task.env.goal_grid(args.grid_cells)
         elif args.goals in ("uniform", "reach"):
@@ -204,9 +204,9 @@ def _evaluate_task(args: argparse.Namespace, saved: argparse.Namespace, stop, ta
             goals = jax.vmap(task.eval_goal_sampler)(jax.random.split(goal_key, args.episodes))
         else:
             goals = index_goal(task.eval_goals, np.arange(args.episodes) % task.eval_goals.image.shape[0])
-        env_keys = jax.random.split(env_key, goals.image.shape[0])
-        per_episode, frames = trainer.run_policy(snapshots, env_keys, goals, args.video)
-        goal_images = np.broadcast_to(np.asarray(goals.image), (len(alphas), saved.seeds) + goals.image.shape)
+        played = learner.play_fresh_episodes(trainer, snapshots, goals, runtime.raw_key(args.seed))
+        frames, goal_images = played.pop("frames"), played.pop("goal_observations")
+        per_episode = played
         means = {k: np.asarray(v).mean(axis=-1) for k, v in per_episode.items()}
         comparison = None
 

@@ -165,11 +165,11 @@ def build_task(args):
                                                                              max_drivers=max_drivers))
     task = presets.build_image_task(TASK_NAME, args)
     if not task.env.settable:  # a robot: its evaluation episodes run on the exploration envs
-        if args.video_every is None:  # a video re-runs evaluation episodes: on a robot, only the final one
+        if args.video_every is None:  # on a robot: a video of the final evaluation only
             args.video_every = 0
         config = task.learner_config
         rounds = -(-config.num_eval_envs // config.num_envs)
-        task.learner_config = dataclasses.replace(config, eval_on_exploration_envs=True, overlap_evaluation=False,
+        task.learner_config = dataclasses.replace(config, eval_on_exploration_envs=True,
                                                   num_eval_envs=rounds * config.num_envs)
     task.notes["external_env"] = {"env": args.env, "settable": task.env.settable,
                                   "control_period_s": task.env.config.control_period_s}

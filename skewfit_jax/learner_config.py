@@ -125,26 +125,6 @@ def release_schedule(task: str) -> VAESchedule:
     raise ValueError(f"task={task!r} must be one of ('door', 'pickup', 'pusher')")
 
 
-def overlap_evaluation_misfit(config: LearnerConfig) -> str | None:
-    """Why the evaluation cannot run inside the next chunk's rollout (`overlap_evaluation`)
-    under config's other settings, or None when it can."""
-    if config.eval_on_exploration_envs:
-        return ("the evaluation runs on the exploration envs (eval_on_exploration_envs=True), so exploration "
-                "continues from its final state and cannot run beside it")
-    if config.iterations_per_evaluation != 1:
-        return (f"iterations_per_evaluation={config.iterations_per_evaluation} must be 1 (only a chunk's first "
-                f"rollout acts with the policy the previous chunk ended with)")
-    if config.num_eval_envs % config.episodes_per_iteration:
-        return (f"num_eval_envs={config.num_eval_envs} must be a multiple of episodes_per_iteration="
-                f"{config.episodes_per_iteration} (the same number of evaluation episodes beside each "
-                f"exploration episode)")
-    return None
-
-
-def overlap_evaluation_fits(config: LearnerConfig) -> bool:
-    return overlap_evaluation_misfit(config) is None
-
-
 @dataclasses.dataclass(frozen=True)
 class LearnerConfig:
     """Static settings of the fused learner. Defaults are the paper's (SPEC §1.2-1.5).
@@ -202,14 +182,6 @@ class LearnerConfig:
     vae_loop_unroll: VAE training batches per iteration of its loop (1: one; u: u batches
       traced one after another in the loop body, so XLA sees and schedules u steps at once);
       must divide vae_schedule.mle_batches and skew_batches (a phase runs a multiple of u).
-    overlap_evaluation: False: each evaluation runs after its chunk, as a program of its own
-      (`Trainer.evaluate`). True: the evaluation of the policy a chunk ends with runs inside
-      the next chunk's rollout, which acts with that same policy: its env steps, encodings
-      and policy calls are batched with the exploration's, num_eval_envs /
-      episodes_per_iteration evaluation episodes beside each exploration episode
-      (`learner.ChunkPipeline`; same results). Needs envs of its own for the evaluation
-      (not eval_on_exploration_envs), one iteration per chunk, and num_eval_envs a multiple
-      of episodes_per_iteration (`overlap_evaluation_fits`).
     """
 
     num_envs: int = 1
@@ -236,7 +208,6 @@ class LearnerConfig:
     vae_matmul_precision: str | None = None
     refresh_matmul_precision: str | None = None
     vae_loop_unroll: int = 1
-    overlap_evaluation: bool = False
     exploration_bonus: str = "none"
     reward: str = "latent_distance"
     count: CountConfig = CountConfig()
@@ -259,9 +230,6 @@ class LearnerConfig:
                               ("rollout_goal_images", ROLLOUT_GOAL_IMAGES)):
             check_choice(owner, name, getattr(self, name), allowed)
         check_bool(owner, "eval_on_exploration_envs", self.eval_on_exploration_envs)
-        check_bool(owner, "overlap_evaluation", self.overlap_evaluation)
-        if self.overlap_evaluation and overlap_evaluation_misfit(self):
-            raise ValueError(f"{owner}.overlap_evaluation=True: {overlap_evaluation_misfit(self)}")
         if self.eval_on_exploration_envs and self.num_eval_envs % self.num_envs:
             raise ValueError(f"{owner}.num_eval_envs={self.num_eval_envs} must be a multiple of num_envs="
                              f"{self.num_envs} with eval_on_exploration_envs (rounds of one episode per env)")
@@ -339,11 +307,6 @@ class LearnerConfig:
     def num_eval_rounds(self) -> int:
         """Evaluation episodes in a row per env (eval_on_exploration_envs), else 1."""
         return self.num_eval_envs // self.num_envs if self.eval_on_exploration_envs else 1
-
-    @property
-    def eval_episodes_per_rollout_episode(self) -> int:
-        """With `overlap_evaluation`: evaluation episodes beside each exploration episode."""
-        return self.num_eval_envs // self.episodes_per_iteration
 
     @property
     def max_epoch_ends_per_iteration(self) -> int:

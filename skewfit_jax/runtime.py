@@ -9,6 +9,7 @@ import os
 import platform
 
 import jax
+import numpy as np
 
 MATMUL_PRECISIONS = ("highest", "high", "default", "float32", "tensorfloat32", "bfloat16")
 
@@ -32,6 +33,15 @@ def configure_jax(matmul_precision: str = "highest", compilation_cache_dir: str 
     jax.config.update("jax_compilation_cache_dir", cache_dir)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     return {"matmul_precision": matmul_precision, "compilation_cache_dir": cache_dir, **environment_record()}
+
+
+def raw_key(seed: int):
+    """The key `jax.random.PRNGKey(seed)` makes (threefry2x32: [0, seed] uint32 for 0 <= seed
+    < 2**32), as host numpy: no program is compiled to make it."""
+
+    if not 0 <= int(seed) < 2**32:
+        raise ValueError(f"seed={seed!r} must be in [0, 2**32)")
+    return np.array([0, int(seed)], np.uint32)
 
 
 def check_matmul_precision(owner: str, name: str, value) -> None:

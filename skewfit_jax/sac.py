@@ -16,7 +16,14 @@ used by RIG / Skew-Fit (rlkit's SACTrainer, "twin SAC"):
 absent: the environments never terminate). All three losses are evaluated at the
 parameters held at the start of the update and the three Adam steps are applied
 together (as in rlkit's SACTrainer, which computes every loss before stepping any
-optimiser); the policy and alpha losses share one sample ã.
+optimiser); the policy and alpha losses share one sample ã. Here the three are one:
+the parameters of the policy, the twin Q and log α are one raveled vector
+(`SACState.params`, segments in `SACLayout`), the update takes one backward pass of
+L_Q + L_π + L_α (`joint_loss`: each loss differentiates only its own segment, the
+others held by stop_gradient, so the gradients are the three separate ones) and one Adam
+step over the vector, each segment at its own learning rate (`learning_rates`); the
+Polyak step is one operation over the raveled target. A block of k updates draws the
+noise of its samples before its loop (`sac_update_block`).
 
 Networks take the observation and the goal as SEPARATE arrays and concatenate them
 internally (policy: concat(obs, goal); Q: concat(obs, goal, action)), so callers
@@ -85,10 +92,6 @@ class SACConfig:
         (acting and training), one of NETWORK_PRECISIONS; None (default): the process's
         (`runtime.configure_jax`, "highest" in the experiments). "tensorfloat32" lets an
         NVIDIA GPU run SAC alone in TF32; a CPU computes float32 whatever it says.
-      flat_optimizer_state: False (default): each Adam state is a pytree like its network's
-        parameters (one small update per leaf); True: `optax.flatten`, each network's
-        gradient raveled into one vector, Adam on it, the update unraveled (fewer, larger
-        kernels per update; the same arithmetic, the same numbers up to float rounding).
       scan_unroll: `unroll` of the `lax.scan` over a block's updates (`sac_update_block`):
         updates traced one after another per loop iteration (1: one; the same numbers).
     """
@@ -106,12 +109,10 @@ class SACConfig:
     log_std_max: float = 2.0
     soft_target_entropy: bool = True
     network_precision: str | None = None
-    flat_optimizer_state: bool = False
     scan_unroll: int = 1
 
     def __post_init__(self):
         owner = "SACConfig"
-        check_bool(owner, "flat_optimizer_state", self.flat_optimizer_state)
         check_int(owner, "scan_unroll", self.scan_unroll)
         check_sizes(owner, "policy_hidden_sizes", self.policy_hidden_sizes)
         check_sizes(owner, "q_hidden_sizes", self.q_hidden_sizes)
@@ -131,26 +132,115 @@ class SACConfig:
 # ------------------------------------------------------------------- state, batch
 
 
+@dataclasses.dataclass(frozen=True)
+class FlatLayout:
+    """Where each leaf of a parameter pytree lies in its raveled vector: `ravel(tree)` ->
+    [size], `unravel(flat [..., size])` -> the tree with leaves [..., *shape] (leading axes
+    kept: a vector of runs [A, S, size] unravels to leaves [A, S, *shape]). Static data."""
+
+    treedef: Any
+    shapes: tuple[tuple[int, ...], ...]
+
+    @classmethod
+    def of(cls, tree) -> FlatLayout:
+        leaves, treedef = jax.tree.flatten(tree)
+        return cls(treedef=treedef, shapes=tuple(tuple(int(d) for d in leaf.shape) for leaf in leaves))
+
+    @property
+    def size(self) -> int:
+        return sum(math.prod(shape) for shape in self.shapes)
+
+    def ravel(self, tree) -> jax.Array:
+        return jnp.concatenate([jnp.ravel(leaf).astype(jnp.float32) for leaf in jax.tree.leaves(tree)])
+
+    def unravel(self, flat: jax.Array):
+        leaves, offset = [], 0
+        for shape in self.shapes:
+            size = math.prod(shape)
+            leaves.append(flat[..., offset:offset + size].reshape(flat.shape[:-1] + shape))
+            offset += size
+        return jax.tree.unflatten(self.treedef, leaves)
+
+
+@dataclasses.dataclass(frozen=True)
+class SACLayout:
+    """The segments of `SACState.params` [P]: the policy's parameters, then the twin Q's,
+    then log α (P = policy.size + q.size + 1). Static data."""
+
+    policy: FlatLayout
+    q: FlatLayout
+
+    @classmethod
+    def of(cls, policy_params, q_params) -> SACLayout:
+        return cls(policy=FlatLayout.of(policy_params), q=FlatLayout.of(q_params))
+
+    @property
+    def size(self) -> int:
+        return self.policy.size + self.q.size + 1
+
+    def ravel(self, policy_params, q_params, log_alpha) -> jax.Array:
+        return jnp.concatenate([self.policy.ravel(policy_params), self.q.ravel(q_params),
+                                jnp.reshape(log_alpha, (1,)).astype(jnp.float32)])
+
+    def policy_segment(self, params: jax.Array) -> jax.Array:
+        return params[..., :self.policy.size]
+
+    def q_segment(self, params: jax.Array) -> jax.Array:
+        return params[..., self.policy.size:self.policy.size + self.q.size]
+
+    def log_alpha_of(self, params: jax.Array) -> jax.Array:
+        return params[..., -1]
+
+    def unravel(self, params: jax.Array):
+        """[..., P] -> (policy params, Q params, log α [...])."""
+        return (self.policy.unravel(self.policy_segment(params)), self.q.unravel(self.q_segment(params)),
+                self.log_alpha_of(params))
+
+
 @struct.dataclass
 class SACState:
-    """Everything SAC updates. Leaves may carry a leading [seeds] axis under vmap.
+    """Everything SAC updates. Leaves may carry leading [seeds] (or [A, S]) axes under vmap.
 
-    policy_params, q_params, target_q_params: flax variable dicts.
-    log_alpha: [] float32, log of the entropy temperature α.
-    policy_opt_state, q_opt_state, alpha_opt_state: Adam states.
+    params: [P] float32, the policy's parameters, the twin Q's and log α raveled into one
+      vector (`layout`: SACLayout), so one Adam step and one backward pass cover all three.
+    target_q: [Q] float32, the target twin Q raveled as params' Q segment.
+    adam: optax ScaleByAdamState over params (count [], mu [P], nu [P]).
     num_updates: [] int32, gradient updates applied so far.
-    config: static SACConfig (part of the tree structure, not a leaf).
+    config: static SACConfig; layout: static SACLayout (part of the tree structure).
+    The flax variable dicts are `policy_params`, `q_params`, `target_q_params` and the
+    temperature `log_alpha` (views of params; `with_params` replaces them).
     """
 
-    policy_params: Params
-    q_params: Params
-    target_q_params: Params
-    log_alpha: jax.Array
-    policy_opt_state: optax.OptState
-    q_opt_state: optax.OptState
-    alpha_opt_state: optax.OptState
+    params: jax.Array
+    target_q: jax.Array
+    adam: optax.OptState
     num_updates: jax.Array
     config: SACConfig = struct.field(pytree_node=False)
+    layout: SACLayout = struct.field(pytree_node=False)
+
+    @property
+    def policy_params(self) -> Params:
+        return self.layout.policy.unravel(self.layout.policy_segment(self.params))
+
+    @property
+    def q_params(self) -> Params:
+        return self.layout.q.unravel(self.layout.q_segment(self.params))
+
+    @property
+    def target_q_params(self) -> Params:
+        return self.layout.q.unravel(self.target_q)
+
+    @property
+    def log_alpha(self) -> jax.Array:
+        return self.layout.log_alpha_of(self.params)
+
+    def with_params(self, policy_params=None, q_params=None, log_alpha=None, target_q_params=None) -> SACState:
+        """The state with the given parts of its parameters replaced (the others kept)."""
+        policy, q, alpha = self.layout.unravel(self.params)
+        params = self.layout.ravel(policy if policy_params is None else policy_params, q if q_params is None else
+                                   q_params, alpha if log_alpha is None else log_alpha)
+        target = self.target_q if target_q_params is None else self.layout.q.ravel(target_q_params)
+        return self.replace(params=params, target_q=target)
 
 
 class SACBatch(NamedTuple):
@@ -322,23 +412,6 @@ def policy_action(
     return action
 
 
-def policy_actions_mixed(
-    params: Params,
-    obs: jax.Array,
-    goal: jax.Array,
-    rng: jax.Array,
-    num_stochastic: int,
-    config: SACConfig,
-) -> jax.Array:
-    """Actions [N, A] for obs [N, O] and goal [N, G] from ONE pass of the policy network:
-    rows [:num_stochastic] sampled as `policy_action(deterministic=False)` samples them for
-    those rows alone (the same key, the same noise), rows [num_stochastic:] deterministic,
-    tanh(mean). num_stochastic is a Python int."""
-    mean, log_std = make_policy_network(config, _action_dim_of(params)).apply(params, obs, goal)
-    sampled, _ = tanh_gaussian_sample(rng, mean[:num_stochastic], log_std[:num_stochastic])
-    return jnp.concatenate([sampled, jnp.tanh(mean[num_stochastic:])], axis=0)
-
-
 # -------------------------------------------------------------------------- losses
 
 
@@ -357,6 +430,13 @@ def soft_td_target(
     return reward + discount * mask * next_value
 
 
+def tanh_gaussian_from_noise(noise: jax.Array, mean: jax.Array, log_std: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """The reparameterised sample of `tanh_gaussian_sample` from its standard-normal noise
+    [..., A]: (action [..., A], log π(action) [...])."""
+    pre_tanh = mean + jnp.exp(log_std) * noise
+    return jnp.tanh(pre_tanh), tanh_gaussian_log_prob(pre_tanh, mean, log_std)
+
+
 class SACLosses(NamedTuple):
     """Pure loss functions made by `make_sac_losses`; each returns (loss, aux)."""
 
@@ -366,10 +446,11 @@ class SACLosses(NamedTuple):
 
 
 def make_sac_losses(config: SACConfig, action_dim: int) -> SACLosses:
-    """The three SAC losses for one static config, closed over the networks.
+    """The three SAC losses for one static config, closed over the networks. `noise`: the
+    standard-normal draws [B, A] of the tanh-Gaussian sample (`tanh_gaussian_from_noise`).
 
-    q_loss(q_params, target_q_params, policy_params, log_alpha, batch, rng)
-    policy_loss(policy_params, q_params, log_alpha, obs, goal, rng)
+    q_loss(q_params, target_q_params, policy_params, log_alpha, batch, next_noise)
+    policy_loss(policy_params, q_params, log_alpha, obs, goal, noise)
         aux["log_prob"] [B] is the sample's log π, reused by alpha_loss.
     alpha_loss(log_alpha, log_prob [B])
     """
@@ -377,9 +458,9 @@ def make_sac_losses(config: SACConfig, action_dim: int) -> SACLosses:
     q_network = make_q_network(config)
     target_entropy = config.target_entropy_per_action_dim * action_dim
 
-    def q_loss(q_params, target_q_params, policy_params, log_alpha, batch: SACBatch, rng):
+    def q_loss(q_params, target_q_params, policy_params, log_alpha, batch: SACBatch, next_noise):
         next_mean, next_log_std = policy_network.apply(policy_params, batch.next_obs, batch.goal)
-        next_action, next_log_prob = tanh_gaussian_sample(rng, next_mean, next_log_std)
+        next_action, next_log_prob = tanh_gaussian_from_noise(next_noise, next_mean, next_log_std)
         next_q_min = jnp.min(
             q_network.apply(target_q_params, batch.next_obs, batch.goal, next_action), axis=-1
         )
@@ -394,9 +475,9 @@ def make_sac_losses(config: SACConfig, action_dim: int) -> SACLosses:
         loss = jnp.sum(jnp.mean(squared_errors, axis=0))
         return loss, {"q_mean": jnp.mean(q_values), "td_target_mean": jnp.mean(td_target)}
 
-    def policy_loss(policy_params, q_params, log_alpha, obs, goal, rng):
+    def policy_loss(policy_params, q_params, log_alpha, obs, goal, noise):
         mean, log_std = policy_network.apply(policy_params, obs, goal)
-        action, log_prob = tanh_gaussian_sample(rng, mean, log_std)
+        action, log_prob = tanh_gaussian_from_noise(noise, mean, log_std)
         q_min = jnp.min(q_network.apply(q_params, obs, goal, action), axis=-1)
         loss = jnp.mean(jnp.exp(log_alpha) * log_prob - q_min)
         return loss, {"log_prob": log_prob, "log_std_mean": jnp.mean(log_std)}
@@ -408,28 +489,36 @@ def make_sac_losses(config: SACConfig, action_dim: int) -> SACLosses:
     return SACLosses(q_loss, policy_loss, alpha_loss)
 
 
-def _gradient_step(loss_fn: Callable, optimizer: optax.GradientTransformation) -> Callable:
-    """Fold value_and_grad and one optimiser step:
-    (params, opt_state, *args) -> (loss, aux, new_params, new_opt_state)."""
-
-    def step(params, opt_state, *args):
-        (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, *args)
-        updates, new_opt_state = optimizer.update(grads, opt_state, params)
-        return loss, aux, optax.apply_updates(params, updates), new_opt_state
-
-    return step
+def update_noise(rng: jax.Array, batch_size: int, action_dim: int) -> jax.Array:
+    """[2, B, A] standard-normal draws of one update from its key: [0] the next action's
+    (the TD target), [1] the new action's (policy and alpha losses)."""
+    next_action_rng, new_action_rng = jax.random.split(rng)
+    return jnp.stack([jax.random.normal(key, (batch_size, action_dim)) for key in (next_action_rng, new_action_rng)])
 
 
-def _optimizers(config: SACConfig):
-    """(policy, Q, alpha) Adam; the networks' over flat vectors with `flat_optimizer_state`
-    (alpha is one scalar either way)."""
-    flat = optax.flatten if config.flat_optimizer_state else (lambda optimizer: optimizer)
-    return flat(optax.adam(config.policy_lr)), flat(optax.adam(config.q_lr)), optax.adam(config.alpha_lr)
+def joint_loss(config: SACConfig, layout: SACLayout, params: jax.Array, target_q: jax.Array, batch: SACBatch,
+               noise: jax.Array) -> tuple[jax.Array, dict]:
+    """L_Q + L_π + L_α of the raveled parameters [P] (one backward pass gives all three
+    gradients): each loss differentiates only its own parameters, as three separate steps
+    would (the TD target's policy and α, the policy loss's Q and α, and the alpha loss's
+    log π are held fixed by stop_gradient). noise [2, B, A] (`update_noise`)."""
+    losses = make_sac_losses(config, batch.action.shape[-1])
+    policy, q, log_alpha = layout.unravel(params)
+    fixed = jax.lax.stop_gradient
+    q_loss, q_aux = losses.q_loss(q, layout.q.unravel(target_q), fixed(policy), fixed(log_alpha), batch, noise[0])
+    policy_loss, policy_aux = losses.policy_loss(policy, fixed(q), fixed(log_alpha), batch.obs, batch.goal, noise[1])
+    alpha_loss, _ = losses.alpha_loss(log_alpha, policy_aux["log_prob"])
+    aux = {"q_loss": q_loss, "policy_loss": policy_loss, "alpha_loss": alpha_loss, **q_aux,
+           "entropy": -jnp.mean(policy_aux["log_prob"]), "log_std_mean": policy_aux["log_std_mean"]}
+    return q_loss + policy_loss + alpha_loss, aux
 
 
-def polyak_update(target_params: Params, online_params: Params, tau: float) -> Params:
-    """(1 − τ)·target + τ·online, leaf by leaf."""
-    return jax.tree.map(lambda t, o: (1.0 - tau) * t + tau * o, target_params, online_params)
+def learning_rates(config: SACConfig, layout: SACLayout) -> jax.Array:
+    """[P] each raveled parameter's Adam step size: policy_lr, q_lr or alpha_lr by segment
+    (built from an iota, so no [P] constant enters the program)."""
+    index = jax.lax.iota(jnp.int32, layout.size)
+    policy_end, q_end = layout.policy.size, layout.policy.size + layout.q.size
+    return jnp.where(index < policy_end, config.policy_lr, jnp.where(index < q_end, config.q_lr, config.alpha_lr))
 
 
 # ---------------------------------------------------------------- public functions
@@ -454,18 +543,25 @@ def init_sac(
     policy_params = make_policy_network(config, action_dim).init(policy_rng, obs, goal)
     q_params = make_q_network(config).init(q_rng, obs, goal, action)
     log_alpha = jnp.asarray(config.initial_log_alpha, jnp.float32)
-    policy_optimizer, q_optimizer, alpha_optimizer = _optimizers(config)
-    return SACState(
-        policy_params=policy_params,
-        q_params=q_params,
-        target_q_params=jax.tree.map(jnp.copy, q_params),
-        log_alpha=log_alpha,
-        policy_opt_state=policy_optimizer.init(policy_params),
-        q_opt_state=q_optimizer.init(q_params),
-        alpha_opt_state=alpha_optimizer.init(log_alpha),
-        num_updates=jnp.zeros((), jnp.int32),
-        config=config,
-    )
+    layout = SACLayout.of(policy_params, q_params)
+    params = layout.ravel(policy_params, q_params, log_alpha)
+    return SACState(params=params, target_q=layout.q.ravel(q_params), adam=optax.scale_by_adam().init(params),
+                    num_updates=jnp.zeros((), jnp.int32), config=config, layout=layout)
+
+
+def sac_update_from_noise(state: SACState, batch, noise: jax.Array) -> tuple[SACState, Metrics]:
+    """One update (module docstring) with the sample noise given: noise [2, B, A]
+    (`update_noise`). One backward pass of `joint_loss`, one Adam step over the raveled
+    parameters (each segment at its own learning rate), then the Polyak step of the target Q."""
+    batch = _as_batch(batch)
+    config, layout = state.config, state.layout
+    (_, aux), grads = jax.value_and_grad(joint_loss, argnums=2, has_aux=True)(
+        config, layout, state.params, state.target_q, batch, noise)
+    directions, adam = optax.scale_by_adam().update(grads, state.adam)
+    params = state.params - learning_rates(config, layout) * directions
+    target_q = (1.0 - config.tau) * state.target_q + config.tau * layout.q_segment(params)
+    metrics = {**aux, "alpha": jnp.exp(layout.log_alpha_of(state.params))}
+    return state.replace(params=params, target_q=target_q, adam=adam, num_updates=state.num_updates + 1), metrics
 
 
 def sac_update(state: SACState, batch, rng: jax.Array) -> tuple[SACState, Metrics]:
@@ -477,45 +573,7 @@ def sac_update(state: SACState, batch, rng: jax.Array) -> tuple[SACState, Metric
     q_mean, td_target_mean, log_std_mean.
     """
     batch = _as_batch(batch)
-    config = state.config
-    losses = make_sac_losses(config, batch.action.shape[-1])
-    policy_optimizer, q_optimizer, alpha_optimizer = _optimizers(config)
-    next_action_rng, new_action_rng = jax.random.split(rng)
-
-    q_loss, q_aux, q_params, q_opt_state = _gradient_step(losses.q_loss, q_optimizer)(
-        state.q_params, state.q_opt_state,
-        state.target_q_params, state.policy_params, state.log_alpha, batch, next_action_rng,
-    )
-    policy_loss, policy_aux, policy_params, policy_opt_state = _gradient_step(
-        losses.policy_loss, policy_optimizer
-    )(
-        state.policy_params, state.policy_opt_state,
-        state.q_params, state.log_alpha, batch.obs, batch.goal, new_action_rng,
-    )
-    alpha_loss, _, log_alpha, alpha_opt_state = _gradient_step(losses.alpha_loss, alpha_optimizer)(
-        state.log_alpha, state.alpha_opt_state, policy_aux["log_prob"]
-    )
-    new_state = state.replace(
-        policy_params=policy_params,
-        q_params=q_params,
-        target_q_params=polyak_update(state.target_q_params, q_params, config.tau),
-        log_alpha=log_alpha,
-        policy_opt_state=policy_opt_state,
-        q_opt_state=q_opt_state,
-        alpha_opt_state=alpha_opt_state,
-        num_updates=state.num_updates + 1,
-    )
-    metrics = {
-        "q_loss": q_loss,
-        "policy_loss": policy_loss,
-        "alpha_loss": alpha_loss,
-        "alpha": jnp.exp(state.log_alpha),
-        "entropy": -jnp.mean(policy_aux["log_prob"]),
-        "q_mean": q_aux["q_mean"],
-        "td_target_mean": q_aux["td_target_mean"],
-        "log_std_mean": policy_aux["log_std_mean"],
-    }
-    return new_state, metrics
+    return sac_update_from_noise(state, batch, update_noise(rng, *batch.action.shape))
 
 
 def sac_update_block(state: SACState, batches, rng: jax.Array) -> tuple[SACState, Metrics]:
@@ -523,17 +581,18 @@ def sac_update_block(state: SACState, batches, rng: jax.Array) -> tuple[SACState
 
     batches: SACBatch (or tuple) whose fields have a leading [k] axis ([k, B, ...]).
     Update i uses batch i and key i of `jax.random.split(rng, k)`, so the result
-    equals k sequential `sac_update` calls with those keys. Returns the final state
-    and the metrics averaged over the k updates.
+    equals k sequential `sac_update` calls with those keys; the noise of all k updates is
+    drawn before the loop ([k, 2, B, A]), so the loop body holds no random-number kernels.
+    Returns the final state and the metrics averaged over the k updates.
     """
     batches = _as_batch(batches)
-    num_updates = batches.reward.shape[0]
-    update_rngs = jax.random.split(rng, num_updates)
+    num_updates, batch_size, action_dim = batches.action.shape
+    noise = jax.vmap(lambda key: update_noise(key, batch_size, action_dim))(jax.random.split(rng, num_updates))
 
-    def body(carry_state, batch_and_rng):
-        batch, update_rng = batch_and_rng
+    def body(carry_state, batch_and_noise):
+        batch, update_noise_ = batch_and_noise
         with jax.named_scope("sac_update"):
-            return sac_update(carry_state, batch, update_rng)
+            return sac_update_from_noise(carry_state, batch, update_noise_)
 
-    state, metrics = jax.lax.scan(body, state, (batches, update_rngs), unroll=state.config.scan_unroll)
+    state, metrics = jax.lax.scan(body, state, (batches, noise), unroll=state.config.scan_unroll)
     return state, jax.tree.map(lambda m: jnp.mean(m, axis=0), metrics)

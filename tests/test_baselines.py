@@ -277,14 +277,14 @@ def test_the_methods_state_trains_in_the_learner_and_resumes_bit_for_bit(tmp_pat
     straight, rows = start, []
     for _ in range(3):
         straight, outputs = trainer.run_chunk(straight)
-        rows.append(jax.device_get(outputs))
+        rows.append(jax.device_get(outputs._replace(seconds=None)))  # wall times differ
     resumed, _ = trainer.run_chunk(trainer.init(jax.random.PRNGKey(0), 1))
     checkpoint.save_checkpoint(tmp_path, 1, resumed, {})
     target = jax.eval_shape(lambda key: trainer.init(key, 1), jax.random.PRNGKey(0))
     restored, _ = checkpoint.restore_checkpoint(tmp_path, 1, target)
     for expected in rows[1:]:
         restored, outputs = trainer.run_chunk(restored)
-        assert_trees_equal(jax.device_get(outputs), expected)
+        assert_trees_equal(jax.device_get(outputs._replace(seconds=None)), expected)
     assert_trees_equal(restored, straight)
 
     final, metrics = jax.device_get(straight.runs.baseline), rows[-1].iteration_metrics
@@ -320,10 +320,10 @@ def pointmass_run():
     from skewfit_jax.learner import pipeline
 
     trainer = _pointmass_trainer(sac_updates_per_block=100)
-    run = jax.jit(lambda key: pipeline.init_run(trainer.spec, key, 0.0))(jax.random.PRNGKey(0))
+    run = jax.jit(lambda key: jax.tree.map(lambda leaf: leaf[0, 0], pipeline.init_grid(
+        trainer.spec, key, jnp.zeros(1), 1).runs))(jax.random.PRNGKey(0))
     zero = jnp.zeros((), jnp.int32)
-    clock = pipeline.Clock(iteration=zero, env_steps=zero, vae_phases=zero, evaluations=zero,
-                           evaluation_owed=jnp.zeros((), bool))
+    clock = pipeline.Clock(iteration=zero, env_steps=zero, vae_phases=zero)
     return run.replace(replay=_written_buffer(run.replay, 2, jax.random.PRNGKey(1))), clock
 
 
@@ -480,7 +480,7 @@ def test_a_methods_goals_are_the_rollouts_goals_and_the_relabelled_batch_rows_go
         source = run.baseline["goal_gan"].goals
         order = np.asarray(run.baseline["goal_gan"].order)
     rollout = jax.jit(lambda r, c, key: iteration.rollout(spec, r, c, key))
-    rolled, _, _ = rollout(run, clock, jax.random.PRNGKey(6))
+    rolled, _ = rollout(run, clock, jax.random.PRNGKey(6))
     buffer = rolled.replay
     stored = np.asarray(buffer.goal_latents[:2]).reshape(-1, 2)  # episodes 0, 1 of the 2 envs
     assert _goal_rows(stored, source).all()
@@ -498,7 +498,7 @@ def test_a_methods_goals_are_the_rollouts_goals_and_the_relabelled_batch_rows_go
     assert len(np.unique(np.asarray(batch.z_goal[n_rollout:n_rollout + n_sampled]), axis=0)) > 1
 
     if method == "goal_gan":  # the same iteration inside the pre-collection: prior goals, nothing counted
-        rolled, _, _ = rollout(run, pointmass_run[1], jax.random.PRNGKey(6))
+        rolled, _ = rollout(run, pointmass_run[1], jax.random.PRNGKey(6))
         assert not _goal_rows(np.asarray(rolled.replay.goal_latents[:2]).reshape(-1, 2), source).any()
         uncounted = rolled.baseline["goal_gan"]
         assert float(jnp.sum(uncounted.attempts)) == 0.0 and int(uncounted.drawn) == 0

@@ -106,8 +106,11 @@ def test_the_speed_and_precision_options_reach_the_configs_and_summary_json():
         config, sac_config, density, _ = presets.image_task_configs(settings, "paper", None)
         config, sac_config, density = presets.apply_speed_options(config, sac_config, density, args)
         assert (config.full_buffer_chunk_size, density["density_chunk_size"]) == (chunk, chunk)
-        assert (config.vae_loop_unroll, sac_config.scan_unroll, sac_config.flat_optimizer_state) == (unroll, unroll,
-                                                                                                     flat)
+        assert (config.vae_loop_unroll, sac_config.scan_unroll) == (unroll, unroll)
+        from experiments.runner import protocol
+
+        _, vae_config, _ = presets.image_model(settings, args, protocol.PAPER, density)
+        assert vae_config.flat_optimizer_state is flat  # the conv VAE's Adam (SAC's parameters are always flat)
         assert records.precision_policy("highest", config, sac_config) == {
             "process": "highest", "vae_training": vae or "highest", "refresh_and_density": refresh or "highest",
             "sac_networks": sac or "highest", "rollout_encoder_and_renderer": "highest"}

@@ -21,6 +21,9 @@ from tree_compare import assert_trees_close, assert_trees_equal
 from envs_mjx.pointmass_env import PointMassEnv
 from skewfit_jax import checkpoint, learner, observation_models, replay, skew
 from skewfit_jax import learner_config as lc
+from skewfit_jax.goal_distribution import goal_sampling_cdf
+from skewfit_jax.learner import evaluation
+from skewfit_jax.learner.schedule import traced_once
 from skewfit_jax.sac import SACConfig
 
 ALPHAS = [-1.0, 0.0]
@@ -116,7 +119,8 @@ def test_fused_step_runs_under_jit_vmap_over_alphas_and_seeds(trainer, one_chunk
     # 500 env steps per run: written frames = 500 · 26 / 25 = 520 = 260 rows per env.
     np.testing.assert_array_equal(np.asarray(carry.runs.replay.steps_written), np.full(grid, 260))
     clock = jax.device_get(carry.clock)
-    assert (int(clock.iteration), int(clock.env_steps), int(clock.vae_phases), int(clock.evaluations)) == (5, 500, 5, 1)
+    assert (int(clock.iteration), int(clock.env_steps), int(clock.vae_phases)) == (5, 500, 5)
+    assert outputs.evaluation_index == 1 and outputs.episodes.frames.shape == grid + (16, 26, 2)
     assert bool(np.all(np.asarray(carry.runs.skew.ready)))
     # First SAC update at >= 200 env steps (end of iteration 1); skewing from 200 steps on.
     np.testing.assert_array_equal(outputs.phase_flags["sac"], [False, True, True, True, True])
@@ -145,13 +149,14 @@ def test_the_chunk_traces_each_phase_and_the_env_step_once(monkeypatch):
         return wrapper
 
     env.step, env.begin_episode = counting("step", env.step), counting("begin_episode", env.begin_episode)
-    monkeypatch.setattr(sac, "sac_update", counting("sac_update", sac.sac_update))
+    monkeypatch.setattr(sac, "sac_update_from_noise", counting("sac_update", sac.sac_update_from_noise))
     trainer = learner.make_train(pointmass_config(), env, observation_models.make_state_observation_model(),
                                  SACConfig(policy_hidden_sizes=(8,), q_hidden_sizes=(8,)),
                                  env.eval_goal_set(jax.random.PRNGKey(7), 64), ALPHAS)
     carry = trainer.init(jax.random.PRNGKey(0), 1)
     counts.update(step=0, begin_episode=0, sac_update=0)  # init traces reset, not step
-    jax.make_jaxpr(lambda c: trainer.evaluate(trainer.train_chunk(c)[0]))(carry)  # a chunk and its evaluation
+    jax.make_jaxpr(lambda c: trainer.evaluate(trainer.train_chunk(c)[1].snapshot,  # a chunk and its evaluation
+                                              learner.own_evaluation(trainer.spec, 1)))(carry)
     assert counts == {"step": 1, "begin_episode": 1, "sac_update": 1}, counts
 
 
@@ -167,9 +172,9 @@ def test_traced_once_shares_one_jit_per_method_and_accepts_unhashable_owners():
             return isinstance(other, Unhashable)
 
     owner = Hashable()
-    assert learner.traced_once(owner.double) is learner.traced_once(owner.double)
-    assert learner.traced_once(owner.double) is not learner.traced_once(Hashable().double)
-    np.testing.assert_array_equal(learner.traced_once(Unhashable().double)(jnp.arange(3)), [0, 2, 4])
+    assert traced_once(owner.double) is traced_once(owner.double)
+    assert traced_once(owner.double) is not traced_once(Hashable().double)
+    np.testing.assert_array_equal(traced_once(Unhashable().double)(jnp.arange(3)), [0, 2, 4])
 
 
 def test_alpha_is_the_only_difference_until_skewing_starts(one_chunk):
@@ -195,7 +200,7 @@ def test_alpha_zero_samples_uniformly_over_written_slots(trainer, one_chunk):
     for s in range(NUM_SEEDS):
         rig, skewfit = run_of(carry, 1, s), run_of(carry, 0, s)
         written = np.asarray(replay.written_mask(rig.replay)).reshape(-1)
-        cdf = np.asarray(learner.goal_sampling_cdf(rig, clock))
+        cdf = np.asarray(goal_sampling_cdf(rig, clock))
         # Exactly RIG: the CDF is the running count of written slots, whatever the density.
         np.testing.assert_array_equal(cdf, np.cumsum(written.astype(np.float32)))
         # alpha = 0 never computes skew weights (no density pass): its cached CDF stays empty.
@@ -207,7 +212,7 @@ def test_alpha_zero_samples_uniformly_over_written_slots(trainer, one_chunk):
         assert counts.mean() == pytest.approx(20_000 / written.sum())
         assert counts.std() < 3 * math.sqrt(counts.mean())  # Poisson-like spread: no slot favoured
         # alpha = -1 samples from its cached p_skewed, which is far from uniform.
-        skew_cdf = np.asarray(learner.goal_sampling_cdf(skewfit, clock))
+        skew_cdf = np.asarray(goal_sampling_cdf(skewfit, clock))
         np.testing.assert_array_equal(skew_cdf, np.asarray(skewfit.skew.cdf))
         skew_probabilities = np.diff(skew_cdf, prepend=0.0)[scored]
         assert skew_probabilities.max() > 10.0 / scored.sum()
@@ -270,7 +275,7 @@ def test_checkpoint_resume_reproduces_the_uninterrupted_run(trainer, tmp_path):
     uninterrupted_outputs = []
     for _ in range(3):
         uninterrupted, outputs = trainer.run_chunk(uninterrupted)
-        uninterrupted_outputs.append(jax.device_get(outputs))
+        uninterrupted_outputs.append(jax.device_get(outputs._replace(seconds=None)))  # wall times differ
 
     resumed = fresh_carry(trainer)
     resumed, _ = trainer.run_chunk(resumed)
@@ -282,7 +287,7 @@ def test_checkpoint_resume_reproduces_the_uninterrupted_run(trainer, tmp_path):
     resumed_outputs = []
     for _ in range(2):
         restored, outputs = trainer.run_chunk(restored)
-        resumed_outputs.append(jax.device_get(outputs))
+        resumed_outputs.append(jax.device_get(outputs._replace(seconds=None)))
 
     # The same compiled chunk runs on both sides: bit for bit.
     assert_trees_equal(restored, uninterrupted)
@@ -290,103 +295,77 @@ def test_checkpoint_resume_reproduces_the_uninterrupted_run(trainer, tmp_path):
         assert_trees_equal(got, expected)
 
 
-def test_the_chunk_and_its_evaluation_as_two_programs_equal_one_program(trainer):
-    """`run_chunk` compiles the chunk and the evaluation apart; the same two steps fused
-    into one program (as the chunk was compiled before) give the same carries and
-    evaluations over two chunks: integers exactly, floats to relative 1e-5 (two programs,
-    fused differently by XLA, may round differently in the last place)."""
+def _reference_episodes(spec, snapshot, goals, start_env_state):
+    """One run's episodes as the per-episode function plays them, outside the `evaluate`
+    program: (final env states, per-episode metrics, frames)."""
+    return jax.jit(lambda snap, g, start: evaluation.evaluation_episode(spec, snap.model, snap.policy_params, start,
+                                                                        g))(snapshot, goals, start_env_state)
+
+
+def test_one_evaluate_program_plays_the_runs_own_evaluations_and_fresh_episodes(trainer, one_chunk):
+    """The `evaluate` program against the per-episode function run on its own for one run:
+    the run's evaluation number k (its start envs, `evaluation_goals`) and fresh episodes
+    (envs reset from fold_in(key, episode), given goals); the same final states, metrics and
+    frames to relative 1e-5 (two programs, fused differently), the evaluation's means the
+    episodes' means, and the carry continues from the envs its evaluation ended in."""
     spec = trainer.spec
+    carry, outputs = one_chunk
+    snapshot = jax.tree.map(lambda leaf: leaf[0, 1], outputs.snapshot)  # alpha -1, seed 1
+    own = jax.device_get(trainer.evaluate(outputs.snapshot, learner.own_evaluation(spec, 3)))
+    goals = learner.evaluation_goals(spec, snapshot.rng, 3)
+    final, metrics, frames = _reference_episodes(spec, snapshot, goals, snapshot.start_env_state)
+    why = "the evaluate program and the per-episode function are two programs"
+    pick = lambda tree: jax.tree.map(lambda leaf: leaf[0, 1], tree)  # noqa: E731
+    assert_trees_close((pick(own.final_env_state), pick(own.metrics), pick(own.frames)), (final, metrics, frames),
+                       rtol=1e-5, atol=1e-6, why=why)
+    np.testing.assert_array_equal(pick(own.goal_observations), goals.image)
+    for name, values in own.metrics.items():
+        np.testing.assert_allclose(own.means[name], np.mean(values, axis=-1), rtol=1e-6, atol=1e-7)
+    other = trainer.evaluate(outputs.snapshot, learner.own_evaluation(spec, 4))
+    assert not np.allclose(other.goal_observations, own.goal_observations)  # the index picks the goals
 
-    def fused(carry):
-        carry, out = learner.train_chunk(spec, carry)
-        carry, evaluation = learner.evaluate_all(spec, carry)
-        return carry, out, evaluation
+    key = np.array([0, 11], np.uint32)
+    fresh_goals = jax.tree.map(lambda leaf: leaf[20:36], spec.eval_goals)
+    fresh = jax.device_get(trainer.evaluate(outputs.snapshot, learner.fresh_episodes(spec, key, 5, fresh_goals)))
+    starts = jax.vmap(spec.env.reset)(jax.vmap(lambda i: jax.random.fold_in(key, i))(5 + jnp.arange(16)))
+    final, metrics, frames = _reference_episodes(spec, snapshot, fresh_goals, starts)
+    assert_trees_close((pick(fresh.final_env_state), pick(fresh.metrics), pick(fresh.frames)),
+                       (final, metrics, frames), rtol=1e-5, atol=1e-6, why=why)
 
-    fused = jax.jit(fused)
-    split, one = fresh_carry(trainer), fresh_carry(trainer)
-    for _ in range(2):
-        split, outputs = trainer.run_chunk(split)
-        one, train_outputs, evaluation = fused(one)
-        assert outputs.evaluated
-        got = (split, outputs.evaluation, outputs.iteration_metrics, outputs.snapshot, outputs.clock)
-        expected = (one, evaluation, train_outputs.iteration_metrics, train_outputs.snapshot, one.clock)
-        assert_trees_close(got, expected, rtol=1e-5, atol=1e-6, why="the chunk and its evaluation fused or apart")
-
-
-def overlap_trainer(overlap: bool):
-    env = PointMassEnv()
-    config = pointmass_config(iterations_per_evaluation=1, overlap_evaluation=overlap)  # 16 eval envs, 2 episodes
-    return learner.make_train(config, env, observation_models.make_state_observation_model(),
-                              SACConfig(policy_hidden_sizes=(32, 32), q_hidden_sizes=(32, 32)),
-                              env.eval_goal_set(jax.random.PRNGKey(7), 64), ALPHAS)
-
-
-def test_the_evaluation_inside_the_next_rollout_equals_the_evaluation_on_its_own():
-    """With overlap_evaluation every evaluation but the last runs inside the next chunk's
-    rollout (8 evaluation episodes beside each of the 2 exploration episodes); a settle in
-    the middle evaluates one chunk on its own. Against the evaluation after each chunk: the
-    same carry, iteration metrics, snapshots, clocks and evaluations, integers exactly and
-    floats to relative 1e-5. The two are different programs (the rollout with the
-    evaluation envs beside it, the evaluation alone): XLA fuses them differently, and on
-    some instruction sets a value differs in its last place (an env's observation by one
-    float32 ulp after five chunks on an AVX2 CPU), never by more than rounding."""
-    separate, overlapped = overlap_trainer(False), overlap_trainer(True)
-    expected, carry = [], separate.init(jax.random.PRNGKey(0), NUM_SEEDS)
-    for _ in range(5):
-        carry, outputs = separate.run_chunk(carry)
-        expected.append(jax.device_get(outputs))
-    expected_carry = jax.device_get(carry)
-
-    pipeline = learner.ChunkPipeline(overlapped.spec, overlapped.train_chunk, overlapped.evaluate)
-    carry = overlapped.init(jax.random.PRNGKey(0), NUM_SEEDS)
-    handed_over = []
-    for chunk in range(5):
-        carry = pipeline.step(carry)
-        if chunk == 2:  # as before a checkpoint
-            carry = pipeline.settle(carry)
-            assert not pipeline.pending and not bool(carry.clock.evaluation_owed)
-        handed_over.append(len(pipeline.finished))
-        assert pipeline.pending == (chunk != 2)
-    carry = pipeline.settle(carry)
-    assert handed_over == [0, 1, 3, 3, 4]  # chunk k is handed over by chunk k + 1 (or the settle)
-    got = jax.device_get(pipeline.finished)
-    assert len(got) == 5 and all(outputs.evaluated for outputs in got)
-
-    why = "the evaluation inside the rollout and on its own are two programs"
-    for a, b in zip(got, expected):
-        assert_trees_close((a.iteration_metrics, a.phase_flags, a.snapshot, a.clock),
-                           (b.iteration_metrics, b.phase_flags, b.snapshot, b.clock), rtol=1e-5, atol=1e-6, why=why)
-        assert_trees_close(a.evaluation, b.evaluation, rtol=1e-5, atol=1e-6, why=why)
-    assert_trees_close(jax.device_get(carry), expected_carry, rtol=1e-5, atol=1e-6, why=why)
+    moved = learner.pipeline.keep_evaluated_envs(spec, carry, own.final_env_state)
+    assert not np.allclose(own.final_env_state.obs, carry.runs.eval_env_state.obs)  # the episodes moved the envs
+    assert_trees_equal(moved.runs.eval_env_state, own.final_env_state)
+    assert_trees_equal(moved.runs.env_state, carry.runs.env_state)
 
 
-def test_a_new_pipeline_refuses_a_carry_that_owes_an_evaluation():
-    overlapped = overlap_trainer(True)
-    pipeline = learner.ChunkPipeline(overlapped.spec, overlapped.train_chunk, overlapped.evaluate)
-    carry = pipeline.step(overlapped.init(jax.random.PRNGKey(0), NUM_SEEDS))
-    assert bool(carry.clock.evaluation_owed)
-    fresh = learner.ChunkPipeline(overlapped.spec, overlapped.train_chunk, overlapped.evaluate)
-    with pytest.raises(ValueError, match="owes an evaluation of a chunk this pipeline did not run"):
-        fresh.step(carry)
+def test_fresh_episodes_of_any_count_are_calls_of_the_one_program(trainer, one_chunk):
+    """20 goals in calls of 16 (the last padded): every episode as the one-call result of
+    its own batch; the goals in order."""
+    spec = trainer.spec
+    _, outputs = one_chunk
+    goals = jax.tree.map(lambda leaf: leaf[:20], spec.eval_goals)
+    key = np.array([0, 3], np.uint32)
+    played = learner.play_fresh_episodes(trainer, outputs.snapshot, goals, key)
+    assert played["final_distance"].shape == (2, NUM_SEEDS, 20)
+    np.testing.assert_array_equal(played["goal_observations"][0, 0], goals.image)
+    first = jax.device_get(trainer.evaluate(outputs.snapshot, learner.fresh_episodes(
+        spec, key, 0, jax.tree.map(lambda leaf: leaf[:16], goals))))
+    np.testing.assert_array_equal(played["final_distance"][..., :16], first.metrics["final_distance"])
+    np.testing.assert_array_equal(played["frames"][:, :, :16], first.frames)
 
 
-@pytest.mark.parametrize("changes, message", [
-    ({"eval_on_exploration_envs": True}, r"runs on the exploration envs"),
-    ({"iterations_per_evaluation": 5}, r"iterations_per_evaluation=5 must be 1"),
-    ({"iterations_per_evaluation": 1, "num_eval_envs": 15}, r"num_eval_envs=15 must be a multiple of "
-                                                              r"episodes_per_iteration=2"),
-])
-def test_config_refuses_an_overlap_the_settings_do_not_allow(changes, message):
-    with pytest.raises(ValueError, match=r"overlap_evaluation=True: .*" + message):
-        pointmass_config(overlap_evaluation=True, **changes)
-    config = pointmass_config(**changes)
-    assert lc.overlap_evaluation_misfit(config) and not lc.overlap_evaluation_fits(config)
-    assert lc.overlap_evaluation_fits(pointmass_config(iterations_per_evaluation=1))
+def test_the_evaluation_number_counts_evaluated_chunks_from_the_pre_collection():
+    config = pointmass_config()  # 500 env steps a chunk
+    assert [learner.evaluation_index(config, steps) for steps in (0, 500, 1000)] == [0, 1, 2]
+    collecting = pointmass_config(pre_collection_env_steps=1000)
+    assert [learner.evaluation_index(collecting, steps) for steps in (1000, 1500, 2000)] == [0, 1, 2]
+    assert not learner.evaluation_due(collecting, 500) and learner.evaluation_due(collecting, 1000)
 
 
 @pytest.mark.slow
 def test_pointmass_run_learns_to_reach_goals(trainer):
-    carry, untrained = trainer.evaluate(fresh_carry(trainer))
+    carry, snapshot, buffer_metrics = trainer.start(jax.random.PRNGKey(0), NUM_SEEDS)
+    carry, _, untrained = learner.evaluate_carry(trainer, carry, snapshot, buffer_metrics, 0)
     untrained_distance = float(np.mean(untrained["final_distance"]))
     assert untrained_distance > 1.0  # the untrained policy barely moves from the start corner
     for _ in range(6):  # 3,000 env steps per run

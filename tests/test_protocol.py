@@ -22,6 +22,7 @@ from experiments import door, pickup, pusher
 from experiments.runner import cli, presets, protocol
 from skewfit_jax import learner, observation_models, replay
 from skewfit_jax import learner_config as lc
+from skewfit_jax.goal_distribution import relabel_goal_sampler
 from skewfit_jax.sac import SACConfig
 
 PRIOR_MARKER = 7.0
@@ -77,24 +78,6 @@ def test_density_dtype_reaches_the_model_density_pass():
         parse("--density-dtype", "float16")
     task = presets.build_image_task("door", parse("--preset", "quick", "--density-dtype", "bfloat16"))
     assert task.notes["density"]["density_dtype"] == "bfloat16" and task.notes["vae_config"]["latent_dim"] == 16
-
-
-def test_the_evaluation_overlaps_the_next_rollout_where_the_settings_allow():
-    from experiments.runner import task as task_settings
-
-    def overlap(protocol_name: str, num_envs: int, *flags: str) -> bool:
-        settings = protocol.RELEASE if protocol_name == "release" else protocol.PAPER
-        config = presets.image_task_configs(door.SETTINGS, "paper", num_envs, settings)[0]
-        args = parse("--protocol", protocol_name, "--num-envs", str(num_envs), *flags)
-        return task_settings.override_learner_config(config, args).overlap_evaluation
-
-    assert overlap("paper", 5) and overlap("paper", 1)  # 10 evaluation episodes: 10 or 2 beside each episode
-    assert not overlap("paper", 5, "--overlap-evaluation", "off")
-    assert not overlap("release", 5)  # the release evaluates Door on the exploration envs
-    with pytest.raises(SystemExit, match=r"--overlap-evaluation on: the evaluation runs on the exploration envs"):
-        overlap("release", 5, "--overlap-evaluation", "on")
-    with pytest.raises(SystemExit):
-        parse("--overlap-evaluation", "sometimes")
 
 
 def test_release_settings_reach_the_door_configuration():
@@ -234,11 +217,11 @@ def test_relabel_source_prior_or_exploration(release_like):
     trainer, carry, _ = release_like
     run = jax.tree.map(lambda leaf: leaf[0, 0], carry.runs)
     spec = trainer.spec
-    exploration = learner.relabel_goal_sampler(spec, run, carry.clock)(jax.random.PRNGKey(1), 64)
+    exploration = relabel_goal_sampler(spec, run, carry.clock)(jax.random.PRNGKey(1), 64)
     latents = np.asarray(replay.flat_latents(run.replay))
     assert all(np.any(np.all(latents == goal, axis=1)) for goal in np.asarray(exploration))  # buffer latents
     prior_spec = spec._replace(config=dataclasses.replace(spec.config, relabel_goal_source="prior"))
-    prior = learner.relabel_goal_sampler(prior_spec, run, carry.clock)(jax.random.PRNGKey(1), 64)
+    prior = relabel_goal_sampler(prior_spec, run, carry.clock)(jax.random.PRNGKey(1), 64)
     np.testing.assert_array_equal(np.asarray(prior), PRIOR_MARKER)
 
 

@@ -3,8 +3,8 @@ and SIGTERM (while a chunk's program runs, while compiling, repeated during a ch
 write) and a torn metrics line; an interrupted and resumed run ends with the same metrics as
 an uninterrupted one.
 
-The runs are the point-mass quick preset cut to 4 chunks of 1,000 env steps (6 where the
-evaluation overlaps the next chunk), 1 seed per alpha.
+The runs are the point-mass quick preset cut to 4 chunks of 1,000 env steps (6 for the
+signal sent while a chunk runs), 1 seed per alpha.
 """
 
 from __future__ import annotations
@@ -164,8 +164,8 @@ def read_until(process, text, lines, timeout=600):
     raise AssertionError(f"the run ended before printing {text!r}:\n" + "".join(lines)[-3000:])
 
 
-OVERLAP_ARGS = ["--preset", "quick", "--seeds", "1", "--alpha", "-0.5", "0", "--env-steps", "6000",
-                "--checkpoint-every", "100"]  # no periodic checkpoint: the evaluation can overlap
+SIGNAL_ARGS = ["--preset", "quick", "--seeds", "1", "--alpha", "-0.5", "0", "--env-steps", "6000",
+               "--checkpoint-every", "100"]  # no periodic checkpoint
 
 
 def assert_rows_match(got, expected, evaluation_tolerance):
@@ -183,17 +183,12 @@ def assert_rows_match(got, expected, evaluation_tolerance):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("signum, overlap", [(signal.SIGTERM, "auto"), (signal.SIGINT, "off")])
-def test_a_signal_while_a_chunk_runs_saves_that_chunk_and_the_resumed_run_matches(tmp_path, signum, overlap):
-    """The signal lands while chunk 4's program runs (sent just after chunk 2 is reported, which
-    with the overlapped evaluation happens once chunk 3 is done; without it, chunk 3's; the
-    run says which chunk ran): that chunk finishes, is written and checkpointed, the run exits 128 + signal,
-    and --resume ends with the uninterrupted run's rows. Overlapped, the stopped run evaluates
-    its last chunk with the evaluation program of its own instead of inside the next rollout:
-    two programs computing the same evaluation round differently on some CPUs, so its
-    evaluation metrics (and the later ones, which start from those envs) match to 1e-5; the
-    training metrics match bit for bit. Without the overlap every row matches bit for bit."""
-    args = OVERLAP_ARGS + ["--overlap-evaluation", overlap]
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
+def test_a_signal_while_a_chunk_runs_saves_that_chunk_and_the_resumed_run_matches(tmp_path, signum):
+    """The signal lands while chunk 3's program runs (sent just after chunk 2 is reported; the
+    run says which chunk ran): that chunk finishes, is written and checkpointed, the run exits
+    128 + signal, and --resume ends with the uninterrupted run's rows, bit for bit."""
+    args = SIGNAL_ARGS
     reference = str(tmp_path / "reference")
     pointmass.main(args + ["--out", reference])
     folder = str(tmp_path / "run")
@@ -209,7 +204,7 @@ def test_a_signal_while_a_chunk_runs_saves_that_chunk_and_the_resumed_run_matche
     running = [line for line in output.splitlines() if f"] {name}: chunk " in line]
     assert len(running) == 1 and "is running" in running[0], output[-3000:]
     stopped_after = int(running[0].split(f"{name}: chunk ")[1].split("/")[0])
-    assert stopped_after == (4 if overlap == "auto" else 3)
+    assert stopped_after == 3
     assert f"stopped by {name}: saved the carry after {stopped_after} chunks" in output, output[-3000:]
     from skewfit_jax import checkpoint
 
@@ -217,7 +212,7 @@ def test_a_signal_while_a_chunk_runs_saves_that_chunk_and_the_resumed_run_matche
     assert max(row["chunk"] for row in rows_of(folder)) == stopped_after
     assert not os.path.exists(os.path.join(folder, run_folder.LOCK_NAME))
     pointmass.main(["--resume", folder])
-    assert_rows_match(rows_of(folder), rows_of(reference), 1e-5 if overlap == "auto" else 0.0)
+    assert_rows_match(rows_of(folder), rows_of(reference), 0.0)
 
 
 @pytest.mark.slow

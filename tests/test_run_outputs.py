@@ -7,7 +7,6 @@ import os
 import imageio.v2 as imageio
 import numpy as np
 import pytest
-from tree_compare import assert_rows_close
 
 from experiments import evaluate
 from experiments.runner import host_loop, tensorboard_log, videos
@@ -227,26 +226,14 @@ def test_the_custom_environment_example_is_an_image_task_whose_state_follows_its
 
 
 @pytest.mark.slow
-def test_evaluations_inside_the_next_rollout_write_the_same_rows_and_repeat(tmp_path):
-    """Door's quick preset, 2 chunks: with --overlap-evaluation on the evaluation of chunk 1
-    runs inside chunk 2's rollout, the last on its own (one before a checkpoint: the settle
-    in tests/test_learner.py and the signal tests). Every metrics.jsonl row equals the run
-    with --overlap-evaluation off to float32 rounding (two programs), and
-    experiments.evaluate repeats chunk 1's evaluation (the one that ran inside chunk 2) to
-    evaluate.REPEAT_RTOL."""
+def test_experiments_evaluate_repeats_a_door_runs_evaluation_bit_for_bit(tmp_path):
+    """Door's quick preset, 2 chunks: `experiments.evaluate` repeats chunk 1's evaluation from
+    its export with the one `evaluate` program the run used, so on the same backend every
+    metric equals metrics.jsonl's exactly."""
     from experiments import door
-    from experiments.runner import run_folder
 
-    rows = {}
-    for mode in ("on", "off"):
-        out = str(tmp_path / mode)
-        door.main(["--preset", "quick", "--seeds", "1", "--alpha", "-0.5", "0", "--env-steps", "1000",
-                   "--checkpoint-every", "100", "--video-every", "0", "--overlap-evaluation", mode, "--out", out])
-        with open(os.path.join(out, "summary.json")) as f:
-            assert json.load(f)["learner_config"]["overlap_evaluation"] == (mode == "on")
-        rows[mode] = run_folder.read_rows(os.path.join(out, "metrics.jsonl"), report=print)
-    assert [row["chunk"] for row in rows["on"]] == [0, 0, 1, 1, 2, 2]
-    assert_rows_close(rows["on"], rows["off"], rtol=1e-5, atol=1e-6,
-                      why="the evaluation inside the next rollout and on its own are two programs")
-    result = evaluate.main([str(tmp_path / "on"), "--checkpoint", "1"])
-    assert result["chunk"] == 1 and result["comparison"]["agrees_with_the_run"], result["comparison"]
+    out = str(tmp_path / "run")
+    door.main(["--preset", "quick", "--seeds", "1", "--alpha", "-0.5", "0", "--env-steps", "1000",
+               "--checkpoint-every", "100", "--video-every", "0", "--out", out])
+    result = evaluate.main([out, "--checkpoint", "1"])
+    assert result["chunk"] == 1 and result["comparison"]["identical_to_the_run"], result["comparison"]

@@ -9,6 +9,7 @@ import re
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 from jax.scipy.stats import norm
 
@@ -18,14 +19,15 @@ from skewfit_jax.sac import (
     init_sac,
     make_policy_network,
     make_q_network,
+    make_sac_losses,
     policy_action,
-    policy_actions_mixed,
     sac_update,
     sac_update_block,
     soft_td_target,
     tanh_gaussian_log_prob,
     tanh_gaussian_sample,
     tanh_log_det_jacobian,
+    update_noise,
 )
 
 SMALL = SACConfig(policy_hidden_sizes=(16, 16), q_hidden_sizes=(16, 16))
@@ -179,24 +181,6 @@ def test_policy_action_shapes_and_range():
         policy_action(state.policy_params, obs, goal, None, False, SMALL)
 
 
-def test_mixed_actions_are_the_stochastic_and_the_deterministic_actions_of_their_rows():
-    """One policy pass for exploration rows (sampled) and evaluation rows (tanh(mean)): each
-    part equals policy_action on those rows alone (the same key, the same noise). Seven rows
-    and three are two programs whose matmuls XLA tiles differently, so the actions agree to
-    float32 rounding (relative 1e-6), not bit for bit."""
-    state = init_sac(jax.random.key(0), OBS_DIM, GOAL_DIM, ACTION_DIM, SMALL)
-    obs = jax.random.normal(jax.random.key(1), (7, OBS_DIM))
-    goal = jax.random.normal(jax.random.key(4), (7, GOAL_DIM))
-    key = jax.random.key(2)
-    mixed = jax.jit(policy_actions_mixed, static_argnums=(4, 5))(state.policy_params, obs, goal, key, 3, SMALL)
-    sampled = jax.jit(policy_action, static_argnums=(4, 5))(state.policy_params, obs[:3], goal[:3], key, False, SMALL)
-    mean = jax.jit(policy_action, static_argnums=(4, 5))(state.policy_params, obs[3:], goal[3:], None, True, SMALL)
-    assert mixed.shape == (7, ACTION_DIM)
-    np.testing.assert_allclose(mixed[:3], sampled, rtol=1e-6, atol=1e-9)
-    np.testing.assert_allclose(mixed[3:], mean, rtol=1e-6, atol=1e-9)
-    assert not np.allclose(mixed[:3], policy_action(state.policy_params, obs[:3], goal[:3], None, True, SMALL))
-
-
 @pytest.mark.parametrize("bias, clamped", [(50.0, 2.0), (-50.0, -20.0)])
 def test_log_std_is_clamped_to_config_range(bias, clamped):
     state = init_sac(jax.random.key(0), OBS_DIM, GOAL_DIM, ACTION_DIM, SMALL)
@@ -304,12 +288,12 @@ def test_td_target_and_policy_loss_use_the_min_of_the_twins():
         # Only raising both twins raises the min. Raising one swaps which twin is the
         # min per sample, which moves the result by |Q0 − Q1| ≲ 0.01 at init: atol 0.05.
         expected_shift = min(shifts)
-        shifted_target = state.replace(target_q_params=_shift_twin_outputs(state.target_q_params, shifts))
+        shifted_target = state.with_params(target_q_params=_shift_twin_outputs(state.target_q_params, shifts))
         _, metrics = update(shifted_target, batch, jax.random.key(2))
         np.testing.assert_allclose(
             metrics["td_target_mean"] - base["td_target_mean"], SMALL.discount * expected_shift, atol=0.05
         )
-        shifted_online = state.replace(q_params=_shift_twin_outputs(state.q_params, shifts))
+        shifted_online = state.with_params(q_params=_shift_twin_outputs(state.q_params, shifts))
         _, metrics = update(shifted_online, batch, jax.random.key(2))
         np.testing.assert_allclose(
             metrics["policy_loss"] - base["policy_loss"], -expected_shift, atol=0.05
@@ -422,12 +406,10 @@ def test_block_equals_sequential_updates_and_averages_metrics():
     leaves_close(block_metrics, mean_metrics, rtol=1e-5, atol=1e-6)
 
 
-@pytest.mark.parametrize("changes", [dict(scan_unroll=2), dict(flat_optimizer_state=True)],
-                         ids=["unroll_2", "flat_adam"])
-def test_a_block_unrolled_or_on_flat_adam_states_equals_the_default_block(changes):
-    """5 updates scanned 2 per loop iteration (with a remainder), or each network's Adam over
-    one raveled vector: the same networks, alpha and metrics (float rounding: 1e-5 / 1e-6)."""
-    config = dataclasses.replace(SMALL, **changes)
+def test_a_block_unrolled_equals_the_default_block():
+    """5 updates scanned 2 per loop iteration (with a remainder): the same networks, alpha and
+    metrics (float rounding: 1e-5 / 1e-6); the update loop is lowered 2 updates per trip."""
+    config = dataclasses.replace(SMALL, scan_unroll=2)
     reference_state = init_sac(jax.random.key(0), OBS_DIM, GOAL_DIM, ACTION_DIM, SMALL)
     state = init_sac(jax.random.key(0), OBS_DIM, GOAL_DIM, ACTION_DIM, config)
     batches = jax.vmap(random_batch)(jax.random.split(jax.random.key(1), 5))
@@ -437,11 +419,75 @@ def test_a_block_unrolled_or_on_flat_adam_states_equals_the_default_block(change
         leaves_close(getattr(result, name), getattr(reference, name), rtol=1e-5, atol=1e-6)
     leaves_close(metrics, reference_metrics, rtol=1e-5, atol=1e-6)
     assert not np.allclose(np.asarray(result.log_alpha), np.asarray(reference_state.log_alpha))  # it trained
-    if config.flat_optimizer_state:  # one moment vector per network: [P] leaves, not the params' tree
-        moments = [leaf for leaf in jax.tree.leaves(result.q_opt_state) if leaf.ndim == 1]
-        assert len(moments) == 2 and moments[0].size == sum(x.size for x in jax.tree.leaves(result.q_params))
+
+    def update_scan_unroll(block_state):  # what the update loop is lowered with
+        jaxpr = jax.make_jaxpr(sac_update_block)(block_state, batches, jax.random.key(2)).jaxpr
+        return next(eqn.params["unroll"] for eqn in jaxpr.eqns if eqn.primitive.name == "scan"
+                    and eqn.params["length"] == 5 and "dot_general" in str(eqn.params["jaxpr"]))
+
+    assert (update_scan_unroll(state), update_scan_unroll(reference_state)) == (2, 1)
     with pytest.raises(ValueError, match="scan_unroll=0"):
         SACConfig(scan_unroll=0)
+
+
+def _three_step_update(state, batch, rng):
+    """The update as three separate optimiser steps (a reference written out here): the Q,
+    policy and alpha losses at the start parameters, an Adam step of each on its own
+    gradient (optax.adam with its learning rate), then the Polyak step of the target Q."""
+    config = state.config
+    losses = make_sac_losses(config, ACTION_DIM)
+    noise = update_noise(rng, BATCH, ACTION_DIM)
+    policy, q, log_alpha, target = state.policy_params, state.q_params, state.log_alpha, state.target_q_params
+    q_grads = jax.grad(lambda p: losses.q_loss(p, target, policy, log_alpha, batch, noise[0])[0])(q)
+    (_, aux), policy_grads = jax.value_and_grad(
+        lambda p: losses.policy_loss(p, q, log_alpha, batch.obs, batch.goal, noise[1]), has_aux=True)(policy)
+    alpha_grad = jax.grad(lambda a: losses.alpha_loss(a, aux["log_prob"])[0])(log_alpha)
+
+    def adam_step(params, grads, learning_rate, moments):
+        optimizer = optax.adam(learning_rate)
+        updates, moments = optimizer.update(grads, moments, params)
+        return optax.apply_updates(params, updates), moments
+
+    steps = [adam_step(p, g, lr, optax.adam(lr).init(p)) for p, g, lr in (
+        (policy, policy_grads, config.policy_lr), (q, q_grads, config.q_lr), (log_alpha, alpha_grad, config.alpha_lr))]
+    (policy, _), (q, _), (log_alpha, _) = steps
+    return policy, q, log_alpha, jax.tree.map(lambda t, o: (1 - config.tau) * t + config.tau * o, target, q)
+
+
+@pytest.mark.parametrize("learning_rates", [(1e-3, 1e-3, 1e-3), (3e-4, 1e-3, 3e-2)], ids=["paper", "distinct"])
+def test_the_joint_update_equals_three_separate_optimiser_steps(learning_rates):
+    """One backward pass of the joint loss and one Adam step over the raveled parameters
+    give the three separate steps' networks, temperature and target (float rounding of the
+    same arithmetic in another fusion order: rtol 1e-5, atol 1e-7), also when each segment
+    has its own learning rate; a wrong segment boundary or a missing stop_gradient would
+    move a network by a whole step (~lr)."""
+    policy_lr, q_lr, alpha_lr = learning_rates
+    config = dataclasses.replace(SMALL, policy_lr=policy_lr, q_lr=q_lr, alpha_lr=alpha_lr)
+    state = init_sac(jax.random.key(0), OBS_DIM, GOAL_DIM, ACTION_DIM, config)
+    batch = random_batch(jax.random.key(1), with_mask=True)
+    new_state, _ = update(state, batch, jax.random.key(2))
+    policy, q, log_alpha, target = jax.jit(_three_step_update)(state, batch, jax.random.key(2))
+    leaves_close(new_state.policy_params, policy, rtol=1e-5, atol=1e-7)
+    leaves_close(new_state.q_params, q, rtol=1e-5, atol=1e-7)
+    leaves_close(new_state.target_q_params, target, rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(float(new_state.log_alpha), float(log_alpha), rtol=1e-6)
+    for before, after in ((state.policy_params, policy), (state.q_params, q)):  # a step the test can see
+        assert max(float(jnp.max(jnp.abs(a - b))) for a, b in zip(jax.tree.leaves(before), jax.tree.leaves(after))) \
+            > 0.5 * min(learning_rates)
+
+
+def test_the_update_loop_holds_no_random_number_kernels_and_the_parameters_are_one_vector():
+    """The block draws its samples' noise before its loop, and the state is a few flat
+    vectors: parameters [P], target [Q], Adam's two moments [P]."""
+    state = init_sac(jax.random.key(0), OBS_DIM, GOAL_DIM, ACTION_DIM, SMALL)
+    batches = jax.vmap(random_batch)(jax.random.split(jax.random.key(1), 4))
+    jaxpr = jax.make_jaxpr(sac_update_block)(state, batches, jax.random.key(2)).jaxpr
+    scan = next(eqn for eqn in jaxpr.eqns if eqn.primitive.name == "scan" and eqn.params["length"] == 4)
+    assert "threefry" not in str(scan.params["jaxpr"]) and "random_bits" not in str(scan.params["jaxpr"])
+    sizes = sorted(leaf.size for leaf in jax.tree.leaves(state) if leaf.ndim == 1)
+    num_params = sum(leaf.size for leaf in jax.tree.leaves((state.policy_params, state.q_params))) + 1
+    num_q = sum(leaf.size for leaf in jax.tree.leaves(state.q_params))
+    assert sizes == [num_q, num_params, num_params, num_params], sizes
 
 
 # ------------------------------------------------------------------- learning

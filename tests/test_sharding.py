@@ -114,6 +114,7 @@ LAYOUT_SCRIPT = textwrap.dedent("""
     from envs_mjx.base import Goal
     from experiments.runner import cli, host_loop, presets
     from skewfit_jax import learner, sharding
+    from skewfit_jax.learner.carry import keeping_layout, run_mesh_of
     # A layout needs the evaluation goals' shapes, not their values: zeros instead of
     # simulating and rendering them (the slowest part of building a task).
     skewfit_jax.eval_goals.make_eval_goal_set = lambda env, rng, n: Goal(
@@ -130,13 +131,13 @@ LAYOUT_SCRIPT = textwrap.dedent("""
         for count in (2, 4):
             trainer = host_loop.make_trainer(task, args.alpha, jax.devices()[:count])
             carry = jax.tree.map(lambda leaf: np.zeros(leaf.shape, leaf.dtype), shapes)
-            mesh = learner.run_mesh_of(trainer.spec, carry)
+            mesh = run_mesh_of(trainer.spec, carry)
             carry = sharding.place_carry(carry, mesh)  # as trainer.init places its carry
             empty = [leaf.shape for leaf in jax.tree.leaves(carry) if leaf.size == 0]
             # The chunk's programs return the carry through `keeping_layout`: a program that only
             # passes it through has the same boundary, compiles in seconds, and must accept
-            # its own output again, as train_chunk takes evaluate's.
-            passing = jax.jit(learner.keeping_layout(trainer.spec, lambda c: (c, {}), "pass"), donate_argnums=0)
+            # its own output again, as each chunk takes the last one's.
+            passing = jax.jit(keeping_layout(trainer.spec, lambda c: (c, {}), "pass"), donate_argnums=0)
             compiled = passing.lower(carry).compile()
             carry, _ = compiled(carry)
             carry, _ = compiled(carry)  # raised "compiled for input shardings that disagree" before

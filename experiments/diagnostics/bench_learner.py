@@ -3,7 +3,7 @@
     python -m experiments.diagnostics.bench_learner --out DIR [--task door|pusher|pickup]
         [--seeds 1 8] [--alpha -0.5 [0]] [--chunks 3] [--num-envs 1] [--phases]
         [--matmul-precision highest] [--vae-conv-implementation matmul lax] [--density-dtype float32 bfloat16]
-        [--overlap-evaluation on off] [--sac-matmul-precision process tensorfloat32] [--trace]
+        [--sac-matmul-precision process tensorfloat32] [--trace]
         [--chunk-size 1024 8192] [--scan-unroll 1 4] [--flat-optimizer-state off on]
         [--vae-matmul-precision process tensorfloat32] [--refresh-matmul-precision process tensorfloat32]
         [--xla-command-buffer FLAG_VALUE]
@@ -18,10 +18,8 @@ steady state of a long run: SAC updates from the first step (min_env_steps_befor
 = 0) and the VAE schedule's skewed phase from the first epoch (mle_epochs = 0: 200 VAE
 batches, latent refresh of all 100K slots and a density pass over them every epoch: the
 buffer starts with every slot counted as written, `--empty-buffer` turns that off).
-One chunk = one iteration + one evaluation (10 deterministic episodes), as in training:
-with `--overlap-evaluation on` (what the experiments do where it fits) a chunk is a step of
-`learner.ChunkPipeline`, whose rollout also runs the previous chunk's evaluation; `off`
-runs each evaluation after its chunk (`Trainer.evaluate`).
+One chunk = one iteration + its evaluation (10 deterministic episodes), as in training
+(`learner.run_chunk`: `train_chunk`, then the `evaluate` program).
 Reports the compiled programs' size by phase (`experiments.diagnostics.program_census`: `train_chunk` and `evaluate`), their compile time (lower + compile of both, the two compiles side by side; `trace_and_lower_s` is its first part, the
 Python tracing and lowering to StableHLO, which a warm compilation cache does not save), the median of `--chunks` timed chunks
 after one warm-up chunk, env steps/s = 500 · A · S / t and SAC updates/s = 1000 · A · S / t
@@ -29,13 +27,13 @@ after one warm-up chunk, env steps/s = 500 · A · S / t and SAC updates/s = 100
 rollout, sac, vae, refresh, density, evaluate; refresh and density are parts of vae),
 `--chunks` repeats each after a warm-up, to show where the chunk's time goes.
 `--vae-conv-implementation matmul lax` repeats everything for each conv implementation,
-`--density-dtype float32 bfloat16` for each density-pass dtype, `--overlap-evaluation on off`
-for each way of running the evaluation, `--sac-matmul-precision process tensorfloat32` for the
+`--density-dtype float32 bfloat16` for each density-pass dtype, `--sac-matmul-precision process tensorfloat32` for the
 SAC networks at the process's precision and at their own; likewise `--vae-matmul-precision` (the VAE's
 training batches) and `--refresh-matmul-precision` (latent refresh and density pass).
 `--chunk-size 1024 8192` for each full-buffer chunk size (`--full-buffer-chunk-size`: refresh, density
 and every pass over the buffer), `--scan-unroll 1 4` for each unroll of the SAC update scan and the VAE
-batch loop, `--flat-optimizer-state off on` for Adam over pytrees and over flat vectors.
+batch loop, `--flat-optimizer-state off on` for the conv VAE's Adam over pytrees and over flat vectors
+(SAC's parameters are one raveled vector either way).
 Every option given several values is swept: the variants are their product (in the order above).
 `--xla-command-buffer VALUE` sets XLA_FLAGS' `--xla_gpu_enable_command_buffer=VALUE` (comma-separated
 command types, e.g. FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,WHILE,CONDITIONAL; "" turns command buffers off)
@@ -67,15 +65,14 @@ from skewfit_jax import sac as sac_lib
 def bench_one(task_name: str, num_seeds: int, num_chunks: int, num_envs: int | None, alphas: list[float],
               full_buffer: bool = True, replay_capacity: int | None = None, phases: bool = False,
               conv_implementation: str = "matmul", trace_dir: str | None = None,
-              density_dtype: str = "float32", overlap_evaluation: bool = False,
+              density_dtype: str = "float32",
               sac_matmul_precision: str | None = None, batch_sizes: dict | None = None, **speed_options) -> dict:
     """One variant, timed. speed_options: `paper_task.SPEED_OPTIONS` (None: the preset's);
     batch_sizes: {"sac_batch_size": B, "vae_batch_size": b} overrides (smoke tests only)."""
     task = paper_task(task_name, num_envs, conv_implementation, density_dtype,
                       sac_matmul_precision=sac_matmul_precision, **speed_options)
     config = dataclasses.replace(task.learner_config, min_env_steps_before_training=0,
-                                 vae_schedule=dataclasses.replace(task.learner_config.vae_schedule, mle_epochs=0),
-                                 overlap_evaluation=overlap_evaluation)
+                                 vae_schedule=dataclasses.replace(task.learner_config.vae_schedule, mle_epochs=0))
     if replay_capacity is not None:
         config = dataclasses.replace(config, replay_capacity=replay_capacity)
     config = dataclasses.replace(config, **{name: value for name, value in (batch_sizes or {}).items()
@@ -87,24 +84,22 @@ def bench_one(task_name: str, num_seeds: int, num_chunks: int, num_envs: int | N
         carry = carry.replace(runs=carry.runs.replace(replay=replay.replace(
             steps_written=jnp.full_like(replay.steps_written, trainer.replay_config.capacity_per_env))))
     start = time.perf_counter()
-    lowered = {name: program.lower(carry) for name, program in learner.chunk_programs(trainer).items()}
-    lower_s = time.perf_counter() - start
-    compiled = runtime.compile_lowered(lowered)
+    with runtime.CompileLog() as compile_log:
+        trainer = learner.compile_chunk_programs(trainer, carry)
     compile_s = time.perf_counter() - start
+    lower_s = sum(compile_log.summary()[stage] for stage in ("trace_s", "lower_s"))
     # what this backend compiled, by phase
-    program = {name: program_census.optimized_hlo_census(executable.as_text()) for name, executable in compiled.items()}
-    pipeline = learner.ChunkPipeline(trainer.spec, compiled["train_chunk"], compiled["evaluate"])
+    program = {name: program_census.optimized_hlo_census(getattr(trainer, name).as_text())
+               for name in ("train_chunk", "evaluate")}
 
     def run_chunk():
-        """A step of the pipeline: a chunk and an evaluation (with overlap_evaluation, the
-        previous chunk's, inside it), finished on the device; the chunk it finished."""
+        """A chunk and its evaluation, finished on the device; its outputs."""
         nonlocal carry
-        carry = pipeline.step(carry)
+        carry, outputs = learner.run_chunk(trainer, carry)
         jax.block_until_ready(carry)
-        return pipeline.finished.pop(0) if pipeline.finished else None
+        return outputs
 
-    for _ in range(1 + overlap_evaluation):  # warm-up (overlap: until the step that evaluates inside)
-        run_chunk()
+    run_chunk()  # warm-up
     times = []
     for _ in range(num_chunks):
         start = time.perf_counter()
@@ -121,18 +116,18 @@ def bench_one(task_name: str, num_seeds: int, num_chunks: int, num_envs: int | N
     trace = None
     if trace_dir is not None:  # one more chunk under the profiler: its kernels, summed by name
         trace = trace_summary.trace_call(run_chunk, trace_dir)
-        trace["optimized_hlo"] = {name: trace_summary.write_hlo(executable, os.path.join(trace_dir, f"{name}.hlo.txt.gz"))
-                                  for name, executable in compiled.items()}
+        trace["optimized_hlo"] = {name: trace_summary.write_hlo(getattr(trainer, name), os.path.join(trace_dir, f"{name}.hlo.txt.gz"))
+                                  for name in ("train_chunk", "evaluate")}
         print(f"[bench_learner]   traced chunk: {trace['traced_wall_s']:.2f}s wall, {trace['kernels']:,} kernels "
               f"({trace['distinct_kernels']:,} distinct), device busy {trace['device_time_s']:.2f}s", flush=True)
     phase_times = time_phases(trainer, carry, num_chunks) if phases else None
     num_runs = num_seeds * len(alphas)
     return {"task": task_name, "seeds": num_seeds, "alphas": alphas, "runs": num_runs, "num_envs": config.num_envs,
             "vae_conv_implementation": conv_implementation, "density_dtype": density_dtype,
-            "overlap_evaluation": overlap_evaluation, "sac_matmul_precision": sac_matmul_precision or "process",
+            "sac_matmul_precision": sac_matmul_precision or "process",
             "full_buffer_chunk_size": config.full_buffer_chunk_size, "scan_unroll": task.sac_config.scan_unroll,
             "vae_loop_unroll": config.vae_loop_unroll,
-            "flat_optimizer_state": task.sac_config.flat_optimizer_state,
+            "flat_optimizer_state": speed_options.get("flat_optimizer_state"),
             "vae_matmul_precision": config.vae_matmul_precision or "process",
             "refresh_matmul_precision": config.refresh_matmul_precision or "process",
             "loop_bodies": {name: census["loop_bodies"] for name, census in program.items()},
@@ -190,9 +185,6 @@ def main(argv=None) -> dict:
     parser.add_argument("--density-dtype", nargs="+", default=["float32"], choices=list(vae_conv.DENSITY_DTYPES),
                         help="time each (same call): the density pass's encoder and decoder in float32 (default) "
                              "and/or bfloat16")
-    parser.add_argument("--overlap-evaluation", nargs="+", default=["on"], choices=("on", "off"),
-                        help="time each (same call): the evaluation inside the next chunk's rollout (on, default, "
-                             "as the experiments run it) and/or after its chunk (off)")
     parser.add_argument("--sac-matmul-precision", nargs="+", default=["process"],
                         choices=("process",) + sac_lib.NETWORK_PRECISIONS,
                         help="time each (same call): the SAC networks at the process's precision (default, "
@@ -238,30 +230,30 @@ def main(argv=None) -> dict:
     os.makedirs(args.out, exist_ok=True)
     results = []
     configurations = list(itertools.product(
-        args.vae_conv_implementation, args.density_dtype, args.overlap_evaluation, args.sac_matmul_precision,
+        args.vae_conv_implementation, args.density_dtype, args.sac_matmul_precision,
         args.vae_matmul_precision, args.refresh_matmul_precision, args.chunk_size, args.scan_unroll,
         args.flat_optimizer_state, args.seeds))
-    for (conv_implementation, density_dtype, overlap, sac_precision, vae_precision, refresh_precision, chunk_size,
+    for (conv_implementation, density_dtype, sac_precision, vae_precision, refresh_precision, chunk_size,
          unroll, flat, num_seeds) in configurations:
-        variant = (f"{conv_implementation}_{density_dtype}_overlap_{overlap}_sac_{sac_precision}_vae_{vae_precision}_"
+        variant = (f"{conv_implementation}_{density_dtype}_sac_{sac_precision}_vae_{vae_precision}_"
                    f"refresh_{refresh_precision}_chunk_{chunk_size or 'preset'}_unroll_{unroll}_flat_{flat}")
         trace_dir = os.path.join(args.out, f"trace_{variant}_S{num_seeds}")
         try:
             result = bench_one(args.task, num_seeds, args.chunks, args.num_envs, args.alpha,
                                not args.empty_buffer, args.replay_capacity, args.phases, conv_implementation,
-                               trace_dir if args.trace else None, density_dtype, overlap == "on",
+                               trace_dir if args.trace else None, density_dtype,
                                None if sac_precision == "process" else sac_precision,
                                full_buffer_chunk_size=chunk_size, scan_unroll=unroll, flat_optimizer_state=flat,
                                vae_matmul_precision=None if vae_precision == "process" else vae_precision,
                                refresh_matmul_precision=None if refresh_precision == "process" else refresh_precision,
                                batch_sizes={"sac_batch_size": args.sac_batch_size,
                                             "vae_batch_size": args.vae_batch_size})
-        except (ValueError, SystemExit) as error:  # e.g. --overlap-evaluation on where the settings do not allow it
+        except (ValueError, SystemExit) as error:  # settings the configs refuse
             parser.error(str(error))
         result["variant"] = variant
         results.append(result)
         bodies = result["loop_bodies"]["train_chunk"]
-        print(f"[bench_learner] {args.task} convs={conv_implementation} density={density_dtype} overlap={overlap} "
+        print(f"[bench_learner] {args.task} convs={conv_implementation} density={density_dtype} "
               f"sac_precision={sac_precision} vae_precision={vae_precision} refresh_precision={refresh_precision} "
               f"chunk={result['full_buffer_chunk_size']} unroll={unroll} flat={flat} "
               f"loop-body kernels: {body_kernels_line(bodies)} "

@@ -1,12 +1,12 @@
 """What the fused learner's chunk programs are made of: loops, branches, calls and their size.
 
     python -m experiments.diagnostics.program_census --out DIR [--task door|pusher|pickup]
-        [--seeds 3] [--alpha -0.5 0] [--num-envs 5] [--compile] [--overlap-evaluation auto|on|off]
+        [--seeds 3] [--alpha -0.5 0] [--num-envs 5] [--compile]
         [--method skewfit|rig|her|count|icm|discern-g|discern|autogoal-gan]
         [--programs chunk|phases] [--scan-unroll U] [--flat-optimizer-state off|on]
 
 Traces and lowers the two programs a chunk of training runs, `Trainer.train_chunk` and
-`Trainer.evaluate`, of the task's paper program (the shapes of the experiment's own program;
+`Trainer.evaluate` (every episode a policy plays), of the task's paper program (the shapes of the experiment's own program;
 nothing runs) and counts, in each one's jaxpr (what JAX traced, the same on every backend):
   - every loop: each `scan` with its length and `unroll` (a scan with unroll > 1 is code
     XLA compiles once per unrolled step), each `while`;
@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import argparse
 import collections
-import dataclasses
 import json
 import os
 import re
@@ -235,11 +234,12 @@ def optimized_hlo_census(text: str) -> dict:
             "loop_bodies": loop_body_kernels(text)}
 
 
-def census_of_program(program, carry, compile_program: bool) -> dict:
-    """The census of one jitted program of the carry: trace and lower times, jaxpr and
-    StableHLO counts and, when `compile_program`, its compile time and optimized HLO."""
+def census_of_program(program, args: tuple, compile_program: bool) -> dict:
+    """The census of one jitted program for its arguments `args` (arrays or shape structs):
+    trace and lower times, jaxpr and StableHLO counts and, when `compile_program`, its compile
+    time and optimized HLO."""
     start = time.perf_counter()
-    traced = program.trace(carry)
+    traced = program.trace(*args)
     trace_s = time.perf_counter() - start
     lowered = traced.lower()
     result = {"trace_s": trace_s, "lower_s": time.perf_counter() - start - trace_s,
@@ -256,9 +256,9 @@ LOOP_PHASES = ("sac", "vae")  # `--programs phases`: the phases that hold the se
 
 
 def census_of_chunk(task_name: str, num_seeds: int, alphas: list[float], num_envs: int | None,
-                    compile_program: bool, overlap_evaluation: bool | None = None, method: str = "skewfit",
+                    compile_program: bool, method: str = "skewfit",
                     programs_of: str = "chunk", **speed_options) -> dict:
-    """The census of each of the chunk's programs (`learner.chunk_programs`), traced in that order
+    """The census of each of the chunk's programs (`train_chunk`, `evaluate`), traced in that order
     (the evaluation reuses the traces of the env step the chunk made); with programs_of="phases"
     of the `LOOP_PHASES` alone instead (`Trainer.phases`: no env step, a far smaller compile).
     speed_options: `paper_task.SPEED_OPTIONS` (e.g. scan_unroll=4, flat_optimizer_state="on")."""
@@ -267,18 +267,18 @@ def census_of_chunk(task_name: str, num_seeds: int, alphas: list[float], num_env
     if programs_of not in ("chunk", "phases"):
         raise ValueError(f"programs_of={programs_of!r} must be 'chunk' or 'phases'")
     task = paper_task(task_name, num_envs, method=method, **speed_options)
-    config = task.learner_config  # overlap_evaluation as the experiment sets it, unless given
-    if overlap_evaluation is not None:
-        config = dataclasses.replace(config, overlap_evaluation=overlap_evaluation)
+    config = task.learner_config
     trainer = learner.make_train(config, task.env, task.model, task.sac_config, task.eval_goals, alphas)
     carry = jax.eval_shape(lambda key: trainer.init(key, num_seeds), jax.random.PRNGKey(0))
-    chosen = (learner.chunk_programs(trainer) if programs_of == "chunk"
-              else {f"phase_{name}": trainer.phases[name] for name in LOOP_PHASES})
-    programs = {name: census_of_program(program, carry, compile_program) for name, program in chosen.items()}
+    snapshots = jax.eval_shape(lambda c: learner.chunk_end(trainer.spec, c)[0], carry)
+    chosen = ({"train_chunk": (trainer.train_chunk, (carry,)),
+               "evaluate": (trainer.evaluate, (snapshots, learner.own_evaluation(trainer.spec, 0)))}
+              if programs_of == "chunk" else {f"phase_{name}": (trainer.phases[name], (carry,)) for name in LOOP_PHASES})
+    programs = {name: census_of_program(program, args, compile_program) for name, (program, args) in chosen.items()}
     result = {"task": task_name, "method": method, "seeds": num_seeds, "alphas": alphas, "runs": num_seeds * len(alphas),
-              "num_envs": config.num_envs, "overlap_evaluation": config.overlap_evaluation, "programs": programs,
+              "num_envs": config.num_envs, "programs": programs,
               "programs_of": programs_of, "scan_unroll": task.sac_config.scan_unroll,
-              "vae_loop_unroll": config.vae_loop_unroll, "flat_optimizer_state": task.sac_config.flat_optimizer_state}
+              "vae_loop_unroll": config.vae_loop_unroll, "flat_optimizer_state": speed_options.get("flat_optimizer_state")}
     if compile_program:
         result["backend"] = jax.default_backend()
         result["compile_s"] = sum(program["compile_s"] for program in programs.values())
@@ -318,9 +318,6 @@ def main(argv=None) -> dict:
                         help="the alpha axis (default -0.5 0: Skew-Fit and RIG, the experiments' program shape)")
     parser.add_argument("--num-envs", type=int, default=5, help="envs per run (the Door experiment's 5)")
     parser.add_argument("--compile", action="store_true", help="also compile it on this backend (slow on CPU)")
-    parser.add_argument("--overlap-evaluation", choices=("auto", "on", "off"), default="auto",
-                        help="the chunk with the evaluation inside its rollout (on) or not (off); auto: as the "
-                             "experiment runs it")
     from experiments.runner import methods
 
     parser.add_argument("--method", choices=methods.METHODS, default="skewfit",
@@ -345,15 +342,14 @@ def main(argv=None) -> dict:
     settings = runtime.configure_jax("highest")
     if args.compile:  # a compile time, not a cache read
         jax.config.update("jax_enable_compilation_cache", False)
-    overlap = {"auto": None, "on": True, "off": False}[args.overlap_evaluation]
     try:
-        result = census_of_chunk(args.task, args.seeds, args.alpha, args.num_envs, args.compile, overlap, args.method,
+        result = census_of_chunk(args.task, args.seeds, args.alpha, args.num_envs, args.compile, args.method,
                                  args.programs, scan_unroll=args.scan_unroll,
                                  flat_optimizer_state=args.flat_optimizer_state)
-    except (ValueError, SystemExit) as error:  # an overlap (or unroll) the settings do not allow
+    except (ValueError, SystemExit) as error:  # an unroll the settings do not allow
         parser.error(str(error))
-    print(f"[program_census] {args.task} --method {args.method}, {result['runs']} runs x {result['num_envs']} envs, overlap_evaluation="
-          f"{result['overlap_evaluation']}", flush=True)
+    print(f"[program_census] {args.task} --method {args.method}, {result['runs']} runs x {result['num_envs']} envs",
+          flush=True)
     for name, program in result["programs"].items():
         print(f"[program_census]   {summary_line(name, program, result.get('backend'))}", flush=True)
     if args.compile:

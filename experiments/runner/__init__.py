@@ -3,7 +3,7 @@
     cli.py              the command line: one parser, validated before anything heavy is imported
     presets.py          the image tasks' settings and presets as data, and `main(name, argv)` of a task
     protocol.py         the paper's text against the authors' release: one switch, each setting on its own
-    task.py             what a task is (Task) and how --num-envs / --iterations-per-eval / --overlap-evaluation
+    task.py             what a task is (Task) and how --num-envs / --iterations-per-eval
                         reach its learner config, with their refusals
     host_loop.py        init or resume, compile, chunks, progress, checkpoints: the run of every RL experiment
     records.py          metrics.jsonl rows of a chunk, the checks on them (non-finite losses), summary.json

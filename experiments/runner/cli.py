@@ -19,7 +19,6 @@ DENSITY_DTYPES = ("float32", "bfloat16")  # skewfit_jax.vae_conv.DENSITY_DTYPES
 SAC_PRECISIONS = MATMUL_PRECISIONS  # skewfit_jax.sac.NETWORK_PRECISIONS
 
 
-OVERLAP_EVALUATION = ("auto", "on", "off")
 OBSERVATIONS = ("image", "state")  # what the image tasks' learner sees (experiments.runner.presets)
 CONV_VAE_OPTIONS = ("beta", "vae_loss", "vae_conv_implementation", "density_dtype")  # the conv VAE's only
 
@@ -39,12 +38,6 @@ def build_parser(task_name: str, description: str, default_alphas: list[float]) 
     p.add_argument("--env-steps", type=int, default=None, help="env steps per run (overrides the preset)")
     p.add_argument("--num-envs", type=int, default=None, help="parallel exploration envs per run (overrides)")
     p.add_argument("--iterations-per-eval", type=int, default=None, help="iterations per evaluation (overrides)")
-    p.add_argument("--overlap-evaluation", choices=OVERLAP_EVALUATION, default="auto",
-                   help="auto (default): run each evaluation inside the next chunk's rollout, batched with its "
-                        "env steps (the same results, fewer sequential steps), wherever the settings allow it "
-                        "(evaluation envs of its own, one iteration per chunk, evaluation episodes a multiple of "
-                        "the episodes per iteration), else after the chunk; on: require it; off: always after "
-                        "the chunk, as a program of its own")
     p.add_argument("--checkpoint-every", type=int, default=None, help="checkpoint every this many chunks "
                    "(default: 1 for quick; paper presets save by time, --checkpoint-minutes)")
     p.add_argument("--checkpoint-minutes", type=float, default=None,

@@ -7,7 +7,7 @@ is one step of `write_each`, in this order:
     goal_samples.npy        goals sampled from each run's final p_phi (`Trainer.sample_goal_observations`)
     final goal set          every goal of a fixed set that --seed does not move, from fresh envs
                             (`final_goal_set_evaluation`; summary.json "final_goal_set")
-    videos/final, reached_goals.npz   the last evaluation repeated with its frames (image tasks)
+    videos/final, reached_goals.npz   the frames of the last evaluation (image tasks)
     learning_curve.png, eval_metrics.png, goal_samples.png, reached_goals.png,
     exploration_pickups.png (`figure_outputs`: from the files above and metrics.jsonl alone)
     TensorBoard images      each run's goal samples
@@ -132,14 +132,20 @@ def redraw_run_folder(folder: str, into: str | None = None, say: Callable[[str],
 
 def final_goal_set_evaluation(trainer, snapshots, goals, headline_metric: str, alphas) -> dict:
     """Every goal of `goals` (leaves [n, ...], the same for every run) once per run, from
-    fresh envs whose keys come from FINAL_GOAL_SET_KEY, with the deterministic policy of
-    `snapshots` ([A, S]). Returns summary.json's "final_goal_set": episodes, the headline per
-    alpha (mean, std over seeds, per seed) and every metric's per-run mean."""
-    import jax
+    fresh envs reset from keys of FINAL_GOAL_SET_KEY (`learner.play_fresh_episodes`), with
+    the deterministic policy of `snapshots` ([A, S]). Returns summary.json's "final_goal_set":
+    episodes, the headline per alpha (mean, std over seeds, per seed) and every metric's
+    per-run mean."""
+    from skewfit_jax import learner, runtime
 
     count = int(goals.image.shape[0])
-    env_keys = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(FINAL_GOAL_SET_KEY), 1), count)
-    per_episode, _ = trainer.run_policy(snapshots, env_keys, goals, False)
+    played = learner.play_fresh_episodes(trainer, snapshots, goals, runtime.raw_key(FINAL_GOAL_SET_KEY))
+    per_episode = {name: values for name, values in played.items() if name not in ("frames", "goal_observations")}
+    return final_goal_set_summary(per_episode, count, headline_metric, alphas)
+
+
+def final_goal_set_summary(per_episode: dict, count: int, headline_metric: str, alphas) -> dict:
+    """summary.json's "final_goal_set" from per-episode metrics {name: [A, S, n]}."""
     means = {name: np.asarray(values, np.float64).mean(axis=-1) for name, values in per_episode.items()}
     headline = {f"{alpha:g}": {"mean": float(means[headline_metric][a].mean()),
                                "std": float(means[headline_metric][a].std()),

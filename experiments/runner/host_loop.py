@@ -53,7 +53,7 @@ from experiments.runner.run_folder import (
     write_json,
     write_rows,
 )
-from experiments.runner.task import Task, checkpoint_every_of, overlap_evaluation_refusal
+from experiments.runner.task import Task, checkpoint_every_of
 from skewfit_jax import checkpoint, learner, replay, runtime
 from skewfit_jax.observation_models import ObservationModel
 
@@ -78,16 +78,16 @@ def goal_grid(samples: np.ndarray, columns: int = 4) -> np.ndarray:
     return grid
 
 
-def write_evaluation_videos(trainer, snapshots, evaluation_index: int, folder: str, episodes: int,
-                            metric: str, writers, env_steps: int) -> tuple[list[str], dict]:
-    """Repeat evaluation `evaluation_index` from the snapshots with its frames recorded, write
-    one video per run of its first `episodes` episodes, and an image of each run's first
-    episode to TensorBoard. Returns the video paths and, for every episode of the evaluation,
-    {"goals", "final_frames": [A, S, n, *O] uint8, "final_metric": [A, S, n]}."""
-    _, per_episode, all_frames, all_goals = trainer.evaluate_snapshots(snapshots, np.int32(evaluation_index), True)
-    all_frames, all_goals, all_final = np.asarray(all_frames), np.asarray(all_goals), np.asarray(per_episode[metric])
-    frames, goals, final = all_frames[:, :, :episodes], all_goals[:, :, :episodes], all_final[:, :, :episodes]
-    paths = videos.write_run_videos(folder, frames, goals, final, metric, trainer.alphas)
+def write_evaluation_videos(episodes, folder: str, count: int, metric: str, writers, env_steps: int,
+                            alphas) -> tuple[list[str], dict]:
+    """One video per run of the first `count` episodes of an evaluation (`learner.Episodes`,
+    whose frames every evaluation keeps), and an image of each run's first episode to
+    TensorBoard. Returns the video paths and, for every episode of the evaluation, {"goals",
+    "final_frames": [A, S, n, *O] uint8, "final_metric": [A, S, n]}."""
+    all_frames, all_goals, all_final = (np.asarray(x) for x in jax.device_get(
+        (episodes.frames, episodes.goal_observations, episodes.metrics[metric])))
+    frames, goals, final = all_frames[:, :, :count], all_goals[:, :, :count], all_final[:, :, :count]
+    paths = videos.write_run_videos(folder, frames, goals, final, metric, alphas)
     for a in range(frames.shape[0]):
         for s in range(frames.shape[1]):
             writers.image(a, s, "evaluation_episode", videos.frame_strip(frames[a, s, 0], goals[a, s, 0]), env_steps)
@@ -226,8 +226,6 @@ def _run(task: Task, args, settings: dict, stop: StopSignals, compile_log: runti
     checkpoint_dir = os.path.join(out, "checkpoints")
     metrics_path = os.path.join(out, "metrics.jsonl")
     tag = f"[{task.name}]"
-    evaluation_note = ("--overlap-evaluation off" if getattr(args, "overlap_evaluation", "auto") == "off"
-                       else overlap_evaluation_refusal(config, args))
 
     def start_up(stage: str) -> None:
         """Until training starts a signal ends the process at once, saying what is on disk."""
@@ -250,7 +248,7 @@ def _run(task: Task, args, settings: dict, stop: StopSignals, compile_log: runti
           f"{buffer_bytes * num_runs / 2**30:.3f} GiB ({config.replay_capacity} slots of "
           f"{trainer.replay_config.image_shape} {trainer.replay_config.observation_dtype})", flush=True)
 
-    init_key = jax.random.PRNGKey(args.seed)
+    init_key = runtime.raw_key(args.seed)
     start_chunk, wall_before, protected_step = 0, 0.0, None
     say = lambda message: print(f"{tag} {message}", flush=True)  # noqa: E731
     if resuming:
@@ -273,18 +271,16 @@ def _run(task: Task, args, settings: dict, stop: StopSignals, compile_log: runti
         say(f"resumed from {checkpoint_dir}/{step}: {start_chunk}/{num_chunks} chunks done")
     else:
         start_up("initialising the runs")
-        carry = trainer.init(init_key, num_seeds)
+        carry, start_snapshot, start_buffer_metrics = trainer.start(init_key, num_seeds)
         if os.path.exists(metrics_path):
             os.remove(metrics_path)
 
     start_up("compiling")
     t_compile = time.perf_counter()
     if start_chunk < num_chunks:
-        programs = runtime.compile_programs(learner.chunk_programs(trainer), carry)
+        trainer = learner.compile_chunk_programs(trainer, carry)
     else:  # --resume of a finished run: nothing to train, only the final outputs to write
         say(f"all {num_chunks} chunks are done: writing the final outputs again")
-        programs = {"train_chunk": None, "evaluate": None}
-    evaluate = programs["evaluate"]
     # The untrained policy is evaluated at env step 0 (chunk 0), unless a pre-collection comes
     # first: its last chunk's evaluation (nothing trained yet) is the untrained one then.
     evaluate_untrained = not resuming and config.pre_collection_env_steps == 0
@@ -301,26 +297,24 @@ def _run(task: Task, args, settings: dict, stop: StopSignals, compile_log: runti
     video_episodes = min(getattr(args, "video_episodes", 2), config.num_eval_envs)
     keep_exports = getattr(args, "keep_exports", 3)
     make_videos = observations_are_images(task.model)
-    if config.overlap_evaluation:
-        say(f"evaluations: {config.num_eval_envs} episodes per run, each inside the next chunk's rollout "
-            f"({config.eval_episodes_per_rollout_episode} beside each exploration episode; a chunk is reported when "
-            f"its evaluation is done; --overlap-evaluation off runs them after their chunks)")
-    else:
-        say(f"evaluations: {config.num_eval_envs} episodes per run after each chunk, a program of their own"
-            + (f" ({evaluation_note})" if evaluation_note else ""))
+    say(f"evaluations: {config.num_eval_envs} episodes per run after each chunk"
+        + (" on the exploration envs" if config.eval_on_exploration_envs else ""))
     if make_videos:
         when = f"every {video_every} evaluations and at the end" if video_every else "of the final evaluation only"
         say(f"videos: {video_episodes} evaluation episodes per run {when} "
             f"({'MP4' if videos.mp4_available() else 'GIF: imageio-ffmpeg is not installed'}) in {out}/videos")
     else:
         say(f"videos: none (the observations are {task.model.observation_shape} states, not images)")
-    last_snapshot = None
+    last_evaluation = None  # the newest evaluation: (snapshots, its number, env steps, its Episodes)
+    seconds = {"training": 0.0, "evaluation": 0.0}  # summary.json "seconds", this process's
 
     t_start = time.perf_counter()
     if evaluate_untrained:
         start_up("evaluating the untrained policy")
-        carry, evaluation = evaluate(carry)
+        t_evaluation = time.perf_counter()
+        carry, episodes, evaluation = learner.evaluate_carry(trainer, carry, start_snapshot, start_buffer_metrics, 0)
         evaluation = {k: np.asarray(v) for k, v in jax.device_get(evaluation).items()}
+        seconds["evaluation"] += time.perf_counter() - t_evaluation
         untrained_rows = chunk_rows(0, 0, alphas, num_seeds, evaluation, {})
         append_rows(metrics_path, untrained_rows)
         writers.scalars(untrained_rows)
@@ -355,44 +349,30 @@ def _run(task: Task, args, settings: dict, stop: StopSignals, compile_log: runti
             return True
         return bool(checkpoint_minutes) and time.perf_counter() - last_save_time >= 60 * checkpoint_minutes
 
-    def record(chunk_index: int, outputs) -> tuple[dict | None, int]:
-        """Write the chunk's rows; returns (evaluation or None, SAC updates per run in the chunk)."""
+    def report(chunk: int, outputs, chunk_seconds: float) -> None:
+        """Rows, export, videos and progress line of a finished chunk."""
+        nonlocal last_evaluation
         train, evaluation = learner.summarise_chunk(outputs)
         valid_slots = np.asarray(jax.device_get(outputs.iteration_metrics["skew_valid_slots"]))
         skewed = np.asarray(jax.device_get(outputs.phase_flags["skew"]), bool)
         measured = valid_slots[skewed][np.isfinite(valid_slots[skewed])]
-        check_finite(train, chunk_index + 1, float(measured.min()) if measured.size else None)
+        check_finite(train, chunk, float(measured.min()) if measured.size else None)
         env_steps = int(outputs.clock.env_steps)
-        rows = chunk_rows(chunk_index + 1, env_steps, alphas, num_seeds, evaluation, train)
+        rows = chunk_rows(chunk, env_steps, alphas, num_seeds, evaluation, train)
         append_rows(metrics_path, rows)
         writers.scalars(rows)
-        return evaluation, int(np.sum(jax.device_get(outputs.phase_flags["sac"]))) * config.sac_updates_per_iteration
-
-    def chunk_of(outputs) -> int:
-        """The 1-based number of the chunk `outputs` (ChunkOutputs) belong to."""
-        return int(outputs.clock.iteration) // config.iterations_per_evaluation
-
-    def report(outputs, chunk_seconds: float) -> None:
-        """Rows, export, videos and progress line of a finished chunk."""
-        nonlocal completed, last_snapshot, in_flight
-        chunk = chunk_of(outputs)
-        in_flight = f"the results of chunk {chunk}/{num_chunks} are being written"
-        evaluation, sac_updates = record(chunk - 1, outputs)
-        completed = chunk
-        pipeline.finished.pop(0)
+        sac_updates = int(np.sum(jax.device_get(outputs.phase_flags["sac"]))) * config.sac_updates_per_iteration
         if evaluation is not None:
-            evaluation_index = int(outputs.clock.evaluations) - 1
-            last_snapshot = (outputs.snapshot, evaluation_index, int(outputs.clock.env_steps))
+            index = outputs.evaluation_index
+            last_evaluation = (outputs.snapshot, index, env_steps, outputs.episodes)
             policy_export.save_export(out, chunk, outputs.snapshot,
-                                      {"env_steps": last_snapshot[2], "evaluation_index": evaluation_index,
+                                      {"env_steps": env_steps, "evaluation_index": index,
                                        "alphas": alphas, "seeds": num_seeds}, keep=keep_exports)
-            if make_videos and video_every and evaluation_index % video_every == 0:
-                write_evaluation_videos(trainer, outputs.snapshot, evaluation_index,
-                                        os.path.join(out, "videos", f"{chunk:06d}"), video_episodes,
-                                        task.headline_metric, writers, last_snapshot[2])
+            if make_videos and video_every and index % video_every == 0:
+                write_evaluation_videos(outputs.episodes, os.path.join(out, "videos", f"{chunk:06d}"),
+                                        video_episodes, task.headline_metric, writers, env_steps, alphas)
         elapsed = time.perf_counter() - t_start
-        done_here = trained - start_chunk
-        eta = elapsed / done_here * (num_chunks - trained)
+        eta = elapsed / (chunk - start_chunk) * (num_chunks - chunk)
         throughput = steps_per_chunk * num_runs / chunk_seconds
         headline = ("pre-collection (no training, no evaluation)" if evaluation is None else
                     f"{task.headline_metric}: {format_evaluation(evaluation, task.headline_metric, alphas)}")
@@ -402,12 +382,6 @@ def _run(task: Task, args, settings: dict, stop: StopSignals, compile_log: runti
               f"{sac_updates * num_runs / chunk_seconds:,.0f} SAC updates/s"
               f" | elapsed {elapsed:.0f}s eta {eta:.0f}s", flush=True)
 
-    # With overlap_evaluation a chunk's evaluation runs inside the next chunk, so a chunk is
-    # reported one chunk later (or when the pipeline settles: before a checkpoint, at the end).
-    pipeline = learner.ChunkPipeline(trainer.spec, programs["train_chunk"], evaluate)  # .finished: rows not written yet
-    completed = trained = start_chunk  # chunks whose rows are written / chunks the carry holds
-    in_flight = f"chunk {start_chunk + 1}/{num_chunks} is running"  # what a stop signal waits for (said)
-
     def kept() -> str:
         """What is on disk, said when a third signal ends the process at once."""
         if last_saved is None:
@@ -415,36 +389,22 @@ def _run(task: Task, args, settings: dict, stop: StopSignals, compile_log: runti
         return f"the newest complete checkpoint (after {last_saved} chunks) is in {checkpoint_dir}: continue with " \
                f"--resume {out}"
 
-    def settle_and_report(chunk_seconds: float) -> None:
-        """Evaluate what the carry owes and write every finished chunk's rows (before a checkpoint)."""
-        nonlocal carry, in_flight
-        if pipeline.pending:
-            in_flight = f"the evaluation of chunk {trained}/{num_chunks} is running"
-        carry = pipeline.settle(carry)
-        while pipeline.finished:
-            report(pipeline.finished[0], chunk_seconds)
-
+    in_flight = f"chunk {start_chunk + 1}/{num_chunks} is running"  # what a stop signal waits for (said)
     stop.deferred(lambda: in_flight, kept)
-    chunk_start_time = time.perf_counter()
-    for chunk_index in range(start_chunk, num_chunks):
-        in_flight = f"chunk {chunk_index + 1}/{num_chunks} is running"
-        carry = pipeline.step(carry)
-        trained = chunk_index + 1
-        in_flight = f"chunk {trained}/{num_chunks} has ended and its results are being written"
-        save_now = save_due(trained) or stop.requested is not None
-        now = time.perf_counter()
-        chunk_seconds, chunk_start_time = now - chunk_start_time, now
-        if save_now:  # a checkpoint holds a carry that owes no evaluation
-            settle_and_report(chunk_seconds)
-        while pipeline.finished:
-            report(pipeline.finished[0], chunk_seconds)
+    for chunk in range(start_chunk + 1, num_chunks + 1):
+        in_flight = f"chunk {chunk}/{num_chunks} is running"
+        t_chunk = time.perf_counter()
+        carry, outputs = learner.run_chunk(trainer, carry)
+        chunk_seconds = time.perf_counter() - t_chunk
+        seconds["training"] += outputs.seconds["training"]
+        seconds["evaluation"] += outputs.seconds["evaluation"]
+        in_flight = f"chunk {chunk}/{num_chunks} has ended and its results are being written"
+        report(chunk, outputs, chunk_seconds)
+        if save_due(chunk) or stop.requested is not None:
+            save(chunk)
         if stop.requested is not None:  # also a signal that came in while the chunk's results were written
-            settle_and_report(chunk_seconds)
-        if (save_now or stop.requested is not None) and last_saved != completed:
-            save(completed)
-        if stop.requested is not None:
             writers.close()
-            say(f"stopped by {signal_name(stop.requested)}: saved the carry after {completed} chunks to "
+            say(f"stopped by {signal_name(stop.requested)}: saved the carry after {chunk} chunks to "
                 f"{checkpoint_dir}; continue with --resume {out}")
             raise Stopped(stop.requested)
     stop.at_once(lambda name: f"stopped by {name} while writing the final outputs; the final checkpoint (after "
@@ -457,12 +417,13 @@ def _run(task: Task, args, settings: dict, stop: StopSignals, compile_log: runti
                            buffer_bytes, trainer)
     summary_path = os.path.join(out, "summary.json")
     summary["compilations"] = compile_log.summary()
+    summary["seconds"] = {**seconds, "note": "this process's training (chunks) and evaluations, wall clock"}
     write_json(summary_path, summary)  # the results first: every derived output below is written on its own
-    if last_snapshot is None and policy_export.has_exports(out):  # --resume of a finished run
+    if last_evaluation is None and policy_export.has_exports(out):  # --resume of a finished run
         snapshots, metadata, _ = policy_export.load_export(out, trainer, num_seeds)
-        last_snapshot = (snapshots, int(metadata["evaluation_index"]), int(metadata["env_steps"]))
+        last_evaluation = (snapshots, int(metadata["evaluation_index"]), int(metadata["env_steps"]), None)
     failures = final_outputs.write_each(
-        _trainer_outputs(task, args, out, trainer, carry, alphas, num_seeds, last_snapshot, writers, summary,
+        _trainer_outputs(task, args, out, trainer, carry, alphas, num_seeds, last_evaluation, writers, summary,
                          video_episodes, make_videos, rows), say)
     failures += final_outputs.write_each(  # the figures of the files written just now
         final_outputs.figure_outputs(out, task.name, task.headline_metric, rows, alphas,
@@ -488,29 +449,32 @@ def _run(task: Task, args, settings: dict, stop: StopSignals, compile_log: runti
     return summary
 
 
-def _trainer_outputs(task: Task, args, out: str, trainer, carry, alphas, num_seeds: int, last_snapshot, writers,
+def _trainer_outputs(task: Task, args, out: str, trainer, carry, alphas, num_seeds: int, last_evaluation, writers,
                      summary: dict, video_episodes: int, make_videos: bool, rows: list[dict]) -> list:
-    """The final outputs that need the trained carry or the last evaluation's snapshot, as
-    (name, write) steps of `final_outputs.write_each` (module docstring)."""
+    """The final outputs that need the trained carry or the last evaluation, as (name, write)
+    steps of `final_outputs.write_each` (module docstring). last_evaluation: (snapshots, its
+    number, env steps, its Episodes or None: repeated from the snapshots), or None."""
     samples_path = os.path.join(out, "goal_samples.npy")
     final_env_steps = rows[-1]["env_steps"] if rows else 0
 
     def goal_samples() -> None:
-        samples = trainer.sample_goal_observations(carry, jax.random.PRNGKey(args.seed + 1), task.num_goal_samples)
+        samples = trainer.sample_goal_observations(carry, runtime.raw_key(args.seed + 1), task.num_goal_samples)
         np.save(samples_path, np.asarray(samples))
 
     def final_goal_set() -> None:
         summary["final_goal_set"] = final_outputs.final_goal_set_evaluation(
-            trainer, last_snapshot[0], task.final_goal_set, task.headline_metric, alphas)
+            trainer, last_evaluation[0], task.final_goal_set, task.headline_metric, alphas)
         summary["final_goal_set"]["goals"] = task.final_goal_set_note
         write_json(os.path.join(out, "summary.json"), summary)
 
     def final_videos() -> None:
-        _, reached = write_evaluation_videos(trainer, last_snapshot[0], last_snapshot[1],
-                                             os.path.join(out, "videos", "final"), video_episodes,
-                                             task.headline_metric, writers, last_snapshot[2])
+        snapshots, index, env_steps, episodes = last_evaluation
+        if episodes is None:
+            episodes = trainer.evaluate(snapshots, learner.own_evaluation(trainer.spec, index))
+        _, reached = write_evaluation_videos(episodes, os.path.join(out, "videos", "final"), video_episodes,
+                                             task.headline_metric, writers, env_steps, alphas)
         plots.save_reached_goals(os.path.join(out, "reached_goals.npz"), **reached,
-                                 metric_name=task.headline_metric, alphas=alphas, env_steps=last_snapshot[2])
+                                 metric_name=task.headline_metric, alphas=alphas, env_steps=env_steps)
 
     def goal_sample_images() -> None:
         samples = np.load(samples_path)
@@ -519,9 +483,9 @@ def _trainer_outputs(task: Task, args, out: str, trainer, carry, alphas, num_see
                 writers.image(a, s, "goal_samples", goal_grid(samples[a, s]), final_env_steps)
 
     steps = [("goal_samples.npy", goal_samples)]
-    if task.final_goal_set is not None and last_snapshot is not None:
+    if task.final_goal_set is not None and last_evaluation is not None:
         steps.append(("the final goal set's evaluation (summary.json final_goal_set)", final_goal_set))
-    if make_videos and last_snapshot is not None:
+    if make_videos and last_evaluation is not None:
         steps.append(("videos/final and reached_goals.npz", final_videos))
     if make_videos:
         steps.append(("TensorBoard goal-sample images", goal_sample_images))

@@ -195,7 +195,7 @@ def apply_speed_options(config, sac_config, density: dict, args):
     and the model's own density chunk), --scan-unroll (SAC's update scan and the VAE's batch
     loop), --vae-matmul-precision, --refresh-matmul-precision, --sac-matmul-precision;
     absent options (None) keep the preset's. --flat-optimizer-state is the conv VAE's
-    (`image_model`) and SAC's."""
+    (`image_model`; SAC's parameters are one raveled vector whatever it says)."""
     changes, sac_changes = {}, {}
     chunk = getattr(args, "full_buffer_chunk_size", None)
     if chunk is not None:
@@ -210,8 +210,6 @@ def apply_speed_options(config, sac_config, density: dict, args):
             changes[name] = getattr(args, name)
     if getattr(args, "sac_matmul_precision", None) is not None:
         sac_changes["network_precision"] = args.sac_matmul_precision
-    if getattr(args, "flat_optimizer_state", "off") == "on":
-        sac_changes["flat_optimizer_state"] = True
     try:
         return dataclasses.replace(config, **changes), dataclasses.replace(sac_config, **sac_changes), density
     except ValueError as error:

@@ -2,7 +2,7 @@
 
 A task module (`experiments.runner.presets` for the image tasks, `experiments.pointmass`)
 builds a `Task` from the parsed arguments; the settings the command line can change in a
-task's `LearnerConfig` (--num-envs, --iterations-per-eval, --overlap-evaluation) are applied
+task's `LearnerConfig` (--num-envs, --iterations-per-eval) are applied
 here, with the refusals that go with them, before the task reaches `host_loop.run`.
 """
 
@@ -15,7 +15,6 @@ from typing import Any
 
 import numpy as np
 
-from skewfit_jax import learner_config
 from skewfit_jax.learner_config import LearnerConfig
 from skewfit_jax.observation_models import ObservationModel
 from skewfit_jax.sac import SACConfig
@@ -79,33 +78,15 @@ def checkpoint_every_of(args) -> int | None:
     return getattr(args, "checkpoint_every", None) or (1 if args.preset == "quick" else None)
 
 
-def overlap_evaluation_refusal(config: LearnerConfig, args) -> str | None:
-    """Why --overlap-evaluation auto leaves the evaluations after their chunks, or None: the
-    settings do not allow it (`learner_config.overlap_evaluation_misfit`), or a checkpoint
-    after every chunk (a checkpoint holds a carry that owes no evaluation) leaves none to run
-    in the next chunk."""
-    misfit = learner_config.overlap_evaluation_misfit(config)
-    if misfit is None and checkpoint_every_of(args) == 1:
-        return "a checkpoint after every chunk (--checkpoint-every 1) leaves none to run in the next"
-    return misfit
-
-
 def override_learner_config(config: LearnerConfig, args) -> LearnerConfig:
-    """Apply --num-envs / --iterations-per-eval, then --overlap-evaluation (auto: unless
-    `overlap_evaluation_refusal` says why not); validated again by LearnerConfig."""
+    """Apply --num-envs / --iterations-per-eval; validated again by LearnerConfig."""
     changes = {}
     if args.num_envs is not None:
         changes["num_envs"] = args.num_envs
     if args.iterations_per_eval is not None:
         changes["iterations_per_evaluation"] = args.iterations_per_eval
     try:
-        config = dataclasses.replace(config, **changes)
-        mode = getattr(args, "overlap_evaluation", "auto")
-        misfit = learner_config.overlap_evaluation_misfit(config)
-        if mode == "on" and misfit:
-            raise SystemExit(f"--overlap-evaluation on: {misfit}")
-        overlap = mode == "on" or (mode == "auto" and overlap_evaluation_refusal(config, args) is None)
-        return dataclasses.replace(config, overlap_evaluation=overlap)
+        return dataclasses.replace(config, **changes)
     except ValueError as error:
         raise SystemExit(f"invalid configuration: {error}") from None
 

@@ -27,7 +27,7 @@ import jax.numpy as jnp
 from skewfit_jax import replay as replay_lib
 from skewfit_jax.baselines import count_bonus, discern_reward, diverse_goals, goal_gan, icm
 from skewfit_jax.learner.carry import Clock, LearnerSpec, Metrics, RunState
-from skewfit_jax.learner.schedule import _phase_if, phase_flags
+from skewfit_jax.learner.schedule import phase_flags, phase_if
 
 
 def init_baseline_state(spec: LearnerSpec, model_state, rng) -> dict:
@@ -95,7 +95,7 @@ def after_rollout(spec: LearnerSpec, run: RunState, clock: Clock, rng) -> tuple[
             return goal_gan.label_round(gan_state, config.goal_gan,
                                         lambda z: spec.model.decode_goals(run.model, z), rng)
 
-        state["goal_gan"], gan_metrics = _phase_if("gan_label_round", phase_flags(spec, clock)["gan"], round_,
+        state["goal_gan"], gan_metrics = phase_if("gan_label_round", phase_flags(spec, clock)["gan"], round_,
                                                    state["goal_gan"])
         metrics.update(gan_metrics)
     return run.replace(baseline=state), metrics

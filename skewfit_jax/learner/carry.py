@@ -2,16 +2,15 @@
 
 The carry (`LearnerCarry`: the runs' `RunState`s with leading [A, S] axes and the shared
 `Clock`), what a chunk returns (`TrainOutputs`, `ChunkOutputs`), the static settings the
-phases close over (`LearnerSpec`), the `Trainer` that `make_train` builds, and the small
-helpers over the run axes and the device layout (`over_runs`, `run_mesh_of`,
-`keeping_layout`, `named`).
+phases close over (`LearnerSpec`), and the small helpers over the run axes and the device
+layout (`over_runs`, `run_mesh_of`, `keeping_layout`, `named`).
 
 Vectorisation. Runs (alpha × seed) are `jax.vmap`-ed twice over the leading [A, S] axes;
 alpha is an array in each run, so one program trains Skew-Fit and RIG side by side. The
 schedule lives in a `Clock` that is NOT vmapped (all runs share it: same config, same
 env-step count), so the schedule's `lax.cond`s keep a scalar predicate under vmap and
-really skip the SAC warm-up, the VAE phase, the density pass and the evaluation instead of
-computing both branches and selecting.
+really skip the SAC warm-up, the VAE phase and the density pass instead of computing both
+branches and selecting.
 
 Shapes (per run): E envs, H steps, Z latent dim, A action dim, N = replay_capacity slots,
 obs [*O] = [48, 48, 3] uint8 images or [2] float32 states.
@@ -54,8 +53,6 @@ class Clock:
     iteration: jax.Array  # int32, iterations completed
     env_steps: jax.Array  # int32, env steps per run so far (over its E envs)
     vae_phases: jax.Array  # int32, VAE phases run so far
-    evaluations: jax.Array  # int32, evaluations run so far
-    evaluation_owed: jax.Array  # bool, the last chunk's evaluation is still to run (overlap_evaluation)
 
 
 @struct.dataclass
@@ -89,39 +86,40 @@ class TrainOutputs(NamedTuple):
       `<group>_*` were measured in that iteration (other groups are always measured).
     clock: the Clock after the chunk.
     snapshot: PolicySnapshot [A, S] of the runs at the end of the chunk (what its
-      evaluation, number clock.evaluations, evaluates).
-    incoming_evaluation: with `overlap_evaluation`, dict name -> [A, S] float32: the
-      evaluation of the policy the chunk started from (the previous chunk's, run inside this
-      chunk's rollout), valid where `incoming_evaluated`; else {}.
-    incoming_evaluated: [] bool, whether that evaluation was owed and ran (False: its
-      values are to be ignored, and nothing of it was kept).
+      evaluation reads).
+    buffer_metrics: dict `buffer_<name>` -> [A, S] of the task's `buffer_metrics` on each
+      run's buffer at the end of the chunk ({} without them).
     """
 
     iteration_metrics: Metrics
     phase_flags: dict[str, jax.Array]
     clock: Clock
     snapshot: Any
-    incoming_evaluation: Metrics
-    incoming_evaluated: jax.Array
+    buffer_metrics: Metrics
 
 
 class ChunkOutputs(NamedTuple):
-    """What one `run_chunk` (a chunk and its evaluation) returns besides the carry: the
-    fields of `TrainOutputs`, and
+    """What one chunk and its evaluation give (`learner.run_chunk`): the fields of
+    `TrainOutputs`, and
 
-    evaluation: dict name -> [A, S] float32, the evaluation at the end of the chunk, or
-      None when `evaluated` is False.
-    clock: the Clock after the chunk and its evaluation (which counts in clock.evaluations).
-    evaluated: bool, False during the pre-collection (no evaluation ran); the snapshot's
-      evaluation is number clock.evaluations - 1 when True.
+    evaluated: bool, False during the pre-collection (no evaluation ran).
+    evaluation_index: the evaluation's number (`learner.evaluation_index`), or None.
+    evaluation: dict name -> [A, S] float32, the evaluation's means and the buffer metrics,
+      or None when not evaluated.
+    episodes: the evaluation's `Episodes` (device arrays: frames for videos), or None.
+    seconds: {"training", "evaluation"}: the wall seconds of the chunk and of its evaluation.
     """
 
     iteration_metrics: Metrics
     phase_flags: dict[str, jax.Array]
-    evaluation: Metrics | None
-    evaluated: bool
     clock: Clock
     snapshot: Any
+    buffer_metrics: Metrics
+    evaluated: bool
+    evaluation_index: int | None
+    evaluation: Metrics | None
+    episodes: Any
+    seconds: dict[str, float]
 
 
 PHASES = ("rollout", "sac", "vae", "refresh", "density", "evaluate")
@@ -152,8 +150,17 @@ def run_mesh_of(spec: LearnerSpec, carry: LearnerCarry):
 
 
 def over_runs(fn):
-    """fn(run, clock) vmapped over the [A, S] run axes with the clock shared."""
-    return jax.vmap(jax.vmap(fn, in_axes=(0, None)), in_axes=(0, None))
+    """fn(run, clock) for every run of the [A, S] grid, the clock shared: ONE vmap over the
+    A · S runs (leaves [A, S, ...] seen as [A · S, ...], results back to [A, S, ...]), so
+    each jitted function inside (the env's step, the renderer, the networks) is batched once
+    while tracing, not once per run axis: tracing is most of a cold start."""
+    def apply(runs, clock):
+        num_alphas, num_seeds = jax.tree.leaves(runs)[0].shape[:2]
+        flat = jax.tree.map(lambda leaf: leaf.reshape((num_alphas * num_seeds,) + leaf.shape[2:]), runs)
+        results = jax.vmap(fn, in_axes=(0, None))(flat, clock)
+        return jax.tree.map(lambda leaf: leaf.reshape((num_alphas, num_seeds) + leaf.shape[1:]), results)
+
+    return apply
 
 
 def named(name: str, fn: Callable) -> Callable:
@@ -171,22 +178,3 @@ def keeping_layout(spec: LearnerSpec, step: Callable, name: str) -> Callable:
         return sharding.constrain_carry(carry, run_mesh_of(spec, carry)), outputs
 
     return named(name, constrained)
-
-
-class Trainer(NamedTuple):
-    spec: LearnerSpec  # the static settings the phases close over (module-level functions take it)
-    config: LearnerConfig
-    model: ObservationModel
-    sac_config: SACConfig
-    replay_config: replay_lib.ReplayConfig
-    alphas: tuple[float, ...]
-    init: Callable  # (rng, num_seeds) -> LearnerCarry   (jitted; num_seeds static), placed
-    place: Callable  # carry -> carry on the trainer's devices (a restored checkpoint)
-    train_chunk: Callable  # carry -> (carry, TrainOutputs)      (jitted, donates carry)
-    evaluate: Callable  # carry -> (carry, evaluation [A, S])    (jitted, donates carry)
-    run_chunk: Callable  # carry -> (carry, ChunkOutputs): train_chunk, then evaluate when due
-    sample_goal_observations: Callable  # (carry, rng, n) -> [A, S, n, *O]  (jitted; n static)
-    phases: dict  # name -> carry -> (carry, metrics [A, S]); one phase alone (jitted, for profiling)
-    snapshot_like: Callable  # num_seeds -> PolicySnapshot of shape structs [A, S] (a restore target)
-    evaluate_snapshots: Callable  # (snapshots, evaluation_index, record) -> see evaluate_snapshots (jitted)
-    run_policy: Callable  # (snapshots, keys [n], goals [n], record) -> see run_policy (jitted)

@@ -1,43 +1,48 @@
-"""The evaluation of a run's policy, and the snapshot it reads.
+"""Every episode a run's policy plays deterministically, in one program: its evaluations, the
+untrained one, the final goal set's episodes and `experiments.evaluate`'s.
 
-Evaluation (end of every chunk after the pre-collection): `num_eval_envs` episodes with the
+    PolicySnapshot      what one run's episodes read: the model without its optimiser state,
+                        the policy's parameters, the run's key, the envs its evaluation starts from
+    EpisodeRequest      which episodes: evaluation number `index` of each run (its own start envs,
+                        its evaluation goals, `evaluation_goals`), or `fresh` envs reset from keys
+                        fold_in(key, first_episode + i) towards given goals (the same for every run)
+    Episodes            what they give, per run: final env states, per-episode metrics, their means,
+                        the frames of every episode and the goals' observations
+    evaluate_snapshots  the `evaluate` program: num_eval_envs episodes of every run ([A, S])
+
+An evaluation (end of every chunk after the pre-collection): `num_eval_envs` episodes with the
 DETERMINISTIC policy on goals of the evaluation set (goal images encoded by the current
 encoder) in the configured order (`eval_goal_order`), on envs of their own or on the
-exploration envs (`eval_on_exploration_envs`). Reported: `final_<metric>` = mean over the
-episodes of the env's metrics at the last step, and `final_latent_distance`. The same
-episodes whether they run on their own (`evaluate_policy`) or beside the next chunk's
-exploration episodes (`overlap_evaluation`, `run_episode`'s lanes).
-
-`PolicySnapshot` is what one evaluation reads (enough to repeat it or to run the policy
-elsewhere); `evaluate_all` is the `evaluate` program (every run), `evaluate_snapshots` and
-`run_policy` run saved snapshots (`experiments.evaluate`).
+exploration envs (`eval_on_exploration_envs`: num_eval_rounds rounds of E episodes, one after
+another). Reported: `final_<metric>` = the env's metrics at the last step, and
+`final_latent_distance`, per episode and as means over them. One request shape serves every
+use, so the env's step, the renderer and the policy are compiled once for all of them; the
+frames are always kept (the observations are computed anyway), so a video needs no second run.
 """
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from envs_mjx.base import Goal, index_goal
-from skewfit_jax import replay as replay_lib
-from skewfit_jax.learner.carry import Clock, LearnerCarry, LearnerSpec, Metrics, RunState, over_runs
+from skewfit_jax.learner.carry import LearnerSpec, Metrics, RunState, over_runs
 from skewfit_jax.learner.schedule import traced_once
 from skewfit_jax.sac import policy_action
-
-# ----------------------------------------------------------------------------- evaluation
 
 
 @struct.dataclass
 class PolicySnapshot:
-    """What one run's evaluation reads, taken just before it runs ([A, S] leading axes in
-    `ChunkOutputs.snapshot`): enough to repeat that evaluation exactly or to run the policy
+    """What one run's episodes read, taken at the end of a chunk ([A, S] leading axes in
+    `TrainOutputs.snapshot`): enough to repeat its evaluation exactly or to run the policy
     elsewhere (`experiments.evaluate`), megabytes instead of the full carry.
 
     model:            the observation model's state without its optimiser state
-    policy_params:    the SAC policy's parameters
+    policy_params:    the SAC policy's parameters (flax variables)
     rng:              the run's key (the evaluation goals are drawn from it)
     start_env_state:  the env states the evaluation begins from (leading [num_eval_envs],
                       or [E] when it runs on the exploration envs)
@@ -47,6 +52,41 @@ class PolicySnapshot:
     policy_params: Any
     rng: jax.Array
     start_env_state: Any
+
+
+class EpisodeRequest(NamedTuple):
+    """The episodes one `evaluate` call plays, num_eval_envs per run (the same for every run).
+
+    index: [] int32, the evaluation number whose goals a run's own evaluation takes.
+    fresh: [] bool, False: each run's evaluation number `index` from its snapshot's start envs
+      towards its evaluation goals; True: fresh envs towards `goals`.
+    key: [2] uint32, fresh episode i's env is reset with fold_in(key, first_episode + i).
+    first_episode: [] int32.
+    goals: Goal leaves [num_eval_envs, ...], the fresh episodes' goals (ignored unless fresh).
+    """
+
+    index: jax.Array
+    fresh: jax.Array
+    key: jax.Array
+    first_episode: jax.Array
+    goals: Goal
+
+
+class Episodes(NamedTuple):
+    """What `evaluate` returns, leading [A, S] axes; n = num_eval_envs.
+
+    final_env_state: the envs after the episodes ([n], or [E] on the exploration envs): where
+      the run's next evaluation (or exploration) continues from after its own evaluation.
+    metrics: name -> [A, S, n] per episode; means: name -> [A, S] (the evaluation's row).
+    frames: [A, S, n, H + 1, *O] every episode's observations from its start to its end.
+    goal_observations: [A, S, n, *O].
+    """
+
+    final_env_state: Any
+    metrics: Metrics
+    means: Metrics
+    frames: jax.Array
+    goal_observations: jax.Array
 
 
 def inference_model_state(model_state):
@@ -76,10 +116,10 @@ def evaluation_goals(spec: LearnerSpec, rng: jax.Array, evaluation_index) -> Goa
     return index_goal(spec.eval_goals, goal_ids)
 
 
-def evaluation_episode(spec: LearnerSpec, model_state, policy_params, env_state, goals: Goal, record: bool = False):
+def evaluation_episode(spec: LearnerSpec, model_state, policy_params, env_state, goals: Goal):
     """One deterministic episode of each env of env_state towards goals (leaves [n, ...]).
     Returns (final env_state, metrics dict of [n], frames [n, H + 1, *O] of the observations
-    from the episode's start to its end when `record`, else None)."""
+    from the episode's start to its end)."""
     model, env = spec.model, spec.env
     z_goal = model.encode(model_state, goals.image)
     env_state = jax.vmap(traced_once(env.begin_episode))(env_state, goals)
@@ -88,85 +128,63 @@ def evaluation_episode(spec: LearnerSpec, model_state, policy_params, env_state,
         z_obs = model.encode(model_state, env_state.obs)
         actions = policy_action(policy_params, z_obs, z_goal, None, True, spec.sac_config)
         next_state = jax.vmap(traced_once(env.step))(env_state, actions)
-        return next_state, (next_state.obs if record else None)
+        return next_state, next_state.obs
 
     first_obs = env_state.obs
     env_state, observed = jax.lax.scan(env_step, env_state, None, length=spec.config.episode_length)
     metrics = {f"final_{name}": value.astype(jnp.float32) for name, value in env_state.metrics.items()}
     metrics["final_latent_distance"] = jnp.linalg.norm(model.encode(model_state, env_state.obs) - z_goal, axis=-1)
-    frames = None
-    if record:
-        frames = jnp.swapaxes(jnp.concatenate([first_obs[None], observed], axis=0), 0, 1)
+    frames = jnp.swapaxes(jnp.concatenate([first_obs[None], observed], axis=0), 0, 1)
     return env_state, metrics, frames
 
 
-def evaluate_policy(spec: LearnerSpec, snapshot: PolicySnapshot, evaluation_index, record: bool = False):
-    """Evaluation number `evaluation_index` of one run, from its snapshot: (final env states,
-    per-episode metrics dict of [num_eval_envs], frames [num_eval_envs, H + 1, *O] or None,
-    goals). Episode i of the result went towards goal i of `evaluation_goals`."""
-    config = spec.config
-    goals = evaluation_goals(spec, snapshot.rng, evaluation_index)
-    episode = lambda env_state, g: evaluation_episode(spec, snapshot.model, snapshot.policy_params,  # noqa: E731
-                                                      env_state, g, record)
-    if not config.eval_on_exploration_envs:
-        env_state, metrics, frames = episode(snapshot.start_env_state, goals)
-        return env_state, metrics, frames, goals
-    # On the exploration envs: num_eval_rounds rounds of E episodes, one after another.
-    rounds = jax.tree.map(lambda leaf: leaf.reshape((config.num_eval_rounds, config.num_envs) + leaf.shape[1:]), goals)
+def run_episodes(spec: LearnerSpec, snapshot: PolicySnapshot, request: EpisodeRequest) -> Episodes:
+    """One run's num_eval_envs episodes of `request` (`Episodes` without the [A, S] axes).
+    Episode i went towards goal i; on the exploration envs the episodes are num_eval_rounds
+    rounds of E, each round starting where the last ended (its own evaluation) or from fresh
+    envs (fresh)."""
+    config, env = spec.config, spec.env
+    count, rounds = config.num_eval_envs, config.num_eval_rounds
+    goals = jax.lax.cond(request.fresh, lambda: request.goals,
+                         lambda: evaluation_goals(spec, snapshot.rng, request.index))
+    keys = jax.vmap(lambda i: jax.random.fold_in(request.key, i))(request.first_episode + jnp.arange(count))
+    by_round = lambda leaf: leaf.reshape((rounds, count // rounds) + leaf.shape[1:])  # noqa: E731
 
-    def one_round(env_state, round_goals):
-        env_state, metrics, frames = episode(env_state, round_goals)
+    def one_round(env_state, round_inputs):
+        round_goals, round_keys = round_inputs
+        start = jax.lax.cond(request.fresh, lambda: jax.vmap(traced_once(env.reset))(round_keys), lambda: env_state)
+        env_state, metrics, frames = evaluation_episode(spec, snapshot.model, snapshot.policy_params, start,
+                                                        round_goals)
         return env_state, (metrics, frames)
 
-    env_state, (metrics, frames) = jax.lax.scan(one_round, snapshot.start_env_state, rounds)
-    flatten = lambda leaf: leaf.reshape((-1,) + leaf.shape[2:])  # noqa: E731  [R, E, ...] -> [R * E, ...]
-    return env_state, jax.tree.map(flatten, metrics), None if frames is None else flatten(frames), goals
+    env_state, (metrics, frames) = jax.lax.scan(one_round, snapshot.start_env_state,
+                                                (jax.tree.map(by_round, goals), by_round(keys)))
+    flatten = lambda leaf: leaf.reshape((count,) + leaf.shape[2:])  # noqa: E731  [R, n / R, ...] -> [n, ...]
+    metrics = {name: flatten(value) for name, value in metrics.items()}
+    return Episodes(final_env_state=env_state, metrics=metrics,
+                    means={name: jnp.mean(value) for name, value in metrics.items()},
+                    frames=flatten(frames), goal_observations=goals.image)
 
 
-def _buffer_metrics(spec: LearnerSpec, run: RunState) -> Metrics:
-    """`buffer_metrics` of the run's buffer as `buffer_<name>` ({} without them)."""
-    if spec.buffer_metrics is None:
-        return {}
-    written = replay_lib.written_mask(run.replay).reshape(-1)
-    extra = spec.buffer_metrics(replay_lib.flat_frames(run.replay), written)
-    return {f"buffer_{name}": value for name, value in extra.items()}
+def evaluate_snapshots(spec: LearnerSpec, snapshots: PolicySnapshot, request: EpisodeRequest) -> Episodes:
+    """`run_episodes` for every run of snapshots ([A, S]): the `evaluate` program."""
+    return over_runs(lambda snapshot, _: run_episodes(spec, snapshot, request))(snapshots, None)
 
 
-def evaluate_run(spec: LearnerSpec, run: RunState, clock: Clock) -> tuple[RunState, Metrics]:
-    env_state, metrics, _, _ = evaluate_policy(spec, policy_snapshot(spec, run), clock.evaluations)
-    if spec.config.eval_on_exploration_envs:
-        run = run.replace(env_state=env_state)
-    else:
-        run = run.replace(eval_env_state=env_state)
-    metrics = {name: jnp.mean(value) for name, value in metrics.items()}
-    return run, {**metrics, **_buffer_metrics(spec, run)}
+def own_evaluation(spec: LearnerSpec, index: int) -> EpisodeRequest:
+    """The request of every run's evaluation number `index` (host numpy: no program runs)."""
+    return EpisodeRequest(index=np.int32(index), fresh=np.bool_(False), key=np.zeros(2, np.uint32),
+                          first_episode=np.int32(0), goals=_request_goal_shape(spec))
 
 
-def evaluate_snapshots(spec: LearnerSpec, snapshots: PolicySnapshot, evaluation_index, record: bool):
-    """`evaluate_policy` for every run of snapshots ([A, S]): (means dict of [A, S] as the
-    run's evaluation reports them, per-episode metrics [A, S, n], frames [A, S, n, H + 1, *O]
-    or None, goal observations [A, S, n, *O])."""
-    def one(snapshot):
-        _, metrics, frames, goals = evaluate_policy(spec, snapshot, evaluation_index, record)
-        return {name: jnp.mean(value) for name, value in metrics.items()}, metrics, frames, goals.image
-
-    return over_runs(lambda snapshot, _: one(snapshot))(snapshots, None)
+def fresh_episodes(spec: LearnerSpec, key, first_episode: int, goals: Goal) -> EpisodeRequest:
+    """The request of fresh episodes first_episode … first_episode + n − 1 towards goals
+    (leaves [n, ...], n = num_eval_envs), envs reset from fold_in(key, episode)."""
+    return EpisodeRequest(index=np.int32(0), fresh=np.bool_(True), key=np.asarray(key, np.uint32),
+                          first_episode=np.int32(first_episode), goals=goals)
 
 
-def run_policy(spec: LearnerSpec, snapshots: PolicySnapshot, keys, goals: Goal, record: bool):
-    """Episodes of every run's policy from FRESH envs (keys [n]) towards goals (leaves [n, ...],
-    the same for every run): (per-episode metrics [A, S, n], frames [A, S, n, H + 1, *O] or None)."""
-    def one(snapshot):
-        env_state = jax.vmap(spec.env.reset)(keys)
-        _, metrics, frames = evaluation_episode(spec, snapshot.model, snapshot.policy_params, env_state, goals, record)
-        return metrics, frames
-
-    return over_runs(lambda snapshot, _: one(snapshot))(snapshots, None)
-
-
-def evaluate_all(spec: LearnerSpec, carry: LearnerCarry) -> tuple[LearnerCarry, Metrics]:
-    """The evaluation of every run's policy as it is now (number clock.evaluations); it
-    settles an owed one (`overlap_evaluation`)."""
-    runs, metrics = over_runs(lambda run, clock: evaluate_run(spec, run, clock))(carry.runs, carry.clock)
-    clock = carry.clock.replace(evaluations=carry.clock.evaluations + 1, evaluation_owed=jnp.zeros((), bool))
-    return LearnerCarry(runs=runs, clock=clock), metrics
+def _request_goal_shape(spec: LearnerSpec) -> Goal:
+    """Goal leaves [num_eval_envs, ...] of the evaluation set's shapes (host numpy zeros)."""
+    count = spec.config.num_eval_envs
+    return jax.tree.map(lambda leaf: np.zeros((count,) + tuple(leaf.shape[1:]), leaf.dtype), spec.eval_goals)

@@ -42,132 +42,67 @@ come from the prior while nothing is written and during the pre-collection (the 
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple
-
 import jax
 import jax.numpy as jnp
 
-from envs_mjx.base import Goal
 from skewfit_jax import replay as replay_lib
 from skewfit_jax import runtime, skew
 from skewfit_jax.goal_distribution import exploration_goals, goal_sampling_cdf, relabel_goal_sampler, skew_refresh
 from skewfit_jax.learner import baselines
 from skewfit_jax.learner.carry import Clock, LearnerCarry, LearnerSpec, Metrics, RunState, over_runs
-from skewfit_jax.learner.evaluation import _buffer_metrics, evaluation_goals, inference_model_state
-from skewfit_jax.learner.schedule import (
-    _phase_if,
-    _zeros_of,
-    advance_clock,
-    batches_due,
-    evaluation_due,
-    phase_flags,
-    traced_once,
-)
-from skewfit_jax.sac import SACBatch, policy_actions_mixed, sac_update_block
+from skewfit_jax.learner.schedule import advance_clock, batches_due, phase_flags, phase_if, traced_once, zeros_of
+from skewfit_jax.sac import SACBatch, policy_action, sac_update_block
 
 # ----------------------------------------------------------------------------- 1. rollout
 
 
-class EvaluationLanes(NamedTuple):
-    """Evaluation episodes that run beside an exploration episode (`overlap_evaluation`), L of
-    them: leading [L] (or [P, L] for the P episodes of a rollout)."""
-
-    env_state: Any  # GoalEnvState: the envs they start from
-    goals: Goal  # their goals
-    z_goal: jax.Array  # [L, Z] the goals' latents
-
-
-def _concat_envs(first, second):
-    return jax.tree.map(lambda a, b: jnp.concatenate([a, b], axis=0), first, second)
-
-
-def _env_rows(tree, rows: slice):
-    return jax.tree.map(lambda leaf: leaf[rows], tree)
-
-
-def run_episode(spec: LearnerSpec, run: RunState, clock: Clock, rng,
-                lanes: EvaluationLanes | None = None) -> tuple[RunState, Metrics, tuple | None]:
+def run_episode(spec: LearnerSpec, run: RunState, clock: Clock, rng) -> tuple[RunState, Metrics]:
     """One episode of every exploration env; metrics: the env's metrics at its last step
-    (mean over envs) and the final latent distance to the goal.
-
-    With `lanes` ([L] leading), L evaluation episodes run in the same batched steps: the E
-    exploration envs and the L evaluation envs are one [E + L] batch for the encoder, the
-    policy network (stochastic actions for the first E rows, deterministic for the others)
-    and the env step, so the evaluation adds work but not sequential steps. Returns
-    (run, metrics, None) or (run, metrics, (the L envs' final states, per-episode metrics
-    [L] as `evaluation_episode` reports them))."""
+    (mean over envs) and the final latent distance to the goal."""
     config, model, env = spec.config, spec.model, spec.env
     num_envs, action_dim = config.num_envs, spec.replay_config.action_dim
     goal_key, step_key = jax.random.split(rng)
     goal_latents, goal_observations = exploration_goals(spec, run, clock, run.replay, goal_key, num_envs)
     # The env's own goal is irrelevant to the learner (it acts on latent goals): keep it.
-    env_state, env_goals, policy_goals = run.env_state, run.env_state.goal, goal_latents
-    if lanes is not None:
-        env_state = _concat_envs(env_state, lanes.env_state)
-        env_goals = _concat_envs(env_goals, lanes.goals)
-        policy_goals = jnp.concatenate([goal_latents, lanes.z_goal], axis=0)
-    env_state = jax.vmap(traced_once(env.begin_episode))(env_state, env_goals)
-    explorers = slice(0, num_envs)
+    env_state = jax.vmap(traced_once(env.begin_episode))(run.env_state, run.env_state.goal)
+    policy_params = run.sac.policy_params
+    tracks_distances = baselines.tracks_episode_distances(spec)
 
     def env_step(carry, inputs):
         env_state, buffer = carry
         t, key = inputs
-        observations = env_state.obs  # [E (+ L), *O]
-        z_obs = model.encode(run.model, observations)  # [E (+ L), Z]
-        actions = policy_actions_mixed(run.sac.policy_params, z_obs, policy_goals, key, num_envs, spec.sac_config)
-        buffer = replay_lib.add_step(buffer, observations[explorers], actions[explorers], z_obs[explorers],
-                                     goal_latents, goal_observations, jnp.full((num_envs,), t == 0))
-        distance = jnp.linalg.norm(z_obs[explorers] - goal_latents, axis=-1) if tracks_distances else None  # [E]
+        observations = env_state.obs  # [E, *O]
+        z_obs = model.encode(run.model, observations)  # [E, Z]
+        actions = policy_action(policy_params, z_obs, goal_latents, key, False, spec.sac_config)
+        buffer = replay_lib.add_step(buffer, observations, actions, z_obs, goal_latents, goal_observations,
+                                     jnp.full((num_envs,), t == 0))
+        distance = jnp.linalg.norm(z_obs - goal_latents, axis=-1) if tracks_distances else None  # [E]
         return (jax.vmap(traced_once(env.step))(env_state, actions), buffer), distance
 
-    tracks_distances = baselines.tracks_episode_distances(spec)
     (env_state, buffer), distances = jax.lax.scan(
         env_step, (env_state, run.replay), (jnp.arange(config.episode_length),
                                             jax.random.split(step_key, config.episode_length)))
-    z_final_all = model.encode(run.model, env_state.obs)
-    final_observations, z_final = env_state.obs[explorers], z_final_all[explorers]
+    final_observations = env_state.obs
+    z_final = model.encode(run.model, final_observations)
     buffer = replay_lib.add_step(buffer, final_observations, jnp.zeros((num_envs, action_dim), jnp.float32),
                                  z_final, goal_latents, goal_observations, jnp.zeros((num_envs,), bool))
-    metrics = {f"exploration_final_{name}": jnp.mean(value[explorers].astype(jnp.float32))
+    metrics = {f"exploration_final_{name}": jnp.mean(value.astype(jnp.float32))
                for name, value in env_state.metrics.items()}
     metrics["exploration_final_latent_distance"] = jnp.mean(jnp.linalg.norm(z_final - goal_latents, axis=-1))
     if tracks_distances:  # frames 1 … H: the scan's frames 1 … H − 1 and the final one, [H, E]
         final_distance = jnp.linalg.norm(z_final - goal_latents, axis=-1)
         run = baselines.after_episode(spec, run, clock, jnp.concatenate([distances[1:], final_distance[None]]))
-    evaluated = None
-    if lanes is not None:
-        evaluators = slice(num_envs, None)
-        eval_metrics = {f"final_{name}": value[evaluators].astype(jnp.float32)
-                        for name, value in env_state.metrics.items()}
-        eval_metrics["final_latent_distance"] = jnp.linalg.norm(z_final_all[evaluators] - lanes.z_goal, axis=-1)
-        evaluated = (_env_rows(env_state, evaluators), eval_metrics)
-    return run.replace(env_state=_env_rows(env_state, explorers), replay=buffer), metrics, evaluated
+    return run.replace(env_state=env_state, replay=buffer), metrics
 
 
-def rollout(spec: LearnerSpec, run: RunState, clock: Clock, rng,
-            evaluation: EvaluationLanes | None = None) -> tuple[RunState, Metrics, tuple | None]:
-    """`episodes_per_iteration` episodes; metrics averaged over them, plus the episode count.
-
-    evaluation ([num_eval_envs] leading, `overlap_evaluation`): the evaluation episodes, run
-    beside the P exploration episodes, episodes [p·L, (p + 1)·L) beside episode p (L =
-    `eval_episodes_per_rollout_episode`). Returns (run, metrics, None) or (run, metrics,
-    (the evaluation envs' final states [num_eval_envs], per-episode metrics [num_eval_envs]))."""
+def rollout(spec: LearnerSpec, run: RunState, clock: Clock, rng) -> tuple[RunState, Metrics]:
+    """`episodes_per_iteration` episodes; metrics averaged over them, plus the episode count."""
     config = spec.config
-    episodes, per_episode = config.episodes_per_iteration, config.eval_episodes_per_rollout_episode
-    keys = jax.random.split(rng, episodes)
-    lanes = jax.tree.map(lambda leaf: leaf.reshape((episodes, per_episode) + leaf.shape[1:]), evaluation)  # or None
-
-    def one_episode(r, key_and_lanes):
-        r, metrics, lane_results = run_episode(spec, r, clock, *key_and_lanes)
-        return r, (metrics, lane_results)
-
-    run, (metrics, lane_results) = jax.lax.scan(one_episode, run, (keys, lanes))
-    evaluated = jax.tree.map(lambda leaf: leaf.reshape((config.num_eval_envs,) + leaf.shape[2:]),
-                             lane_results)  # [P, L] -> [n], or None
+    run, metrics = jax.lax.scan(lambda r, key: run_episode(spec, r, clock, key), run,
+                                jax.random.split(rng, config.episodes_per_iteration))
     metrics = {name: jnp.mean(value) for name, value in metrics.items()}
-    metrics["exploration_episodes"] = jnp.asarray(spec.config.num_envs * spec.config.episodes_per_iteration,
-                                                  jnp.float32)
-    return run, metrics, evaluated
+    metrics["exploration_episodes"] = jnp.asarray(config.num_envs * config.episodes_per_iteration, jnp.float32)
+    return run, metrics
 
 
 # ----------------------------------------------------------------------------- 2. SAC
@@ -235,7 +170,7 @@ def train_vae(spec: LearnerSpec, run: RunState, clock: Clock, rng, num_batches) 
                 sums = jax.tree.map(jnp.add, sums, metrics)
             return model_state, sums
 
-        metric_sums = _zeros_of(jax.eval_shape(train_step, model_state, observations[:config.vae_batch_size], rng)[1])
+        metric_sums = zeros_of(jax.eval_shape(train_step, model_state, observations[:config.vae_batch_size], rng)[1])
         model_state, metric_sums = jax.lax.fori_loop(0, num_batches // unroll, train_batches,
                                                      (model_state, metric_sums))
     metrics = {name if name.startswith("vae_") else f"vae_{name}": value / jnp.maximum(num_batches, 1)
@@ -262,54 +197,27 @@ def refresh_run_latents(spec: LearnerSpec, run: RunState) -> RunState:
 # ----------------------------------------------------------------------------- iteration
 
 
-def incoming_evaluation_lanes(spec: LearnerSpec, run: RunState, clock: Clock) -> EvaluationLanes:
-    """The evaluation `evaluate_run` would run now (number clock.evaluations of the policy the
-    run holds), as lanes ([num_eval_envs]) for the rollout (`overlap_evaluation`)."""
-    goals = evaluation_goals(spec, run.rng, clock.evaluations)
-    return EvaluationLanes(env_state=run.eval_env_state, goals=goals,
-                           z_goal=spec.model.encode(inference_model_state(run.model), goals.image))
-
-
-def iterate_run(spec: LearnerSpec, run: RunState, clock: Clock) -> tuple[RunState, Metrics, Metrics]:
-    """Rollout, SAC (if due) and VAE + latent refresh (if due) of one run. With
-    `overlap_evaluation` the rollout also runs the evaluation of the policy the run starts
-    with, kept when `clock.evaluation_owed`; the third result is that evaluation's report
-    (`evaluate_run`'s; {} without overlap_evaluation)."""
-    evaluation, report = None, {}
-    if spec.config.overlap_evaluation:
-        evaluation = incoming_evaluation_lanes(spec, run, clock)
-        report = _buffer_metrics(spec, run)  # of the buffer the evaluated policy was trained on
+def iterate_run(spec: LearnerSpec, run: RunState, clock: Clock) -> tuple[RunState, Metrics]:
+    """Rollout, SAC (if due) and VAE + latent refresh (if due) of one run."""
     rng, rollout_key, sac_key, vae_key = jax.random.split(run.rng, 4)
     with jax.named_scope("rollout"):
-        run, rollout_metrics, evaluated = rollout(spec, run.replace(rng=rng), clock, rollout_key, evaluation)
-    if evaluated is not None:
-        final_env_state, per_episode = evaluated
-        kept = jax.tree.map(lambda new, old: jnp.where(clock.evaluation_owed, new, old),
-                            final_env_state, run.eval_env_state)
-        run = run.replace(eval_env_state=kept)
-        report = {**{name: jnp.mean(value) for name, value in per_episode.items()}, **report}
+        run, rollout_metrics = rollout(spec, run.replace(rng=rng), clock, rollout_key)
     run, method_metrics = baselines.after_rollout(spec, run, clock, jax.random.fold_in(rollout_key, 1))
     flags = phase_flags(spec, clock)
 
-    run, sac_metrics = _phase_if("sac", flags["sac"], lambda r, c, k: sac_phase(spec, r, c, k), run, clock, sac_key)
-    run, vae_metrics = _phase_if("vae", flags["vae"], lambda r, c, k, n: train_vae(spec, r, c, k, n),
-                                 run, clock, vae_key, batches_due(spec, clock))
-    return run, {**rollout_metrics, **method_metrics, **sac_metrics, **vae_metrics}, report
+    run, sac_metrics = phase_if("sac", flags["sac"], lambda r, c, k: sac_phase(spec, r, c, k), run, clock, sac_key)
+    run, vae_metrics = phase_if("vae", flags["vae"], lambda r, c, k, n: train_vae(spec, r, c, k, n),
+                                run, clock, vae_key, batches_due(spec, clock))
+    return run, {**rollout_metrics, **method_metrics, **sac_metrics, **vae_metrics}
 
 
-def iterate_all(spec: LearnerSpec, carry: LearnerCarry) -> tuple[LearnerCarry, tuple[Metrics, dict, Metrics]]:
-    """One iteration of every run, then the skew refresh of the skewed runs (if due). The
-    third output: the evaluation `iterate_run` ran ([A, S] per metric; {} without
-    overlap_evaluation), counted in the clock when it was owed."""
-    runs, metrics, evaluation = over_runs(lambda run, clock: iterate_run(spec, run, clock))(carry.runs, carry.clock)
+def iterate_all(spec: LearnerSpec, carry: LearnerCarry) -> tuple[LearnerCarry, tuple[Metrics, dict]]:
+    """One iteration of every run, then the skew refresh of the skewed runs (if due)."""
+    runs, metrics = over_runs(lambda run, clock: iterate_run(spec, run, clock))(carry.runs, carry.clock)
     flags = phase_flags(spec, carry.clock)
 
-    runs, skew_metrics = _phase_if("skew_refresh", flags["skew"], lambda r: skew_refresh(spec, r), runs)
+    runs, skew_metrics = phase_if("skew_refresh", flags["skew"], lambda r: skew_refresh(spec, r), runs)
     # After a VAE phase the cached weights are p̂^alpha exactly when that phase's refresh skewed.
     ready = jnp.where(flags["vae"], flags["skew"], runs.skew.ready)
     runs = runs.replace(skew=runs.skew.replace(ready=ready))
-    clock = advance_clock(spec, carry.clock)
-    if spec.config.overlap_evaluation:  # the evaluation that ran, and the one this iteration's end owes
-        clock = clock.replace(evaluations=clock.evaluations + carry.clock.evaluation_owed.astype(jnp.int32),
-                              evaluation_owed=jnp.asarray(evaluation_due(spec.config, clock.env_steps)))
-    return LearnerCarry(runs=runs, clock=clock), ({**metrics, **skew_metrics}, flags, evaluation)
+    return LearnerCarry(runs=runs, clock=advance_clock(spec, carry.clock)), ({**metrics, **skew_metrics}, flags)

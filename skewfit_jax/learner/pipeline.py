@@ -1,15 +1,23 @@
 """From the phases to the trainer's programs, and how the host runs them chunk by chunk.
 
 A chunk (`train_chunk`: `iterations_per_evaluation` iterations of every run in one
-`lax.scan`), the chunk and its evaluation as the host runs them (`chunk_runner`,
-`ChunkPipeline`), the first carry (`init_run`, `init_grid`), `make_train` (the `Trainer` of
-jitted programs), one phase alone for profiling (`phase_alone`) and the host-side summary of
-a finished chunk (`summarise_chunk`).
+`lax.scan`), the chunk and its evaluation as the host runs them (`run_chunk`, the one way to
+run a chunk), the first carry (`init_run`, `start_grid`), `make_train` (the `Trainer` of
+jitted programs) and their compiled forms (`compile_chunk_programs`), fresh episodes of any
+count (`play_fresh_episodes`), one phase alone for profiling (`phase_alone`) and the host-side
+summary of a finished chunk (`summarise_chunk`).
+
+The programs a run compiles: `init` (the first carry, the untrained policy's snapshot),
+`train_chunk`, `evaluate` (every episode a policy plays: `skewfit_jax.learner.evaluation`) and
+`sample_goal_observations` (the final goal samples).
 """
 
 from __future__ import annotations
 
+import concurrent.futures
+import time
 from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -28,16 +36,23 @@ from skewfit_jax.learner.carry import (
     LearnerSpec,
     Metrics,
     RunState,
-    Trainer,
     TrainOutputs,
     keeping_layout,
     named,
     over_runs,
     run_mesh_of,
 )
-from skewfit_jax.learner.evaluation import evaluate_all, evaluate_run, evaluate_snapshots, policy_snapshot, run_policy
+from skewfit_jax.learner.evaluation import (
+    Episodes,
+    PolicySnapshot,
+    evaluate_snapshots,
+    fresh_episodes,
+    own_evaluation,
+    policy_snapshot,
+    run_episodes,
+)
 from skewfit_jax.learner.iteration import iterate_all, refresh_run_latents, rollout, sac_phase, train_vae
-from skewfit_jax.learner.schedule import evaluation_due
+from skewfit_jax.learner.schedule import evaluation_due, evaluation_index, traced_once
 from skewfit_jax.learner_config import LearnerConfig
 from skewfit_jax.observation_models import ObservationModel
 from skewfit_jax.sac import SACConfig, init_sac
@@ -45,139 +60,170 @@ from skewfit_jax.sac import SACConfig, init_sac
 # ----------------------------------------------------------------------------- a chunk
 
 
+def buffer_metrics_of(spec: LearnerSpec, run: RunState) -> Metrics:
+    """The task's `buffer_metrics` of the run's buffer as `buffer_<name>` ({} without them)."""
+    if spec.buffer_metrics is None:
+        return {}
+    written = replay_lib.written_mask(run.replay).reshape(-1)
+    extra = spec.buffer_metrics(replay_lib.flat_frames(run.replay), written)
+    return {f"buffer_{name}": value for name, value in extra.items()}
+
+
+def chunk_end(spec: LearnerSpec, carry: LearnerCarry) -> tuple[PolicySnapshot, Metrics]:
+    """(the runs' snapshots [A, S], their buffer metrics [A, S]): what an evaluation of the
+    carry as it is reads."""
+    return over_runs(lambda run, _: (policy_snapshot(spec, run), buffer_metrics_of(spec, run)))(carry.runs,
+                                                                                               carry.clock)
+
+
 def train_chunk(spec: LearnerSpec, carry: LearnerCarry) -> tuple[LearnerCarry, TrainOutputs]:
-    """`iterations_per_evaluation` iterations of every run (`lax.scan`; one iteration, and in
-    its rollout the evaluation the previous chunk owes, with `overlap_evaluation`)."""
-    evaluation_owed = carry.clock.evaluation_owed
-    carry, (metrics, flags, evaluation) = jax.lax.scan(lambda c, _: iterate_all(spec, c), carry, None,
-                                                       length=spec.config.iterations_per_evaluation)
-    snapshot = over_runs(lambda run, _: policy_snapshot(spec, run))(carry.runs, carry.clock)
-    evaluation = {name: value[0] for name, value in evaluation.items()}  # the first (only) iteration's
+    """`iterations_per_evaluation` iterations of every run (`lax.scan`)."""
+    carry, (metrics, flags) = jax.lax.scan(lambda c, _: iterate_all(spec, c), carry, None,
+                                           length=spec.config.iterations_per_evaluation)
+    snapshot, buffer_metrics = chunk_end(spec, carry)
     return carry, TrainOutputs(iteration_metrics=metrics, phase_flags=flags, clock=carry.clock, snapshot=snapshot,
-                               incoming_evaluation=evaluation,
-                               incoming_evaluated=evaluation_owed)
+                               buffer_metrics=buffer_metrics)
 
 
-def chunk_programs(trainer: Trainer) -> dict[str, Callable]:
-    """The jitted programs a chunk of training runs, by name, in the order `chunk_runner` runs
-    them: {"train_chunk": ..., "evaluate": ...} (compile them together, e.g.
-    `runtime.compile_programs`)."""
-    return {"train_chunk": trainer.train_chunk, "evaluate": trainer.evaluate}
+def keep_evaluated_envs(spec: LearnerSpec, carry: LearnerCarry, final_env_state) -> LearnerCarry:
+    """The carry whose evaluation envs (or exploration envs, `eval_on_exploration_envs`) are
+    the states a run's own evaluation ended in ([A, S, n] leaves), on the carry's devices
+    (host side: no program runs)."""
+    field = "env_state" if spec.config.eval_on_exploration_envs else "eval_env_state"
+    kept = jax.tree.map(lambda new, old: jax.device_put(new, old.sharding), final_env_state,
+                        getattr(carry.runs, field))
+    return carry.replace(runs=carry.runs.replace(**{field: kept}))
 
 
-def chunk_runner(spec: LearnerSpec, train: Callable, evaluate: Callable) -> Callable:
-    """carry -> (carry, ChunkOutputs): `train` (a chunk: carry -> (carry, TrainOutputs)), then
-    `evaluate` (carry -> (carry, evaluation)) when `evaluation_due`. train and evaluate are
-    the trainer's jitted programs or their compiled forms; the due check reads the chunk's
-    clock (it waits for the chunk to finish)."""
-    def run(carry: LearnerCarry) -> tuple[LearnerCarry, ChunkOutputs]:
-        carry, out = train(carry)
-        evaluation = None
-        if evaluation_due(spec.config, int(out.clock.env_steps)):  # settles what the chunk owes (overlap_evaluation)
-            carry, evaluation = evaluate(carry)
-        return carry, _finished_chunk(out, evaluation)
-
-    return run
+def evaluate_carry(trainer: Trainer, carry: LearnerCarry, snapshot: PolicySnapshot, buffer_metrics: Metrics,
+                   env_steps: int) -> tuple[LearnerCarry, Episodes, Metrics]:
+    """The evaluation at env step `env_steps` of the runs whose snapshot is given (the
+    carry's, as `train_chunk` or `start` left it): (the carry continuing from the envs it
+    ended in, its `Episodes`, its row: the episodes' means and the buffer metrics [A, S])."""
+    index = evaluation_index(trainer.config, env_steps)
+    episodes = trainer.evaluate(snapshot, own_evaluation(trainer.spec, index))
+    carry = keep_evaluated_envs(trainer.spec, carry, episodes.final_env_state)
+    return carry, episodes, {**episodes.means, **buffer_metrics}
 
 
-def _finished_chunk(out: TrainOutputs, evaluation: Metrics | None) -> ChunkOutputs:
-    """A chunk's `ChunkOutputs` from its `TrainOutputs` and its evaluation (None: none ran)."""
-    clock = out.clock
-    if evaluation is not None:
-        clock = clock.replace(evaluations=clock.evaluations + 1, evaluation_owed=jnp.zeros((), bool))
-    return ChunkOutputs(iteration_metrics=out.iteration_metrics, phase_flags=out.phase_flags, evaluation=evaluation,
-                        evaluated=evaluation is not None, clock=clock, snapshot=out.snapshot)
+def run_chunk(trainer: Trainer, carry: LearnerCarry) -> tuple[LearnerCarry, ChunkOutputs]:
+    """A chunk (`trainer.train_chunk`), then its evaluation (`trainer.evaluate`) unless still
+    pre-collecting (`evaluation_due`): the one way the host and the tests run a chunk."""
+    start = time.perf_counter()
+    carry, out = trainer.train_chunk(carry)
+    env_steps = int(out.clock.env_steps)  # waits for the chunk
+    trained = time.perf_counter()
+    episodes = evaluation = index = None
+    if evaluation_due(trainer.config, env_steps):
+        carry, episodes, evaluation = evaluate_carry(trainer, carry, out.snapshot, out.buffer_metrics, env_steps)
+        index = evaluation_index(trainer.config, env_steps)
+        jax.block_until_ready(episodes.means)
+    seconds = {"training": trained - start, "evaluation": time.perf_counter() - trained}
+    return carry, ChunkOutputs(iteration_metrics=out.iteration_metrics, phase_flags=out.phase_flags,
+                               clock=out.clock, snapshot=out.snapshot, buffer_metrics=out.buffer_metrics,
+                               evaluated=episodes is not None, evaluation_index=index, evaluation=evaluation,
+                               episodes=episodes, seconds=seconds)
 
 
-class ChunkPipeline:
-    """Chunks one after another, each handed over once its evaluation is known:
+def play_fresh_episodes(trainer: Trainer, snapshots: PolicySnapshot, goals: Goal, key) -> dict[str, np.ndarray]:
+    """One episode per goal of `goals` (leaves [N, ...], the same for every run) of every
+    run's deterministic policy, from fresh envs (episode i's reset with fold_in(key, i)), in
+    calls of num_eval_envs episodes of the one `evaluate` program (the last one padded).
+    Returns host arrays: per-episode metrics {name: [A, S, N]}, "frames" [A, S, N, H + 1, *O]
+    and "goal_observations" [A, S, N, *O]."""
+    count, per_call = int(goals.image.shape[0]), trainer.config.num_eval_envs
+    goals = jax.tree.map(np.asarray, goals)
+    key = np.asarray(key, np.uint32)
+    parts = []
+    for first in range(0, count, per_call):
+        ids = np.minimum(np.arange(first, first + per_call), count - 1)  # the last call repeats its last goal
+        episodes = trainer.evaluate(snapshots, fresh_episodes(trainer.spec, key, first,
+                                                              jax.tree.map(lambda leaf, ids=ids: leaf[ids], goals)))
+        parts.append(jax.device_get((episodes.metrics, episodes.frames, episodes.goal_observations)))
+    metrics, frames, goal_observations = jax.tree.map(lambda *chunks: np.concatenate(chunks, axis=2)[:, :, :count],
+                                                      *parts)
+    return {**metrics, "frames": frames, "goal_observations": goal_observations}
 
-        pipeline = ChunkPipeline(spec, train, evaluate)   # the programs, jitted or compiled
-        carry = pipeline.step(carry)       # a chunk; the chunks it finished join pipeline.finished
-        carry = pipeline.settle(carry)     # before a checkpoint, and at the end
-        outputs = pipeline.finished.pop(0)  # ChunkOutputs, oldest first, once reported
 
-    Without `overlap_evaluation` a step is `chunk_runner`'s (the chunk, then its evaluation
-    when due) and finishes that chunk. With it, a chunk's evaluation runs inside the next
-    chunk's rollout, so a step finishes the previous chunk, evaluated in it (and its own
-    chunk when that one is not evaluated: the pre-collection). The newest evaluated chunk
-    stays pending until the next step or `settle`, which evaluates it with `evaluate`, a
-    program of its own (the same result). Only a carry with nothing `pending` belongs in a
-    checkpoint: a restored carry starts a new pipeline. A finished chunk joins `finished`
-    before its step returns, so a signal that stops the caller between the two loses none.
-    """
-
-    def __init__(self, spec: LearnerSpec, train: Callable, evaluate: Callable):
-        self._spec, self._train, self._evaluate = spec, train, evaluate
-        self._pending: TrainOutputs | None = None  # the chunk whose evaluation is owed
-        self.finished: list[ChunkOutputs] = []
-
-    @property
-    def pending(self) -> bool:
-        """Whether a chunk waits for its evaluation (the carry owes it)."""
-        return self._pending is not None
-
-    def step(self, carry: LearnerCarry) -> LearnerCarry:
-        config = self._spec.config
-        if not config.overlap_evaluation:
-            carry, outputs = chunk_runner(self._spec, self._train, self._evaluate)(carry)
-            self.finished.append(outputs)
-            return carry
-        if self._pending is None and bool(carry.clock.evaluation_owed):
-            raise ValueError("the carry owes an evaluation of a chunk this pipeline did not run: settle it with "
-                             "the pipeline that ran that chunk (a checkpoint holds only settled carries)")
-        carry, out = self._train(carry)
-        if self._pending is not None:
-            if not bool(out.incoming_evaluated):
-                raise RuntimeError("the chunk did not run the evaluation the previous chunk owes")
-            self.finished.append(_finished_chunk(self._pending, out.incoming_evaluation))
-            self._pending = None
-        if evaluation_due(config, int(out.clock.env_steps)):
-            self._pending = out
-        else:
-            self.finished.append(_finished_chunk(out, None))
-        return carry
-
-    def settle(self, carry: LearnerCarry) -> LearnerCarry:
-        """Run the pending chunk's evaluation now, on its own, and finish that chunk."""
-        if self._pending is not None:
-            carry, evaluation = self._evaluate(carry)
-            self.finished.append(_finished_chunk(self._pending, evaluation))
-            self._pending = None
-        return carry
+def summarise_chunk(outputs: ChunkOutputs) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray] | None]:
+    """Host-side reduction of a chunk: (train means [A, S] over the iterations in which each
+    metric was measured — NaN if never —, evaluation [A, S] or None if none ran); numpy."""
+    metrics = jax.device_get(outputs.iteration_metrics)
+    flags = jax.device_get(outputs.phase_flags)
+    train = {}
+    for name, values in metrics.items():
+        group = name.split("_", 1)[0]
+        mask = np.asarray(flags[group], bool) if group in flags else np.ones(values.shape[0], bool)
+        train[name] = values[mask].mean(axis=0) if mask.any() else np.full(values.shape[1:], np.nan, np.float32)
+    if not outputs.evaluated:
+        return train, None
+    return train, {name: np.asarray(value) for name, value in jax.device_get(outputs.evaluation).items()}
 
 
 # ----------------------------------------------------------------------------- init
 
 
-def init_run(spec: LearnerSpec, rng, alpha) -> RunState:
-    config, env, model = spec.config, spec.env, spec.model
+def run_keys(rng) -> dict:
+    """The keys a run's state starts from, by part (one run's rng)."""
     env_key, eval_key, model_key, sac_key, run_key = jax.random.split(rng, 5)
-    baseline_key = jax.random.fold_in(rng, 5)
-    model_state = model.init(model_key)
-    eval_env_state = (None if config.eval_on_exploration_envs
-                      else jax.vmap(env.reset)(jax.random.split(eval_key, config.num_eval_envs)))
+    return {"env": env_key, "eval": eval_key, "model": model_key, "sac": sac_key, "run": run_key,
+            "baseline": jax.random.fold_in(rng, 5)}
+
+
+def init_run(spec: LearnerSpec, rng, alpha, env_state, eval_env_state) -> RunState:
+    """One run's first state around env states already reset (`init_grid` resets every
+    run's envs in one batch)."""
+    config, model = spec.config, spec.model
+    keys = run_keys(rng)
+    model_state = model.init(keys["model"])
     latent_dim = model.latent_dim
     return RunState(
-        rng=run_key,
+        rng=keys["run"],
         alpha=jnp.asarray(alpha, jnp.float32),
-        env_state=jax.vmap(env.reset)(jax.random.split(env_key, config.num_envs)),
-        eval_env_state=eval_env_state,
+        env_state=env_state,
+        eval_env_state=None if config.eval_on_exploration_envs else eval_env_state,
         replay=replay_lib.init_replay_buffer(spec.replay_config),
         skew=SkewCache.empty(config.replay_capacity),
         model=model_state,
-        sac=init_sac(sac_key, latent_dim, latent_dim, spec.replay_config.action_dim, spec.sac_config),
-        baseline=baselines.init_baseline_state(spec, model_state, baseline_key),
+        sac=init_sac(keys["sac"], latent_dim, latent_dim, spec.replay_config.action_dim, spec.sac_config),
+        baseline=baselines.init_baseline_state(spec, model_state, keys["baseline"]),
     )
 
 
+def reset_envs(spec: LearnerSpec, env_keys):
+    """Env states [..., n] from keys [..., n, 2]: every env of every run in ONE vmap of the
+    env's reset (traced once for all of them and for the evaluation's fresh envs)."""
+    flat = env_keys.reshape((-1, env_keys.shape[-1]))
+    states = jax.vmap(traced_once(spec.env.reset))(flat)
+    return jax.tree.map(lambda leaf: leaf.reshape(env_keys.shape[:-1] + leaf.shape[1:]), states)
+
+
 def init_grid(spec: LearnerSpec, rng, alphas, num_seeds: int) -> LearnerCarry:
-    seed_keys = jax.random.split(rng, num_seeds)  # seed s: the same key for every alpha
-    runs = jax.vmap(lambda alpha: jax.vmap(lambda key: init_run(spec, key, alpha))(seed_keys))(alphas)
+    """The first carry: runs [A, S] (seed s starts from the same key for every alpha, so the
+    alphas of a seed share their envs' first states)."""
+    config = spec.config
+    seed_keys = jax.random.split(rng, num_seeds)
+    keys = jax.vmap(run_keys)(seed_keys)  # [S, 2] each
+    env_keys = jax.vmap(lambda key: jax.random.split(key, config.num_envs))(keys["env"])  # [S, E, 2]
+    eval_keys = jax.vmap(lambda key: jax.random.split(key, config.num_eval_envs))(keys["eval"])  # [S, n, 2]
+    count = config.num_envs + (0 if config.eval_on_exploration_envs else config.num_eval_envs)
+    states = reset_envs(spec, jnp.concatenate([env_keys, eval_keys], axis=1)[:, :count])  # [S, E (+ n)]
+    num_alphas = alphas.shape[0]
+    grid = lambda tree: jax.tree.map(lambda leaf: jnp.broadcast_to(leaf, (num_alphas,) + leaf.shape), tree)  # noqa: E731
+    inputs = {"rng": grid(seed_keys), "alpha": jnp.broadcast_to(jnp.asarray(alphas, jnp.float32)[:, None],
+                                                                (num_alphas, num_seeds)),
+              "env_state": grid(jax.tree.map(lambda leaf: leaf[:, :config.num_envs], states)),
+              "eval_env_state": grid(jax.tree.map(lambda leaf: leaf[:, config.num_envs:], states))}
+    runs = over_runs(lambda run, _: init_run(spec, run["rng"], run["alpha"], run["env_state"],
+                                             run["eval_env_state"]))(inputs, None)
     zero = jnp.zeros((), jnp.int32)
-    clock = Clock(iteration=zero, env_steps=zero, vae_phases=zero, evaluations=zero,
-                  evaluation_owed=jnp.zeros((), bool))
-    return LearnerCarry(runs=runs, clock=clock)
+    return LearnerCarry(runs=runs, clock=Clock(iteration=zero, env_steps=zero, vae_phases=zero))
+
+
+def start_grid(spec: LearnerSpec, rng, alphas, num_seeds: int) -> tuple[LearnerCarry, PolicySnapshot, Metrics]:
+    """The `init` program: the first carry, and what its (untrained) evaluation reads."""
+    carry = init_grid(spec, rng, alphas, num_seeds)
+    return (carry, *chunk_end(spec, carry))
 
 
 def _validate_alphas(alphas) -> np.ndarray:
@@ -188,6 +234,59 @@ def _validate_alphas(alphas) -> np.ndarray:
     if len(set(values.tolist())) != values.size:
         raise ValueError(f"alphas={values.tolist()} has duplicates")
     return values
+
+
+class Trainer(NamedTuple):
+    """The learner's programs for one static configuration (`make_train`). The jitted ones
+    may be replaced by their compiled forms (`learner.compile_chunk_programs`)."""
+
+    spec: LearnerSpec  # the static settings the phases close over (module-level functions take it)
+    alphas: tuple[float, ...]
+    start: Callable  # (rng, num_seeds) -> (carry, snapshot [A, S], buffer metrics)  (jitted "init"), placed
+    place: Callable  # carry -> carry on the trainer's devices (a restored checkpoint)
+    train_chunk: Callable  # carry -> (carry, TrainOutputs)      (jitted, donates carry)
+    evaluate: Callable  # (snapshots [A, S], EpisodeRequest) -> Episodes [A, S]   (jitted: every episode played)
+    sample_goal_observations: Callable  # (carry, rng, n) -> [A, S, n, *O]  (jitted; n static)
+    phases: dict  # name -> carry -> (carry, metrics [A, S]); one phase alone (jitted, for profiling)
+    snapshot_like: Callable  # num_seeds -> PolicySnapshot of shape structs [A, S] (a restore target)
+
+    @property
+    def config(self) -> LearnerConfig:
+        return self.spec.config
+
+    @property
+    def model(self) -> ObservationModel:
+        return self.spec.model
+
+    @property
+    def sac_config(self) -> SACConfig:
+        return self.spec.sac_config
+
+    @property
+    def replay_config(self) -> replay_lib.ReplayConfig:
+        return self.spec.replay_config
+
+    def init(self, rng, num_seeds: int) -> LearnerCarry:
+        """The first carry of num_seeds seeds per alpha (the `start` program's carry)."""
+        return self.start(rng, num_seeds)[0]
+
+    def run_chunk(self, carry: LearnerCarry) -> tuple[LearnerCarry, ChunkOutputs]:
+        """A chunk and its evaluation when due (`learner.run_chunk`)."""
+        return run_chunk(self, carry)
+
+
+def compile_chunk_programs(trainer: Trainer, carry: LearnerCarry) -> Trainer:
+    """The trainer whose `train_chunk` and `evaluate` are compiled for this carry's shapes and
+    layout, both traced and lowered in turn, then compiled side by side in threads (XLA
+    releases the GIL while it compiles)."""
+    lowered = {"train_chunk": trainer.train_chunk.lower(carry)}
+    if run_mesh_of(trainer.spec, carry) is None:  # sharded runs: `evaluate` compiles at its first call, for their layout
+        snapshots = jax.eval_shape(lambda c: chunk_end(trainer.spec, c)[0], carry)
+        lowered["evaluate"] = trainer.evaluate.lower(snapshots, own_evaluation(trainer.spec, 0))
+    with concurrent.futures.ThreadPoolExecutor(max_workers=len(lowered)) as pool:
+        futures = {name: pool.submit(program.compile) for name, program in lowered.items()}
+        compiled = {name: future.result() for name, future in futures.items()}
+    return trainer._replace(**compiled)
 
 
 # ----------------------------------------------------------------------------- the trainer
@@ -247,13 +346,14 @@ def make_train(
         skewed_rows=tuple(int(i) for i in np.flatnonzero(alpha_values != 0.0)),
         buffer_metrics=buffer_metrics, devices=None if devices is None else tuple(devices))
 
-    init_grid_jit = jax.jit(named("init", lambda rng, alphas, num_seeds: init_grid(spec, rng, alphas, num_seeds)),
-                            static_argnums=2)
+    start_jit = jax.jit(named("init", lambda rng, alphas, num_seeds: start_grid(spec, rng, alphas, num_seeds)),
+                        static_argnums=2)
 
-    def init(rng, num_seeds: int) -> LearnerCarry:
+    def start(rng, num_seeds: int) -> tuple[LearnerCarry, PolicySnapshot, Metrics]:
         if not isinstance(num_seeds, int) or isinstance(num_seeds, bool) or num_seeds < 1:
             raise ValueError(f"num_seeds={num_seeds!r} must be an int >= 1")
-        return place(init_grid_jit(rng, jnp.asarray(alpha_values), num_seeds))
+        carry, snapshot, buffer_metrics = start_jit(rng, alpha_values, num_seeds)
+        return place(carry), snapshot, buffer_metrics
 
     def place(carry: LearnerCarry) -> LearnerCarry:
         """The carry on the trainer's devices: committed to one device, as a restored
@@ -265,21 +365,17 @@ def make_train(
     def sample_goal_observations(carry: LearnerCarry, rng, n: int):
         return over_runs(lambda run, _: model.sample_goal_observations(run.model, rng, n))(carry.runs, carry.clock)
 
-    train_jit = jax.jit(keeping_layout(spec, lambda carry: train_chunk(spec, carry), "train_chunk"), donate_argnums=0)
-    evaluate_jit = jax.jit(keeping_layout(spec, lambda carry: evaluate_all(spec, carry), "evaluate"), donate_argnums=0)
+    def snapshot_like(num_seeds: int) -> PolicySnapshot:
+        return jax.eval_shape(lambda rng: start_grid(spec, rng, alpha_values, num_seeds)[1], jax.random.PRNGKey(0))
+
     return Trainer(
-        spec=spec, config=config, model=model, sac_config=sac_config, replay_config=spec.replay_config,
-        alphas=tuple(float(a) for a in alpha_values), init=init, place=place,
-        train_chunk=train_jit, evaluate=evaluate_jit, run_chunk=chunk_runner(spec, train_jit, evaluate_jit),
+        spec=spec, alphas=tuple(float(a) for a in alpha_values), start=start, place=place,
+        train_chunk=jax.jit(keeping_layout(spec, lambda carry: train_chunk(spec, carry), "train_chunk"),
+                            donate_argnums=0),
+        evaluate=jax.jit(named("evaluate", lambda snapshots, request: evaluate_snapshots(spec, snapshots, request))),
         sample_goal_observations=jax.jit(sample_goal_observations, static_argnums=2),
         phases={name: phase_alone(spec, name) for name in PHASES},
-        snapshot_like=lambda num_seeds: jax.eval_shape(
-            lambda rng: over_runs(lambda run, _: policy_snapshot(spec, run))(
-                init_grid(spec, rng, jnp.asarray(alpha_values), num_seeds).runs, None), jax.random.PRNGKey(0)),
-        evaluate_snapshots=jax.jit(named("evaluate_snapshots", lambda snapshots, index, record: evaluate_snapshots(
-            spec, snapshots, index, record)), static_argnums=2),
-        run_policy=jax.jit(named("run_policy", lambda snapshots, keys, goals, record: run_policy(
-            spec, snapshots, keys, goals, record)), static_argnums=3),
+        snapshot_like=snapshot_like,
     )
 
 
@@ -289,7 +385,8 @@ def phase_alone(spec: LearnerSpec, name: str):
     the replay writes), "sac" (`sac_updates_per_iteration` updates), "vae" (`skew_batches`
     VAE batches and the latent refresh of every run, then the density pass and weights of
     the alpha != 0 runs), "refresh" (its last part: latent refresh, density pass and
-    weights), "density" (the density pass and weights alone), "evaluate". The clock is not
+    weights), "density" (the density pass and weights alone), "evaluate" (evaluation number
+    0 of the runs' policies, the envs left as they were). The clock is not
     advanced and the runs' rng keys are not split, so repeated calls repeat the same work
     (timing only, not training)."""
     skew_batches = jnp.asarray(spec.config.vae_schedule.skew_batches, jnp.int32)
@@ -299,7 +396,8 @@ def phase_alone(spec: LearnerSpec, name: str):
         "vae": lambda run, clock, key: train_vae(spec, run, clock, key, skew_batches),
         "refresh": lambda run, clock, key: (refresh_run_latents(spec, run), {}),
         "density": None,
-        "evaluate": lambda run, clock, key: evaluate_run(spec, run, clock),
+        "evaluate": lambda run, clock, key: (run, run_episodes(spec, policy_snapshot(spec, run),
+                                                               own_evaluation(spec, 0)).means),
     }[name]
     with_skew = name in ("vae", "refresh", "density")
 
@@ -316,16 +414,3 @@ def phase_alone(spec: LearnerSpec, name: str):
     return jax.jit(named(f"phase_{name}", apply), donate_argnums=0)
 
 
-def summarise_chunk(outputs: ChunkOutputs) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray] | None]:
-    """Host-side reduction of a chunk: (train means [A, S] over the iterations in which each
-    metric was measured — NaN if never —, evaluation [A, S] or None if none ran); numpy."""
-    metrics = jax.device_get(outputs.iteration_metrics)
-    flags = jax.device_get(outputs.phase_flags)
-    train = {}
-    for name, values in metrics.items():
-        group = name.split("_", 1)[0]
-        mask = np.asarray(flags[group], bool) if group in flags else np.ones(values.shape[0], bool)
-        train[name] = values[mask].mean(axis=0) if mask.any() else np.full(values.shape[1:], np.nan, np.float32)
-    if not outputs.evaluated:
-        return train, None
-    return train, {name: np.asarray(value) for name, value in jax.device_get(outputs.evaluation).items()}

@@ -3,7 +3,7 @@
 Which phases the iteration that starts at a clock runs (`phase_flags`; `batches_due`: the
 VAE batches the paper's schedule owes, `learner_config.VAESchedule`), whether a chunk is
 evaluated (`evaluation_due`), the clock's advance (`advance_clock`); a phase under the
-schedule's `lax.cond` (`_phase_if`, whose skipped branch gives zero metrics from the phase's
+schedule's `lax.cond` (`phase_if`, whose skipped branch gives zero metrics from the phase's
 own trace) and the one trace of an env's step and episode start (`traced_once`).
 """
 
@@ -80,6 +80,14 @@ def evaluation_due(config: LearnerConfig, env_steps):
     return env_steps >= config.pre_collection_env_steps
 
 
+def evaluation_index(config: LearnerConfig, env_steps: int) -> int:
+    """The number (0, 1, ...) of the evaluation at env step `env_steps` (an evaluated chunk's
+    end, or 0 for the untrained policy's): the first is at the pre-collection's end (env step
+    0 without one), then one per chunk. It picks the evaluation's goals (`evaluation_goals`)."""
+    steps_per_chunk = config.env_steps_per_iteration * config.iterations_per_evaluation
+    return (int(env_steps) - config.pre_collection_env_steps) // steps_per_chunk
+
+
 @functools.lru_cache(maxsize=64)
 def _jit_memoised(fn: Callable) -> Callable:
     return jax.jit(fn)
@@ -98,11 +106,11 @@ def traced_once(fn: Callable) -> Callable:
     return _jit_memoised(fn)
 
 
-def _zeros_of(shapes):
+def zeros_of(shapes):
     return jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
 
 
-def _phase_if(name: str, pred, phase, state, *args):
+def phase_if(name: str, pred, phase, state, *args):
     """`lax.cond(pred, phase, skip, state, *args)` for phase(state, *args) -> (state, metrics),
     where skip keeps the state and gives zero metrics of phase's structure. `name` names the
     phase's program (`jit(name)` in the HLO's op names, so profiles and
@@ -114,4 +122,4 @@ def _phase_if(name: str, pred, phase, state, *args):
     """
     phase = jax.jit(named(name, phase))
     metric_shapes = jax.eval_shape(phase, state, *args)[1]
-    return jax.lax.cond(pred, phase, lambda s, *_: (s, _zeros_of(metric_shapes)), state, *args)
+    return jax.lax.cond(pred, phase, lambda s, *_: (s, zeros_of(metric_shapes)), state, *args)
