@@ -187,6 +187,67 @@ def test_gan_counts_episodes_by_goal_and_its_discriminator_separates_good_from_b
     assert float(jnp.sum(fresh.attempts)) == 0.0
 
 
+def test_a_goal_tried_fewer_than_min_attempts_times_takes_no_part_in_the_label_round():
+    """Goal 0 tried twice, one success (good); goal 1 twice, no success (bad); goal 2 once (not
+    labelled): the round's labelled fraction is 2/3, its success rate and good fraction are
+    over goals 0 and 1 only, and the trained discriminator does not depend on where goal 2 is
+    (1e-6: the zero weight removes it exactly; moving it changes a discriminator that trains
+    on it by 1e-3 and more)."""
+    config = goal_gan.GoalGANConfig(gan_goals=2, replayed_goals=1, gan_steps=20)
+    goals = jnp.stack([jnp.full((LATENT_DIM,), 1.0), jnp.full((LATENT_DIM,), -1.0), jnp.full((LATENT_DIM,), 3.0)])
+    ids, success = jnp.asarray([0, 0, 1, 1, 2]), jnp.asarray([1.0, 0.0, 0.0, 0.0, 0.0])
+
+    def counted(goals):
+        state = goal_gan.init_goal_gan(jax.random.PRNGKey(0), config, goals, goals)
+        return goal_gan.record_episodes(state, ids, success, jnp.asarray(True))
+
+    round_with_goals = jax.jit(lambda goals: goal_gan.label_round(counted(goals), config, lambda z: z,
+                                                                  jax.random.PRNGKey(1)))
+    np.testing.assert_array_equal(counted(goals).attempts, [2, 2, 1])
+    state, metrics = round_with_goals(goals)
+    assert float(metrics["gan_labelled_fraction"]) == pytest.approx(2 / 3)
+    assert float(metrics["gan_good_fraction"]) == pytest.approx(0.5)
+    assert float(metrics["gan_success_rate"]) == pytest.approx(0.25)
+    moved, _ = round_with_goals(goals.at[2].set(-3.0))
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7),
+                 moved.discriminator, state.discriminator)
+
+
+def test_an_episode_succeeds_at_any_step_or_at_its_last_step_only():
+    """distances [H = 4, E = 4], threshold 1: env 0 below it at the last step only, env 1 at a
+    middle step only, env 2 never, env 3 at every step."""
+    far, near = 2.0, 0.5
+    distances = jnp.asarray([[far, far, far, near],
+                             [far, near, far, near],
+                             [far, far, far, near],
+                             [near, far, far, near]])
+    np.testing.assert_array_equal(goal_gan.episode_success(distances, 1.0, "any_step"), [1, 1, 0, 1])
+    np.testing.assert_array_equal(goal_gan.episode_success(distances, 1.0, "final_step"), [1, 0, 0, 1])
+    assert goal_gan.episode_success(distances, 1.0, "any_step").dtype == jnp.float32
+    with pytest.raises(ValueError, match="success_at"):
+        goal_gan.episode_success(distances, 1.0, "first_step")
+
+
+def test_the_rollouts_success_trace_covers_the_frames_after_each_action():
+    """The rollout's scan measures the frame each action is taken from (frames 0 … H − 1); the
+    GAN's trace is frames 1 … H, the last one measured after the scan: a goal reached only at
+    the start frame is not a success, one reached only at the final frame is."""
+    from skewfit_jax.learner.iteration import distances_after_actions
+
+    horizon = 5
+    step_distances = jnp.broadcast_to(jnp.arange(horizon, dtype=jnp.float32)[:, None], (horizon, 2))  # frame t: t
+    trace = distances_after_actions(step_distances, jnp.full((2,), float(horizon)))
+    np.testing.assert_array_equal(trace, np.broadcast_to(np.arange(1.0, horizon + 1)[:, None], (horizon, 2)))
+    start_only = jnp.asarray([0.0, 9.0, 9.0])[:, None]  # [H = 3, E = 1] frames 0 … 2: reached at frame 0
+    final_only = jnp.asarray([0.5])  # frame 3
+    reached_at_start = distances_after_actions(start_only, jnp.asarray([9.0]))
+    reached_at_end = distances_after_actions(jnp.full((3, 1), 9.0), final_only)
+    assert reached_at_start.shape == reached_at_end.shape == (3, 1)
+    for success_at in goal_gan.SUCCESS_AT:
+        assert float(goal_gan.episode_success(reached_at_start, 1.0, success_at)[0]) == 0.0, success_at
+        assert float(goal_gan.episode_success(reached_at_end, 1.0, success_at)[0]) == 1.0, success_at
+
+
 def _ring_success_rate(goals):
     """The toy's success rate of goals [G, 2]: 1 inside radius 1 (easy), 0.5 for 1 ≤ r < 2
     (intermediate), 0 beyond (hard)."""

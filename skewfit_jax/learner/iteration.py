@@ -85,6 +85,13 @@ def _env_rows(tree, rows: slice):
     return jax.tree.map(lambda leaf: leaf[rows], tree)
 
 
+def distances_after_actions(step_distances, final_distance):
+    """[H, E] the latent distance to the goal after each of the H actions (frames 1 … H), from
+    step_distances [H, E] (the frame each action was taken from, frames 0 … H − 1) and
+    final_distance [E] (frame H)."""
+    return jnp.concatenate([step_distances[1:], final_distance[None]])
+
+
 def run_episode(spec: LearnerSpec, run: RunState, clock: Clock, rng,
                 lanes: EvaluationLanes | None = None) -> tuple[RunState, Metrics, tuple | None]:
     """One episode of every exploration env; metrics: the env's metrics at its last step
@@ -133,7 +140,7 @@ def run_episode(spec: LearnerSpec, run: RunState, clock: Clock, rng,
     metrics["exploration_final_latent_distance"] = jnp.mean(jnp.linalg.norm(z_final - goal_latents, axis=-1))
     if tracks_distances:  # frames 1 … H: the scan's frames 1 … H − 1 and the final one, [H, E]
         final_distance = jnp.linalg.norm(z_final - goal_latents, axis=-1)
-        run = baselines.after_episode(spec, run, clock, jnp.concatenate([distances[1:], final_distance[None]]))
+        run = baselines.after_episode(spec, run, clock, distances_after_actions(distances, final_distance))
     evaluated = None
     if lanes is not None:
         evaluators = slice(num_envs, None)
