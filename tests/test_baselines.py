@@ -137,6 +137,23 @@ def test_discern_embedding_learns_to_pick_the_true_goal_among_decoys():
     assert float(jnp.mean(discern_reward.discern_reward(state, finals, jnp.roll(goals, 1, axis=0)))) < 0.3
 
 
+def test_discerns_embedding_has_a_finite_gradient_at_the_exactly_zero_latent():
+    """A fresh embedding maps z = 0 to e = 0 (zero biases), where ‖e‖ has no gradient: the
+    unit-norm embedding is 0 there, and the gradients of the embedding and of the loss with
+    zero final latents are finite."""
+    config = discern_reward.DiscernConfig(decoys=3)
+    state = discern_reward.init_discern(jax.random.PRNGKey(0), LATENT_DIM, config)
+    embedding = discern_reward._embedding(config)
+    zero = jnp.zeros((2, LATENT_DIM), jnp.float32)
+    np.testing.assert_array_equal(embedding.apply(state.params, zero), 0.0)
+    grads = jax.grad(lambda p: jnp.sum(embedding.apply(p, zero)))(state.params)
+    goals = jax.random.normal(jax.random.PRNGKey(1), (2, LATENT_DIM))
+    decoys = jax.random.normal(jax.random.PRNGKey(2), (config.decoys, LATENT_DIM))
+    loss_grads = jax.grad(lambda p: discern_reward.discern_loss(config, p, zero, goals, decoys)[0])(state.params)
+    for leaf in jax.tree.leaves((grads, loss_grads)):
+        assert np.all(np.isfinite(np.asarray(leaf))), leaf
+
+
 # ----------------------------------------------------------------------------- AutoGoal GAN
 
 

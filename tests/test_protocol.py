@@ -173,6 +173,39 @@ def make_trainer(config, eval_goal_sampler=None):
                               eval_goal_sampler=eval_goal_sampler)
 
 
+def test_the_goal_gans_label_rounds_count_their_iterations_from_the_end_of_the_pre_collection():
+    """A pre-collection of 3 iterations, a label round every 2nd iteration after it: of the
+    iterations 0 … 9 the flag is on at the ends of 4, 6 and 8 (the 2nd, 4th and 6th after the
+    pre-collection), and SAC runs from iteration 3 on."""
+    from skewfit_jax.baselines.goal_gan import GoalGANConfig
+    from skewfit_jax.learner.carry import Clock
+    from skewfit_jax.learner.schedule import phase_flags
+
+    config = small_config(pre_collection_env_steps=300, goal_source="goal_gan",
+                          goal_gan=GoalGANConfig(gan_goals=1, replayed_goals=1, iterations_per_goal_set=2))
+    spec = argparse.Namespace(config=config)  # phase_flags reads the static settings only
+    flags = [phase_flags(spec, Clock(iteration=jnp.asarray(i), env_steps=jnp.asarray(100 * i),
+                                     vae_phases=jnp.asarray(0), evaluations=jnp.asarray(0),
+                                     evaluation_owed=jnp.asarray(False))) for i in range(10)]
+    assert [i for i, f in enumerate(flags) if bool(f["gan"])] == [4, 6, 8]
+    assert [i for i, f in enumerate(flags) if bool(f["sac"])] == list(range(3, 10))
+
+
+def test_make_train_refuses_a_model_with_only_one_of_the_posterior_functions():
+    """The refresh stores what the density pass reads: encode_posterior without
+    posterior_log_density (or the other way round) is refused before anything is built."""
+    env = PointMassEnv()
+    model = marker_model()
+    encode_posterior = lambda state, observations: (observations, jnp.zeros_like(observations))  # noqa: E731
+    posterior_log_density = lambda *args: jnp.zeros(())  # noqa: E731
+    for one_of_them in (model._replace(encode_posterior=encode_posterior),
+                        model._replace(posterior_log_density=posterior_log_density)):
+        with pytest.raises(ValueError, match="encode_posterior and posterior_log_density come together"):
+            learner.make_train(small_config(), env, one_of_them,
+                               SACConfig(policy_hidden_sizes=(16,), q_hidden_sizes=(16,)),
+                               env.eval_goal_set(jax.random.PRNGKey(7), 8), [-0.5, 0.0])
+
+
 @pytest.fixture(scope="module")
 def release_like():
     """Pre-collection of 200 steps (2 iterations), decoded goal images, evaluation on the
