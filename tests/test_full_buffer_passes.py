@@ -180,6 +180,54 @@ def test_the_vae_loop_unrolled_or_on_a_flat_adam_state_trains_the_same_vae(chang
                                                                                    .model.params)[0])  # it trained
 
 
+def _equations(jaxpr):
+    """Every equation of a closed jaxpr and of the jaxprs nested in it (loop bodies, jit calls)."""
+    for eqn in jaxpr.jaxpr.eqns if hasattr(jaxpr, "jaxpr") else jaxpr.eqns:
+        yield eqn
+        for inner in jax.extend.core.jaxprs_in_params(eqn.params):
+            yield from _equations(inner)
+
+
+def test_the_vae_loops_body_holds_vae_loop_unroll_training_steps():
+    """vae_loop_unroll=2: the fori_loop's body calls the model's training step twice (1 by default)."""
+    def steps_in_loop_body(unroll):
+        spec = spec_changed(vae_loop_unroll=unroll)
+        jaxpr = jax.make_jaxpr(lambda r: train_vae(spec, r, None, jax.random.PRNGKey(5), jnp.asarray(4)))(
+            run_at(grid(spec_with(3)), 0, 0))
+        counts = [sum(eqn.primitive.name in ("pjit", "jit") and eqn.params["name"] == "train_step"
+                      for eqn in _equations(loop.params["body_jaxpr"]))
+                  for loop in _equations(jaxpr) if loop.primitive.name == "while"]
+        assert sum(count > 0 for count in counts) == 1, counts  # one loop trains: the VAE's
+        return max(counts)
+
+    assert (steps_in_loop_body(1), steps_in_loop_body(2)) == (1, 2)
+
+
+def test_a_flat_adam_state_holds_one_vector_per_moment():
+    """flat_optimizer_state=True: Adam's moments are two [P] vectors (P: the VAE's parameter
+    count) and its step count, not trees shaped like the parameters."""
+    result, _ = trained(flat=True)
+    size = sum(leaf.size for leaf in jax.tree.leaves(result.model.params))
+    shapes = sorted(leaf.shape for leaf in jax.tree.leaves(result.model.opt_state))
+    assert shapes == [(), (size,), (size,)], shapes
+
+
+def test_density_dtype_reaches_the_learners_density_pass():
+    """density_dtype="bfloat16": every matrix product and convolution of the learner's density
+    pass (`buffer_log_densities`, through the model's posterior_log_density) takes bfloat16
+    operands; float32 by default."""
+    def operand_dtypes(spec):
+        jaxpr = jax.make_jaxpr(lambda runs: buffer_log_densities(spec, runs))(refreshed(3))
+        return {str(eqn.invars[0].aval.dtype) for eqn in _equations(jaxpr)
+                if eqn.primitive.name in ("dot_general", "conv_general_dilated")}
+
+    spec = spec_with(3)
+    reduced = spec._replace(model=observation_models.make_conv_observation_model(
+        VAE_CONFIG, num_latent_samples=NUM_SAMPLES, density_dtype="bfloat16"))
+    assert operand_dtypes(spec) == {"float32"}
+    assert operand_dtypes(reduced) == {"bfloat16"}
+
+
 def test_the_vae_loop_unroll_must_divide_the_schedules_batch_counts():
     with pytest.raises(ValueError, match=r"vae_loop_unroll=3 must divide vae_schedule.mle_batches=2"):
         dataclasses.replace(spec_with(3).config, vae_loop_unroll=3)

@@ -426,7 +426,8 @@ def test_block_equals_sequential_updates_and_averages_metrics():
                          ids=["unroll_2", "flat_adam"])
 def test_a_block_unrolled_or_on_flat_adam_states_equals_the_default_block(changes):
     """5 updates scanned 2 per loop iteration (with a remainder), or each network's Adam over
-    one raveled vector: the same networks, alpha and metrics (float rounding: 1e-5 / 1e-6)."""
+    one raveled vector: the same networks, alpha and metrics (float rounding: 1e-5 / 1e-6);
+    the block's scan has the configured unroll, and the flat Adam states are [P] vectors."""
     config = dataclasses.replace(SMALL, **changes)
     reference_state = init_sac(jax.random.key(0), OBS_DIM, GOAL_DIM, ACTION_DIM, SMALL)
     state = init_sac(jax.random.key(0), OBS_DIM, GOAL_DIM, ACTION_DIM, config)
@@ -437,9 +438,14 @@ def test_a_block_unrolled_or_on_flat_adam_states_equals_the_default_block(change
         leaves_close(getattr(result, name), getattr(reference, name), rtol=1e-5, atol=1e-6)
     leaves_close(metrics, reference_metrics, rtol=1e-5, atol=1e-6)
     assert not np.allclose(np.asarray(result.log_alpha), np.asarray(reference_state.log_alpha))  # it trained
-    if config.flat_optimizer_state:  # one moment vector per network: [P] leaves, not the params' tree
-        moments = [leaf for leaf in jax.tree.leaves(result.q_opt_state) if leaf.ndim == 1]
-        assert len(moments) == 2 and moments[0].size == sum(x.size for x in jax.tree.leaves(result.q_params))
+    if config.flat_optimizer_state:  # two moment vectors [P] per network (and a step count), not the params' tree
+        for opt_state, params in ((result.q_opt_state, result.q_params),
+                                  (result.policy_opt_state, result.policy_params)):
+            size = sum(x.size for x in jax.tree.leaves(params))
+            assert sorted(leaf.shape for leaf in jax.tree.leaves(opt_state)) == [(), (size,), (size,)]
+    scans = [eqn for eqn in jax.make_jaxpr(sac_update_block)(state, batches, jax.random.key(2)).eqns
+             if eqn.primitive.name == "scan"]  # the block's loop over its updates, unrolled scan_unroll times
+    assert [eqn.params["unroll"] for eqn in scans] == [config.scan_unroll]
     with pytest.raises(ValueError, match="scan_unroll=0"):
         SACConfig(scan_unroll=0)
 
