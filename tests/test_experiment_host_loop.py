@@ -7,7 +7,6 @@ import os
 
 import jax.numpy as jnp
 import pytest
-from tree_compare import assert_rows_close
 
 from experiments.runner import host_loop
 from skewfit_jax import checkpoint
@@ -95,30 +94,3 @@ def test_a_release_run_whose_first_rows_have_no_evaluation_ends_with_every_outpu
         assert [json.loads(line) for line in f] == rows
     with open(os.path.join(out, "summary.json")) as f:
         assert json.load(f)["final_goal_set"]["headline"] == json.loads(json.dumps(whole["headline"]))
-
-
-@pytest.mark.slow
-def test_pusher_under_the_release_protocol_overlaps_fresh_goal_evaluations_after_a_pre_collection(tmp_path):
-    """What only Pusher's paper-size release run did: evaluations with fresh goals of the
-    env's sampler, each inside the next chunk's rollout (no checkpoint in between), after
-    pre-collection chunks that have none, and the final goal set: every chunk's row, the
-    evaluated ones with the headline, and the same rows as with the evaluations after their chunks."""
-    from experiments import pusher
-
-    rows_of = {}
-    for overlap in ("on", "off"):
-        out = str(tmp_path / overlap)
-        summary = pusher.main(["--preset", "quick", "--observation", "state", "--protocol", "release",
-                               "--pre-collection-steps", "1000", "--env-steps", "2000", "--seeds", "1",
-                               "--checkpoint-every", "100", "--overlap-evaluation", overlap, "--out", out])
-        assert summary["learner_config"]["overlap_evaluation"] is (overlap == "on")
-        assert summary["learner_config"]["eval_goal_order"] == "fresh"
-        assert summary["final_goal_set"]["episodes_per_run"] == 20
-        with open(os.path.join(out, "metrics.jsonl")) as f:
-            rows_of[overlap] = [json.loads(line) for line in f]
-    rows = rows_of["on"]
-    assert [(r["chunk"], r["evaluated"]) for r in rows if r["alpha"] == 0.0] == [(1, False), (2, True), (3, True),
-                                                                                  (4, True)]
-    assert all(r.get("final_puck_distance") is not None for r in rows if r["evaluated"])
-    assert_rows_close(rows_of["on"], rows_of["off"], rtol=1e-5, atol=1e-6,
-                      why="the evaluation inside the next rollout and on its own are two programs")

@@ -102,6 +102,27 @@ def test_a_settable_driver_steps_as_a_pure_function_of_the_state_in_the_carry():
     np.testing.assert_array_equal(np.asarray(again.pipeline_state.state), np.asarray(states[2].pipeline_state.state))
 
 
+def test_each_goal_set_is_recorded_with_its_seed_and_what_the_driver_says_of_it():
+    """summary.json's notes.external_env.goal_sets: the pool, then the evaluation set, each with
+    its count, its seed and the driver's `last_goals`; the same key gives the same evaluation
+    set (what `experiments.evaluate` builds again from a run folder)."""
+    class RecordingDriver(CounterDriver):
+        def goals(self, num_goals, seed):
+            self.last_goals = {"goal_set": "reached", "reset_seeds": [seed + 1, seed + 2]}
+            return super().goals(num_goals, seed)
+
+    env = HostGoalEnv(RecordingDriver, episode_length=5, goal_pool_size=4, goal_pool_seed=11)
+    goals = env.eval_goal_set(jax.random.PRNGKey(3), 6)
+    pool, eval_set = env.goal_records
+    assert pool == {"use": "goal_pool", "num_goals": 4, "seed": 11, "goal_set": "reached", "reset_seeds": [12, 13]}
+    seed = eval_set["seed"]
+    assert eval_set == {"use": "eval_goal_set", "num_goals": 6, "seed": seed, "goal_set": "reached",
+                        "reset_seeds": [seed + 1, seed + 2]}
+    again = env.eval_goal_set(jax.random.PRNGKey(3), 6)
+    np.testing.assert_array_equal(again.sim_state, goals.sim_state)
+    assert env.goal_records[2]["seed"] == seed and len(env.goal_records) == 3
+
+
 def test_a_stateful_driver_gets_one_driver_per_env_slot_and_a_limit_is_said():
     CounterDriver.made = 0
     env = HostGoalEnv(lambda: CounterDriver(settable=False), episode_length=5, goal_pool_size=4)
@@ -331,6 +352,33 @@ def test_fetch_push_through_gymnasium_is_settable_hides_its_goal_and_renders_pla
     assert env.last_goals["goal_set"] == "placed" and env.last_goals["seed"] == 4
     np.testing.assert_array_equal(env.reset().frame, start.frame)  # every episode starts alike
     assert env.metrics(states[0], states[0]) == {"goal_distance": 0.0, "success": 1.0}
+    far = env.metrics(states[0], states[0] + np.array([0.05, 0.12, 0.0], np.float32))  # 0.13 m away
+    assert far["goal_distance"] == pytest.approx(0.13, abs=1e-6) and far["success"] == 0.0
+    near = env.metrics(states[0], states[0] + np.array([0.0, 0.0, 0.03], np.float32))  # within Fetch's 0.05 m
+    assert near["goal_distance"] == pytest.approx(0.03, abs=1e-6) and near["success"] == 1.0
+    env.close()
+
+
+def test_fetchs_own_goal_marker_moved_to_its_goal_changes_no_pixel_of_the_frame():
+    """Fetch moves its goal marker (site target0, a red sphere) to the env's goal when it
+    renders itself (`_render_callback`); the adapter renders through the renderer directly,
+    with the marker transparent: moved onto the goal, in view, it changes no pixel. The same
+    marker made opaque again draws red pixels there."""
+    import mujoco
+
+    from envs_mjx.host.gymnasium_env import GymnasiumGoalEnv
+
+    env = GymnasiumGoalEnv("FetchPush-v4")
+    start = env.reset().frame
+    env.env.unwrapped._render_callback()  # the marker to the env's goal, as env.render() does
+    np.testing.assert_array_equal(env._render(), start)
+    model = env.parts.model
+    model.site_rgba[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "target0"), 3] = 1.0
+    shown = env._render()
+    changed = np.any(shown != start, axis=-1)
+    assert changed.sum() > 0  # the goal is in view: a drawn marker would show
+    red = shown[changed].astype(int)
+    assert np.all(red[:, 0] >= red[:, 1]) and np.any(red[:, 0] - red[:, 1] > 100), red
     env.close()
 
 
@@ -347,27 +395,6 @@ def test_skewfit_and_rig_train_on_gymnasium_fetch_push_from_pixels(tmp_path):
     assert any("train/exploration_final_goal_distance" in row for row in rows)
     assert summary["notes"]["external_env"]["gymnasium_id"] == "FetchPush-v4"
     assert os.listdir(os.path.join(out, "videos", "final"))
-
-
-@pytest.mark.slow
-def test_skewfit_trains_on_fetch_reach_with_reached_goal_images_and_evaluate_repeats_the_run(tmp_path):
-    from experiments import evaluate, external
-
-    out = str(tmp_path / "reach")
-    summary = external.main(["--env", "gymnasium", "--gymnasium-id", "FetchReach-v4", "--preset", "quick",
-                             "--seeds", "1", "--env-steps", "1000", "--out", out])
-    for name in ("metrics.jsonl", "summary.json", "learning_curve.png", "goal_samples.png", "reached_goals.png"):
-        assert os.path.exists(os.path.join(out, name)), name
-    assert os.listdir(os.path.join(out, "videos", "final")) and os.listdir(os.path.join(out, "tensorboard"))
-    notes = summary["notes"]["external_env"]
-    assert notes["gymnasium_id"] == "FetchReach-v4" and notes["goal_set"] == "reached"
-    pool, eval_set = notes["goal_sets"]
-    assert (pool["use"], eval_set["use"]) == ("goal_pool", "eval_goal_set")
-    assert eval_set["goal_set"] == "reached" and len(eval_set["reset_seeds"]) == eval_set["episodes"] == 8
-    rows = _rows(out)
-    assert {row["chunk"] for row in rows} == {0, 1, 2} and all(np.isfinite(row["final_goal_distance"]) for row in rows)
-    result = evaluate.main([out])  # the same goal set from the recorded seeds, the same episodes
-    assert result["comparison"]["agrees_with_the_run"], result["comparison"]
 
 
 def test_the_external_command_refuses_what_it_cannot_run_before_any_work(tmp_path, capsys):
