@@ -99,6 +99,35 @@ def test_every_figure_is_written_from_the_rows_a_run_produces(tmp_path_factory, 
         assert summary["final_headline"][f"{alpha:g}"]["mean"] == pytest.approx(np.mean(values))
 
 
+def test_the_final_goal_set_scores_each_alpha_from_its_own_runs():
+    """A trainer whose policy scores run (a, s) on episode n as 10·a + s + n/10 (3 alphas × 2
+    seeds, 4 goals): each alpha's headline is the mean, std and per-seed values of its own
+    runs' episode means, and every metric is recorded per alpha and seed."""
+    alphas, seeds, count = [-1.0, -0.5, 0.0], 2, 4
+    score = (10.0 * np.arange(3)[:, None, None] + np.arange(seeds)[None, :, None]
+             + np.arange(count)[None, None, :] / 10.0)  # [A, S, n]
+    calls = []
+
+    def run_policy(snapshots, env_keys, goals, record):
+        calls.append((snapshots, len(env_keys), record))
+        return {"final_distance": score, "final_success": (score > 15.0).astype(np.float32)}, None
+
+    trainer = types.SimpleNamespace(run_policy=run_policy)
+    goals = types.SimpleNamespace(image=np.zeros((count, 2, 2, 3), np.uint8))
+    result = final_outputs.final_goal_set_evaluation(trainer, "snapshots", goals, "final_distance", alphas)
+    assert calls == [("snapshots", count, False)]  # every goal once per run, an env key per goal
+    assert result["episodes_per_run"] == count and result["goal_set_key"] == final_outputs.FINAL_GOAL_SET_KEY
+    per_seed = score.mean(axis=-1)  # [[0.15, 1.15], [10.15, 11.15], [20.15, 21.15]]
+    assert list(result["headline"]) == ["-1", "-0.5", "0"]
+    for a, alpha in enumerate(["-1", "-0.5", "0"]):
+        headline = result["headline"][alpha]
+        assert headline["per_seed"] == pytest.approx(per_seed[a].tolist(), abs=1e-12)
+        assert headline["mean"] == pytest.approx(10.0 * a + 0.65, abs=1e-12)
+        assert headline["std"] == pytest.approx(0.5, abs=1e-12)
+        assert result["metrics"]["final_distance"][alpha] == pytest.approx(per_seed[a].tolist(), abs=1e-12)
+    assert result["metrics"]["final_success"] == {"-1": [0.0, 0.0], "-0.5": [0.0, 0.0], "0": [1.0, 1.0]}
+
+
 def test_a_failing_output_is_named_and_the_others_are_still_written():
     written, said = [], []
 
@@ -110,6 +139,41 @@ def test_a_failing_output_is_named_and_the_others_are_still_written():
     assert written == ["first", "last"]
     assert failures == ["broken.png (ZeroDivisionError: division by zero)"]
     assert said == ["not written: broken.png (ZeroDivisionError: division by zero)"]
+
+
+def _pixels(path: str) -> np.ndarray:
+    from PIL import Image
+
+    with Image.open(path) as image:
+        return np.asarray(image.convert("RGB"))
+
+
+def test_a_figure_draws_its_data_at_its_size_and_other_data_draw_another_figure(tmp_path):
+    """The learning curve (5.5 × 4 in at 120 dpi), the evaluation metrics (a 4.5 × 3.4 in panel
+    each at 110 dpi) and the image goal samples: the size they are drawn at, more than the
+    background's colour (not blank), and different rows or samples give different pixels."""
+    def rows(scale):
+        return [{"chunk": c, "env_steps": 500 * c, "seed": s, "alpha": a, "evaluated": True,
+                 "final_angle_difference": scale * (1.0 + a) / c + 0.01 * s, "final_hand_distance": scale * 0.1 * c}
+                for c in range(1, 5) for a in (-0.5, 0.0) for s in range(2)]
+
+    drawn = {}
+    for scale in (1.0, 3.0):
+        curve, metrics = str(tmp_path / f"curve_{scale}.png"), str(tmp_path / f"metrics_{scale}.png")
+        plots.plot_learning_curve(curve, "door", "final_angle_difference", rows(scale), [-0.5, 0.0])
+        plots.plot_eval_metrics(metrics, rows(scale), [-0.5, 0.0])
+        drawn[scale] = _pixels(curve), _pixels(metrics)
+    samples = np.random.default_rng(0).integers(0, 256, (2, 1, 3, 48, 48, 3), dtype=np.uint8)
+    for name, images in (("random", samples), ("black", np.zeros_like(samples))):
+        path = str(tmp_path / f"samples_{name}.png")
+        plots.plot_image_goal_samples(path, images, [-0.5, 0.0])
+        drawn[name] = (_pixels(path),)
+    assert drawn[1.0][0].shape == (480, 660, 3) and drawn[1.0][1].shape == (374, 990, 3)
+    for pixels in [*drawn[1.0], *drawn[3.0], *drawn["random"], *drawn["black"]]:
+        assert len(np.unique(pixels.reshape(-1, 3), axis=0)) > 10  # lines, labels and text, not one colour
+    for one, other in ((drawn[1.0][0], drawn[3.0][0]), (drawn[1.0][1], drawn[3.0][1]),
+                       (drawn["random"][0], drawn["black"][0])):
+        assert one.shape == other.shape and np.mean(np.any(one != other, axis=-1)) > 0.01
 
 
 def test_figures_refuse_rows_without_any_evaluation(tmp_path):
