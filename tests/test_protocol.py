@@ -49,8 +49,9 @@ def test_the_switch_sets_every_setting_and_a_flag_overrides_one():
 
 
 def test_density_dtype_reaches_the_model_density_pass():
-    """`--density-dtype bfloat16` makes the task model's density pass multiply in bfloat16;
-    the default and every other pass of the model stay float32."""
+    """`--density-dtype bfloat16` makes the task model's density passes multiply in bfloat16
+    (`log_density`, and `posterior_log_density`, the learner's); the default and every other
+    pass of the model stay float32."""
     def dot_dtypes(fn, *args):
         found = set()
 
@@ -72,6 +73,9 @@ def test_density_dtype_reaches_the_model_density_pass():
         assert recorded == {**density, "density_dtype": expected}  # what summary.json's notes record
         state = model.init(jax.random.PRNGKey(0))
         assert dot_dtypes(lambda s, x, model=model: model.log_density(s, x, jax.random.PRNGKey(1)), state, images) == {expected}
+        means, log_vars = model.encode_posterior(state, images)  # the learner's pass: the refresh's posterior
+        assert dot_dtypes(lambda s, x, m, v, model=model: model.posterior_log_density(
+            s, x, m, v, jnp.arange(3), jax.random.PRNGKey(1)), state, images, means, log_vars) == {expected}
         assert dot_dtypes(model.encode, state, images) == {"float32"}
     with pytest.raises(SystemExit):
         parse("--density-dtype", "float16")
