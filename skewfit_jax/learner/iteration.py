@@ -56,6 +56,13 @@ from skewfit_jax.sac import SACBatch, policy_action, sac_update_block
 # ----------------------------------------------------------------------------- 1. rollout
 
 
+def distances_after_actions(step_distances, final_distance):
+    """[H, E] the latent distance to the goal after each of the H actions (frames 1 … H), from
+    step_distances [H, E] (the frame each action was taken from, frames 0 … H − 1) and
+    final_distance [E] (frame H)."""
+    return jnp.concatenate([step_distances[1:], final_distance[None]])
+
+
 def run_episode(spec: LearnerSpec, run: RunState, clock: Clock, rng) -> tuple[RunState, Metrics]:
     """One episode of every exploration env; metrics: the env's metrics at its last step
     (mean over envs) and the final latent distance to the goal."""
@@ -91,7 +98,7 @@ def run_episode(spec: LearnerSpec, run: RunState, clock: Clock, rng) -> tuple[Ru
     metrics["exploration_final_latent_distance"] = jnp.mean(jnp.linalg.norm(z_final - goal_latents, axis=-1))
     if tracks_distances:  # frames 1 … H: the scan's frames 1 … H − 1 and the final one, [H, E]
         final_distance = jnp.linalg.norm(z_final - goal_latents, axis=-1)
-        run = baselines.after_episode(spec, run, clock, jnp.concatenate([distances[1:], final_distance[None]]))
+        run = baselines.after_episode(spec, run, clock, distances_after_actions(distances, final_distance))
     return run.replace(env_state=env_state, replay=buffer), metrics
 
 
