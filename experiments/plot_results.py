@@ -47,8 +47,9 @@ import shutil
 
 import numpy as np
 
-HEADLINES = {"final_angle_difference": "door", "final_puck_distance": "pusher",
-             "final_object_distance": "pickup", "final_distance": "pointmass"}
+from experiments.runner import final_outputs
+from experiments.runner.plots import HEADLINES, task_of  # noqa: F401 (plot_results.HEADLINES re-exported)
+
 UNITS = {"door": "rad", "pusher": "m", "pickup": "m", "pointmass": "arena units"}
 BASELINE_NAMES = {"pointmass": "MLE"}  # alpha = 0: the paper calls it RIG on the image tasks, MLE on the point mass
 RELEASE_PRE_COLLECTION = 10_000
@@ -78,14 +79,6 @@ def read_rows(path: str, evaluated_only: bool = True) -> list[dict]:
             if line.strip():
                 rows.append(json.loads(line))
     return [row for row in rows if row.get("evaluated", True) or not evaluated_only]
-
-
-def task_of(rows: list[dict]) -> tuple[str, str]:
-    for metric, task in HEADLINES.items():
-        if any(metric in row for row in rows):
-            return task, metric
-    raise ValueError("no headline metric (final_angle_difference, final_puck_distance, final_object_distance, "
-                     "final_distance) in these rows")
 
 
 def curves(rows: list[dict], metric: str, smooth_epochs: int = 0) -> dict[float, tuple[np.ndarray, np.ndarray]]:
@@ -368,9 +361,7 @@ def main(argv=None) -> list[dict]:
     if not os.path.isdir(args.results):
         parser.error(f"results={args.results!r} is not a directory")
     if all(os.path.isfile(os.path.join(args.results, name)) for name in ("metrics.jsonl", "args.json")):
-        from experiments.runner import final_outputs  # a run folder itself: its own figures again
-
-        if args.out:
+        if args.out:  # a run folder itself: its own figures again
             os.makedirs(args.out, exist_ok=True)
         failures = final_outputs.redraw_run_folder(args.results, args.out,
                                                    say=lambda line: print(f"[plot_results] {line}", flush=True))

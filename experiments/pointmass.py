@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from experiments.runner import cli
+from experiments.runner import cli, plots
 
 TASK = "pointmass"
 DEFAULT_ALPHAS = [-0.5, 0.0]
@@ -42,27 +42,7 @@ def buffer_state_entropy(observations, written):
     return {"state_entropy": pointmass.grid_entropy(observations, weights=written.astype(jnp.float32))}
 
 
-def plot_goal_samples(path: str, samples, alphas) -> None:
-    """samples [A, S, n, 2]: scatter of seed 0's p_phi samples per alpha over the corridor."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from experiments.runner.plots import alpha_label
-
-    fig, axes = plt.subplots(1, len(alphas), figsize=(3.2 * len(alphas), 3.3), squeeze=False)
-    for a, alpha in enumerate(alphas):
-        ax = axes[0, a]
-        ax.add_patch(plt.Rectangle((-0.5, -0.5), 1.0, 1.0, color="0.8"))
-        ax.scatter(samples[a, 0, :, 0], samples[a, 0, :, 1], s=1, alpha=0.5, rasterized=True)
-        ax.set_xlim(-1.3, 1.3)
-        ax.set_ylim(-1.3, 1.3)
-        ax.set_aspect("equal")
-        ax.set_title(alpha_label(alpha), fontsize=9)
-    fig.suptitle("goals sampled from the final p_phi (seed 0)", fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+plot_goal_samples = plots.plot_pointmass_goal_samples  # samples [A, S, n, 2]: the goal-samples figure
 
 
 def preset_configs(preset: str):

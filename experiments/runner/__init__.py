@@ -10,11 +10,12 @@
     run_folder.py       one writer at a time, rows written whole, signals that wait for a checkpoint
     final_outputs.py    the end of a finished run: each derived output on its own, the final goal set,
                         a run folder's figures drawn again (`python -m experiments.plot_results RUN_DIR`)
-    plots.py            the figures every RL experiment writes into its run folder
+    plots.py            the figures every RL experiment writes into its run folder, each task's headline metric
     videos.py           videos of evaluation episodes: the goal image beside the frames the policy saw
     tensorboard_log.py  TensorBoard event files of a run folder (tensorboardX)
     policy_export.py    policy + VAE exports of a run folder, one per evaluation
 
 Nothing here is a command: the commands are the modules of `experiments` itself
-(`python -m experiments.door` etc.).
+(`python -m experiments.door` etc.), and nothing here imports one (imports go commands ->
+runner -> skewfit_jax -> envs_mjx; `tests/test_import_graph.py`).
 """

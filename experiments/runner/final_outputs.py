@@ -82,16 +82,12 @@ def goal_samples_plotter(task_name: str, samples_shape: tuple[int, ...]) -> Call
     if len(samples_shape) == 6:
         return plots.plot_image_goal_samples
     if task_name == "pointmass":
-        from experiments import pointmass
-
-        return pointmass.plot_goal_samples
-    from experiments.runner import presets
-
-    if task_name not in presets.STATE_PLOT_AXES:
+        return plots.plot_pointmass_goal_samples
+    if task_name not in plots.STATE_PLOT_AXES:
         raise ValueError(f"goal samples {samples_shape} of task {task_name!r}: no state figure for it (tasks with "
-                         f"one: {', '.join(presets.STATE_PLOT_AXES)}, pointmass)")
-    return functools.partial(plots.plot_state_goal_samples, axis_pairs=presets.STATE_PLOT_AXES[task_name],
-                             names=presets.STATE_NAMES[task_name])
+                         f"one: {', '.join(plots.STATE_PLOT_AXES)}, pointmass)")
+    return functools.partial(plots.plot_state_goal_samples, axis_pairs=plots.STATE_PLOT_AXES[task_name],
+                             names=plots.STATE_NAMES[task_name])
 
 
 def redraw_run_folder(folder: str, into: str | None = None, say: Callable[[str], None] = print) -> list[str]:
@@ -111,12 +107,10 @@ def redraw_run_folder(folder: str, into: str | None = None, say: Callable[[str],
     if os.path.isfile(os.path.join(folder, "summary.json")):
         with open(os.path.join(folder, "summary.json")) as f:
             iterations = json.load(f)["learner_config"]["iterations_per_evaluation"]
-    from experiments.plot_results import HEADLINES, task_of
-
-    headline = {task: metric for metric, task in HEADLINES.items()}.get(args.get("task"))
+    headline = {task: metric for metric, task in plots.HEADLINES.items()}.get(args.get("task"))
     task_name = args.get("task")
     if headline is None:  # a task the figures do not know by name: its headline from the rows
-        task_name, headline = task_of(rows)
+        task_name, headline = plots.task_of(rows)
     plotter = None
     if os.path.isfile(os.path.join(folder, "goal_samples.npy")):
         plotter = goal_samples_plotter(task_name, np.load(os.path.join(folder, "goal_samples.npy"), mmap_mode="r").shape)

@@ -22,6 +22,30 @@ METHOD_COLOURS = {"rig": "tab:orange", "her": "tab:green", "count": "tab:red", "
                   "discern-g": "tab:brown", "discern": "tab:pink", "autogoal-gan": "tab:olive"}
 
 
+# Each task's headline metric (learning_curve.png, `experiments.plot_results`), and the task a
+# run's rows belong to read from it (for run folders without a summary.json).
+HEADLINES = {"final_angle_difference": "door", "final_puck_distance": "pusher",
+             "final_object_distance": "pickup", "final_distance": "pointmass"}
+
+
+def task_of(rows: list[dict]) -> tuple[str, str]:
+    for metric, task in HEADLINES.items():
+        if any(metric in row for row in rows):
+            return task, metric
+    raise ValueError("no headline metric (final_angle_difference, final_puck_distance, final_object_distance, "
+                     "final_distance) in these rows")
+
+
+# --observation state: what each coordinate of a task's sim_state is, and the planes the
+# goal-sample figure draws (Pickup's x coordinates are fixed at 0).
+STATE_NAMES = {
+    "door": ("hand x (m)", "hand y (m)", "hand z (m)", "door angle (rad)"),
+    "pusher": ("hand x (m)", "hand y (m)", "puck x (m)", "puck y (m)"),
+    "pickup": ("hand x (m)", "hand y (m)", "hand z (m)", "cube x (m)", "cube y (m)", "cube z (m)"),
+}
+STATE_PLOT_AXES = {"door": ((0, 1), (2, 3)), "pusher": ((0, 1), (2, 3)), "pickup": ((1, 2), (4, 5))}
+
+
 def series_colour(method: str, alpha: float):
     """The colour of one curve: `method` as `--method` spells it (skewfit trains Skew-Fit at
     alpha < 0 and RIG at alpha = 0), alpha in [-1, 0]."""
@@ -185,6 +209,28 @@ def plot_state_goal_samples(path: str, samples: np.ndarray, alphas, axis_pairs, 
             ax.tick_params(labelsize=7)
             ax.set_title(f"α={alpha:g}", fontsize=8)
     fig.suptitle("goal states sampled from p_phi, seed 0", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_pointmass_goal_samples(path: str, samples, alphas) -> None:
+    """samples [A, S, n, 2]: scatter of seed 0's p_phi samples per alpha over the point-mass
+    corridor (`experiments.pointmass`)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(alphas), figsize=(3.2 * len(alphas), 3.3), squeeze=False)
+    for a, alpha in enumerate(alphas):
+        ax = axes[0, a]
+        ax.add_patch(plt.Rectangle((-0.5, -0.5), 1.0, 1.0, color="0.8"))
+        ax.scatter(samples[a, 0, :, 0], samples[a, 0, :, 1], s=1, alpha=0.5, rasterized=True)
+        ax.set_xlim(-1.3, 1.3)
+        ax.set_ylim(-1.3, 1.3)
+        ax.set_aspect("equal")
+        ax.set_title(alpha_label(alpha), fontsize=9)
+    fig.suptitle("goals sampled from the final p_phi (seed 0)", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

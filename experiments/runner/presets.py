@@ -17,6 +17,7 @@ import math
 import sys
 
 from experiments.runner import cli, methods
+from experiments.runner.plots import STATE_NAMES, STATE_PLOT_AXES
 
 
 @dataclasses.dataclass(frozen=True)
@@ -87,14 +88,6 @@ def _make_env(name: str, episode_length: int, args=None):
     return env_class(env_config_class(episode_length=episode_length, **options))
 
 
-# --observation state: what each coordinate of a task's sim_state is, and the planes the
-# goal-sample figure draws (Pickup's x coordinates are fixed at 0).
-STATE_NAMES = {
-    "door": ("hand x (m)", "hand y (m)", "hand z (m)", "door angle (rad)"),
-    "pusher": ("hand x (m)", "hand y (m)", "puck x (m)", "puck y (m)"),
-    "pickup": ("hand x (m)", "hand y (m)", "hand z (m)", "cube x (m)", "cube y (m)", "cube z (m)"),
-}
-STATE_PLOT_AXES = {"door": ((0, 1), (2, 3)), "pusher": ((0, 1), (2, 3)), "pickup": ((1, 2), (4, 5))}
 STATE_GOAL_SAMPLES = 500  # p_phi's samples in goal_samples.png (a scatter; images show 16)
 STATE_DECODER_STD = 0.25  # the MLP VAE's decoder std in standardised units (as the point mass's)
 

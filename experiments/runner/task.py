@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from experiments.runner.final_outputs import FINAL_GOAL_SET_KEY
 from skewfit_jax import learner_config
 from skewfit_jax.learner_config import LearnerConfig
 from skewfit_jax.observation_models import ObservationModel
@@ -56,7 +57,6 @@ def final_goal_set_of(env, args, env_outside_jax: bool = False):
     none by default (its drivers are a fixed number of slots) and refuses N > 0."""
     import jax
 
-    from experiments.runner.final_outputs import FINAL_GOAL_SET_KEY
     from skewfit_jax.eval_goals import make_eval_goal_set
 
     requested = getattr(args, "final_goals", None)
