@@ -1,4 +1,4 @@
-"""Visual Door (paper appendix D; SPEC section 2): hook a door handle and pull the door open
+"""Visual Door (paper appendix D; docs/settings.md, 'Environments'): hook a door handle and pull the door open
 to a goal angle. Reset-free: episodes never move the hand or the door back.
 
 Scene (robot base frame, +y away from the robot): a door panel (box, 26 x 2 x 30 cm) on a
@@ -47,7 +47,7 @@ BAR_SPAN = (0.10, 0.24)  # distance of the bar's ends from the hinge, along the 
 HAND_RADIUS = 0.025
 HOOK_LENGTH = 0.07
 HOOK_RADIUS = 0.01
-SUCCESS_THRESHOLD = 0.02  # rad, on angle_difference (SPEC section 2)
+SUCCESS_THRESHOLD = 0.02  # rad, on angle_difference (docs/settings.md, 'Evaluation')
 GOAL_CANDIDATES = 128  # hand draws per goal (analytic in-front test)
 GOAL_CONTACT_CHECKS = 8  # of those, checked for contacts with mjx.forward
 PENETRATION_TOLERANCE = 0.001  # metres; deeper contacts make a goal candidate invalid

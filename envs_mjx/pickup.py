@@ -1,4 +1,4 @@
-"""Visual Pickup (paper appendix D; SPEC section 2): grasp a cube and lift it to a goal.
+"""Visual Pickup (paper appendix D; docs/settings.md, 'Environments'): grasp a cube and lift it to a goal.
 
 Scene (x fixed at 0 for hand and cube; the camera looks along +x at the y-z plane, +y to the
 left, from the side the default light comes from): a

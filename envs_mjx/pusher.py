@@ -1,4 +1,4 @@
-"""Visual Pusher (paper appendix D; SPEC section 2): push a puck across a table to a goal.
+"""Visual Pusher (paper appendix D; docs/settings.md, 'Environments'): push a puck across a table to a goal.
 
 Scene: a table plane; the hand is a vertical capsule (radius 2 cm) at fixed height on two
 position-controlled slide joints (x, y) limited to the hand box; the puck is a sphere
@@ -37,7 +37,7 @@ HAND_RADIUS = 0.02
 PUCK_RADIUS = 0.03
 CONTACT_DISTANCE = HAND_RADIUS + PUCK_RADIUS  # hand-puck centre distance when touching
 HAND_HEIGHT = 0.04
-SUCCESS_THRESHOLD = 0.06  # on hand_distance + puck_distance (SPEC section 2)
+SUCCESS_THRESHOLD = 0.06  # on hand_distance + puck_distance (docs/settings.md, 'Evaluation')
 GOAL_CANDIDATES = 16  # rejection-sampling candidates per goal (hand overlapping the puck)
 
 PUSHER_CAMERA = Camera(pos=(0.0, 0.6, 0.47), lookat=(0.0, 0.6, 0.0), up=(0.0, 1.0, 0.0), fovy_deg=45.0)

@@ -6,8 +6,9 @@
 Every sub-folder of the given directory that holds a `metrics.jsonl` (a run of
 `experiments.door`, `.pusher`, `.pickup`, or one copied there with `compact_run`) becomes
 `<out>/<folder>.png`: the task's headline metric against env steps, mean ± std over seeds,
-a line per alpha, and the release's reference values (SPEC §3: read off the authors' plots,
-placed on the env-step axis with the release's 10,000-step pre-collection). The paper
+a line per alpha, and the release's reference values (docs/settings.md, 'Reference results':
+read off the authors' plots, placed on the env-step axis with the release's 10,000-step
+pre-collection). The paper
 smooths its curves over 25 epochs within each seed: `--smooth-epochs 25` does the same (a
 trailing mean over the evaluations of the last 25 epochs) and says so in the title.
 
@@ -61,7 +62,8 @@ def release_epoch_end(epoch: int) -> int:
     return RELEASE_PRE_COLLECTION + 500 * (epoch + 1)
 
 
-# (env steps, value) read off the release's plots (SPEC §3), and a plateau band (start, low, high).
+# (env steps, value) read off the release's plots (docs/settings.md, 'Reference results'), and a plateau band
+# (start, low, high).
 REFERENCES = {
     "door": {"points": [(20_500, 0.2), (25_500, 0.1), (30_000, 0.05)], "band": (30_000, 0.04, 0.05)},
     "pusher": {"points": [(0, 0.10), (release_epoch_end(50), 0.063), (release_epoch_end(100), 0.055),
@@ -137,7 +139,7 @@ def draw_curves(ax, task: str, method: str, series: dict, band_alpha: float = 0.
 
 
 def draw_reference(ax, task: str) -> None:
-    """The release's values read off its plots (SPEC §3), and its plateau band."""
+    """The release's values read off its plots (docs/settings.md, 'Reference results'), and its plateau band."""
     reference = REFERENCES.get(task)
     if reference:
         xs, ys = zip(*reference["points"])

@@ -1,4 +1,5 @@
-"""Evaluation goal sets (SPEC §2): goal sim-states and their observations, leaves [G, ...].
+"""Evaluation goal sets (docs/settings.md, 'Environments', 'Evaluation'): goal sim-states and their
+observations, leaves [G, ...].
 
 Asks the environment what it provides, in this order:
   env.eval_goal_set(rng, G) -> Goal            (the point-mass: uniform valid positions)

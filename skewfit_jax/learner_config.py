@@ -1,4 +1,5 @@
-"""Static configuration of the fused Skew-Fit learner (SPEC §1.2-1.5), validated once.
+"""Static configuration of the fused Skew-Fit learner, validated once (docs/settings.md, 'Skew weights'
+to 'VAE schedule').
 
 `LearnerConfig` holds everything the jitted program is specialised on (shapes, counts,
 schedule). Swept quantities (alpha, seeds) are NOT here: they are arrays in the carry.
@@ -147,7 +148,8 @@ def overlap_evaluation_fits(config: LearnerConfig) -> bool:
 
 @dataclasses.dataclass(frozen=True)
 class LearnerConfig:
-    """Static settings of the fused learner. Defaults are the paper's (SPEC §1.2-1.5).
+    """Static settings of the fused learner. Defaults are the paper's (docs/settings.md, 'Skew weights' to
+    'VAE schedule').
 
     num_envs: E parallel exploration environments per run.
     episode_length: H, must equal the env's episode length.

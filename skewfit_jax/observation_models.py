@@ -7,7 +7,7 @@ policy acts on and that supplies p_phi (goal sampling, density for skew weights)
     encode(state, obs [B, *O])              -> z [B, Z] float32       latent obs / goals
     prepare_fit(state, obs [N, *O], written [N] bool) -> state         before a VAE phase
     train_step(state, obs [B, *O], rng)     -> (state, metrics of [])  one Adam step
-    log_density(state, obs [N, *O], rng)    -> [N] float32            log p̂_phi (SPEC §1.1)
+    log_density(state, obs [N, *O], rng)    -> [N] float32            log p̂_phi (docs/settings.md, 'Density estimate')
     sample_prior_goals(state, rng, n)       -> [n, Z] float32         goals from p_phi
     decode_goals(state, z [n, Z])           -> [n, *O]                a goal's observation
                                                                        (stored with the episode,
@@ -25,7 +25,7 @@ two more that let the density pass reuse the latent refresh's encoder pass (None
 
 Two implementations:
 
-(a) `make_conv_observation_model`: the conv VAE on 48×48×3 uint8 images (SPEC §1.4).
+(a) `make_conv_observation_model`: the conv VAE on 48×48×3 uint8 images (docs/settings.md, 'VAE', paper E.7).
     encode = encoder mean; density = importance-sampled `image_log_density`; goals from
     the prior are latents z ~ N(0, I) (RIG's Pusher setting); `decode_goals` is the decoder
     mean as a uint8 image (what the release stores with a prior goal).
@@ -91,7 +91,7 @@ def make_conv_observation_model(
     density_chunk_size: int = 1024,
     density_dtype: str = "float32",
 ) -> ObservationModel:
-    """The conv VAE on [48, 48, 3] uint8 images. Density options as in SPEC §1.1;
+    """The conv VAE on [48, 48, 3] uint8 images. Density options: docs/settings.md, 'Density estimate';
     density_dtype: the density's decoder arithmetic (`vae_conv.DENSITY_DTYPES`), and its
     encoder's in `log_density` (the learner's density pass takes the refresh's float32
     posterior, `posterior_log_density`). density_chunk_size: `log_density`'s chunks only (the
@@ -162,7 +162,8 @@ class StateModelConfig:
     """vae: the MLP VAE (paper E.2: 2 × 32 ReLU, latent 16). initial_output: the state the
     initial decoder outputs for every z ([D] tuple; the start corner). goals_with_decoder_noise:
     prior goals are exact samples of p_phi (True) or decoder means. min_scale: floor of the
-    standardisation scale. num_latent_samples / density_estimator / density_chunk_size: §1.1."""
+    standardisation scale. num_latent_samples / density_estimator / density_chunk_size: docs/settings.md,
+    'Density estimate'."""
 
     vae: vae_mlp.MLPVAEConfig = vae_mlp.MLPVAEConfig(decoder_std=0.1)
     initial_output: tuple[float, ...] = (-1.0, -1.0)

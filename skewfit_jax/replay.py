@@ -1,4 +1,5 @@
-"""On-device ring replay buffer of uint8 frames for E parallel environments (SPEC §1.2, §1.5).
+"""On-device ring replay buffer of uint8 frames for E parallel environments (docs/settings.md,
+'Skew weights', 'Relabelling').
 
 Layout: time-major rows, one column per environment.
     C = capacity_per_env = capacity // num_envs rows; row r, column e is one slot.
@@ -24,8 +25,8 @@ Per-slot storage (images stored once; there is no next_obs copy):
     has_successor          [C, E] bool         the next row of the same column holds the
                                                next frame of the same episode
     scored                 [C, E] bool         written before the last `refresh_latents`:
-                                               valid for skew weights (§1.2); slots written
-                                               since then get weight 0
+                                               valid for skew weights (docs/settings.md, 'Skew weights');
+                                               slots written since then get weight 0
 Per-episode storage (a goal is per episode; G = capacity_per_env // min_episode_frames + 2
 episode slots per env, episode k of env e in slot k % G, which covers every episode that
 still has a frame in the ring):
@@ -56,7 +57,7 @@ or the VAE prior), the rest a future achieved state of the same episode, uniform
 t+1 … end (inclusive). reward = −‖z_goal − z_next‖₂ on the buffer's current latents.
 `refresh_latents` re-encodes the frames AND the episodes' goal observations, so right after a
 refresh every latent a batch can contain (observation, next observation, rollout goal,
-future goal) is the current encoder's mean of its observation (SPEC §1.5).
+future goal) is the current encoder's mean of its observation (docs/settings.md, 'SAC').
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Soft actor-critic for goal-conditioned RL in latent space (SPEC §1.5).
+"""Soft actor-critic for goal-conditioned RL in latent space (docs/settings.md, 'SAC', paper E.7).
 
 Twin soft Q-learning with a tanh-Gaussian policy and automatic entropy tuning, as
 used by RIG / Skew-Fit (rlkit's SACTrainer, "twin SAC"):
@@ -69,7 +69,7 @@ Metrics = dict[str, jax.Array]
 
 @dataclasses.dataclass(frozen=True)
 class SACConfig:
-    """Static SAC hyper-parameters; defaults are the paper's (SPEC §1.5).
+    """Static SAC hyper-parameters; defaults are the paper's (docs/settings.md, 'SAC').
 
     Fields:
       policy_hidden_sizes, q_hidden_sizes: ReLU MLP widths (400, 300).

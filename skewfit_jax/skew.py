@@ -1,6 +1,6 @@
 """Skew weighting: importance-sampled density, p^alpha weights, skewed sampling.
 
-This is the core of Skew-Fit (paper Sec. 4, appendix E.7; SPEC §1.1-1.2):
+This is the core of Skew-Fit (paper Sec. 4, appendix E.7; docs/settings.md, 'Density estimate', 'Skew weights'):
 
     log p̂(x)  = logsumexp_k [log p(z_k) + log p(x|z_k) - log q(z_k|x)] - log K
     v_n        = alpha * log p̂(x_n)            over the valid slots of a buffer

@@ -1,4 +1,5 @@
-"""The paper's convolutional VAE for 48×48×3 images (SPEC §1.4) and its density estimate (§1.1).
+"""The paper's convolutional VAE for 48×48×3 images and its density estimate (docs/settings.md, 'VAE',
+'Density estimate').
 
 Shapes (B images, Z = latent_dim, K importance samples, D = 48·48·3 = 6912):
     images (input)          [B, 48, 48, 3] uint8, converted to float in [0, 1] inside
@@ -57,7 +58,7 @@ with c = D/2 · log(2πσ²).
 Adam is invariant to a constant loss scale (up to its epsilon), so equivalent settings
 give the same training run.
 
-Density (SPEC §1.1): with z_k ~ q(z|x), k = 1..K,
+Density (docs/settings.md, 'Density estimate'; paper E.7): with z_k ~ q(z|x), k = 1..K,
     log w_k = log N(z_k; 0, I) + log N(x; decoder(z_k), exp(decoder_log_var)) − log q(z_k|x)
 reduced by `skew.importance_log_density` ("logmeanexp", the paper, is the default;
 "mean_log_weight" is the release's K-sample ELBO). The release feeds a log-variance

@@ -189,7 +189,7 @@ def log_density(
     params, x: jax.Array, rng: jax.Array, config: MLPVAEConfig, num_latent_samples: int = 10,
     estimator: skew.DensityEstimator = "logmeanexp",
 ) -> jax.Array:
-    """Importance-sampled log p̂(x) for states x [N, D] -> [N] (SPEC §1.1)."""
+    """Importance-sampled log p̂(x) for states x [N, D] -> [N] (docs/settings.md, 'Density estimate')."""
     return skew.importance_log_density(
         log_importance_weights(params, x, rng, num_latent_samples, config), estimator
     )

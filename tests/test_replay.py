@@ -1,4 +1,4 @@
-"""Ring replay buffer of uint8 frames and relabelled RL batches (SPEC §1.2, §1.5).
+"""Ring replay buffer of uint8 frames and relabelled RL batches (docs/settings.md, 'Skew weights', 'Relabelling').
 
 The test buffers store latent = (env, episode, time) so every sampled latent says exactly
 which slot it came from: the relabelling checks read the batch, not the implementation.

@@ -1,4 +1,4 @@
-"""Conv VAE (SPEC §1.4) and its importance-sampled image density (SPEC §1.1)."""
+"""Conv VAE (docs/settings.md, 'VAE') and its importance-sampled image density ('Density estimate')."""
 
 import math
 

@@ -159,7 +159,8 @@ def main(argv=None) -> dict:
                         choices=list(vae_conv.LOSS_CONVENTIONS))
     parser.add_argument("--decoder-outputs", nargs="+", default=["sigmoid"], choices=list(vae_conv.DECODER_OUTPUTS),
                         help="every convention is trained with each of these decoder outputs")
-    parser.add_argument("--beta", type=float, default=None, help="KL weight (default: the task's, SPEC §1.6)")
+    parser.add_argument("--beta", type=float, default=None,
+                        help="KL weight (default: the task's, docs/settings.md 'Per-task settings')")
     parser.add_argument("--alpha", type=float, default=None, help="skew exponent (default: the task's)")
     parser.add_argument("--batches", type=int, default=1000)
     parser.add_argument("--batch-size", type=int, default=128)

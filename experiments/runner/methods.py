@@ -90,7 +90,8 @@ def goal_gan_sized(config) -> dict:
 DEFINITIONS = {
     "skewfit": Method(
         name="skewfit", title="RIG + Skew-Fit (α < 0) and RIG (α = 0)", changes={},
-        sources={"*": "the task's preset and --protocol (SPEC: the paper's settings, or the authors' release)"},
+        sources={"*": "the task's preset and --protocol (docs/settings.md: the paper's settings, or the authors' "
+                      "release)"},
         skews=True),
     "rig": Method(
         name="rig", title="RIG", changes={},

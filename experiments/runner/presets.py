@@ -1,4 +1,4 @@
-"""The image tasks' settings and presets, as data (paper §1.6 of SPEC; the release: `protocol`).
+"""The image tasks' settings and presets, as data (docs/settings.md, 'Per-task settings'; the release: `protocol`).
 
     IMAGE_TASKS["door" | "pusher" | "pickup"]   the paper's per-task settings
     image_task_configs(settings, preset, num_envs, protocol)   -> learner / SAC / density configs
@@ -22,7 +22,7 @@ from experiments.runner.plots import STATE_NAMES, STATE_PLOT_AXES
 
 @dataclasses.dataclass(frozen=True)
 class ImageTaskSettings:
-    """The paper's per-task settings (SPEC §1.6) that an image task module supplies."""
+    """The paper's per-task settings (docs/settings.md, 'Per-task settings') that an image task module supplies."""
 
     name: str
     episode_length: int

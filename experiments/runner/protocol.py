@@ -3,14 +3,14 @@
     python -m experiments.door --protocol release ...            every setting as released
     python -m experiments.door --protocol paper --density-estimator mean_log_weight ...
 
-`--protocol paper` (the default) follows the paper's text (SPEC §1) in every setting but
+`--protocol paper` (the default) follows the paper's text (docs/settings.md) in every setting but
 one, where its text and its results disagree: half of each batch's relabelled goals come
 from the exploration goal source, as in the release that produced the paper's figures, not
 from the VAE prior that E.7 names (`--relabel-goals prior` gives the text's). On Door (3 + 3
 seeds on a GPU, docs/results.md) the text's prior relabels end at 0.17 rad against RIG's
 0.33, far from Fig. 2's ~0.05; the exploration source ends at 0.030 against 0.190, Skew-Fit
 below RIG at every evaluation from 40K steps, as in Fig. 2. `--protocol release` follows the
-authors' release (rlkit + multiworld, SPEC §3.1). Every setting below also has its own flag,
+authors' release (rlkit + multiworld; docs/settings.md, 'Release protocol'). Every setting below also has its own flag,
 which overrides the protocol's value; the resolved settings are recorded in summary.json
 under "protocol".
 
