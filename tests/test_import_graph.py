@@ -1,9 +1,10 @@
 """The packages' import graph: no circle, and imports only go one way.
 
-The layers, from the top: the commands (`experiments/*.py`), what they share
-(`experiments/runner/`, and the measurements in `experiments/diagnostics/`), the algorithm
-(`skewfit_jax`), the environments (`envs_mjx`). A module imports from its own layer or a
-lower one, never from a higher one. Imports are read from the source with `ast`, at any depth
+The layers, from the top: the commands (`experiments/*.py`, and the measurements in
+`experiments/diagnostics/`, commands too), what they share (`experiments/runner/`), the
+algorithm (`skewfit_jax`), the environments (`envs_mjx`). A module imports from its own layer
+or a lower one, never from a higher one (runner/ may use a diagnostics module), and no import
+closes a circle. Imports are read from the source with `ast`, at any depth
 (an import inside a function counts as much as one at the top of the file), so the test runs
 in a fraction of a second and imports nothing.
 """
@@ -70,8 +71,9 @@ def import_graph(root: Path = ROOT) -> dict[str, set[str]]:
     return {module: imports_of(module, path, modules) for module, path in modules.items()}
 
 
-def circles(graph: dict[str, set[str]]) -> list[list[str]]:
-    """One circle (a chain of modules ending where it starts) per strongly connected component."""
+def circles(graph: dict[str, set[str]]) -> list[tuple[list[str], list[str]]]:
+    """Per strongly connected component of more than one module: (a circle through it, as a chain
+    of modules ending where it starts, and all the component's modules)."""
     index, low, on_stack, stack, components = {}, {}, set(), [], []
 
     def visit(node):  # Tarjan's algorithm; the graph is a few hundred modules, recursion is fine
