@@ -6,8 +6,9 @@
 Every sub-folder of the given directory that holds a `metrics.jsonl` (a run of
 `experiments.door`, `.pusher`, `.pickup`, or one copied there with `compact_run`) becomes
 `<out>/<folder>.png`: the task's headline metric against env steps, mean ± std over seeds,
-a line per alpha, and the release's reference values (SPEC §3: read off the authors' plots,
-placed on the env-step axis with the release's 10,000-step pre-collection). The paper
+a line per alpha, and the release's reference values (docs/settings.md, 'Reference results':
+read off the authors' plots, placed on the env-step axis with the release's 10,000-step
+pre-collection). The paper
 smooths its curves over 25 epochs within each seed: `--smooth-epochs 25` does the same (a
 trailing mean over the evaluations of the last 25 epochs) and says so in the title.
 
@@ -47,8 +48,9 @@ import shutil
 
 import numpy as np
 
-HEADLINES = {"final_angle_difference": "door", "final_puck_distance": "pusher",
-             "final_object_distance": "pickup", "final_distance": "pointmass"}
+from experiments.runner import final_outputs
+from experiments.runner.plots import HEADLINES, task_of  # noqa: F401 (plot_results.HEADLINES re-exported)
+
 UNITS = {"door": "rad", "pusher": "m", "pickup": "m", "pointmass": "arena units"}
 BASELINE_NAMES = {"pointmass": "MLE"}  # alpha = 0: the paper calls it RIG on the image tasks, MLE on the point mass
 RELEASE_PRE_COLLECTION = 10_000
@@ -60,7 +62,8 @@ def release_epoch_end(epoch: int) -> int:
     return RELEASE_PRE_COLLECTION + 500 * (epoch + 1)
 
 
-# (env steps, value) read off the release's plots (SPEC §3), and a plateau band (start, low, high).
+# (env steps, value) read off the release's plots (docs/settings.md, 'Reference results'), and a plateau band
+# (start, low, high).
 REFERENCES = {
     "door": {"points": [(20_500, 0.2), (25_500, 0.1), (30_000, 0.05)], "band": (30_000, 0.04, 0.05)},
     "pusher": {"points": [(0, 0.10), (release_epoch_end(50), 0.063), (release_epoch_end(100), 0.055),
@@ -78,14 +81,6 @@ def read_rows(path: str, evaluated_only: bool = True) -> list[dict]:
             if line.strip():
                 rows.append(json.loads(line))
     return [row for row in rows if row.get("evaluated", True) or not evaluated_only]
-
-
-def task_of(rows: list[dict]) -> tuple[str, str]:
-    for metric, task in HEADLINES.items():
-        if any(metric in row for row in rows):
-            return task, metric
-    raise ValueError("no headline metric (final_angle_difference, final_puck_distance, final_object_distance, "
-                     "final_distance) in these rows")
 
 
 def curves(rows: list[dict], metric: str, smooth_epochs: int = 0) -> dict[float, tuple[np.ndarray, np.ndarray]]:
@@ -144,7 +139,7 @@ def draw_curves(ax, task: str, method: str, series: dict, band_alpha: float = 0.
 
 
 def draw_reference(ax, task: str) -> None:
-    """The release's values read off its plots (SPEC §3), and its plateau band."""
+    """The release's values read off its plots (docs/settings.md, 'Reference results'), and its plateau band."""
     reference = REFERENCES.get(task)
     if reference:
         xs, ys = zip(*reference["points"])
@@ -368,9 +363,7 @@ def main(argv=None) -> list[dict]:
     if not os.path.isdir(args.results):
         parser.error(f"results={args.results!r} is not a directory")
     if all(os.path.isfile(os.path.join(args.results, name)) for name in ("metrics.jsonl", "args.json")):
-        from experiments.runner import final_outputs  # a run folder itself: its own figures again
-
-        if args.out:
+        if args.out:  # a run folder itself: its own figures again
             os.makedirs(args.out, exist_ok=True)
         failures = final_outputs.redraw_run_folder(args.results, args.out,
                                                    say=lambda line: print(f"[plot_results] {line}", flush=True))
