@@ -106,8 +106,8 @@ def add_image_task_arguments(parser: argparse.ArgumentParser) -> argparse.Argume
                         help="SAC updates (lax.scan unroll) and VAE batches traced per iteration of their loops "
                              "(default 1); U must divide the VAE schedule's batch counts (paper: 1000, 200)")
     parser.add_argument("--flat-optimizer-state", default="off", choices=("off", "on"),
-                        help="on: the SAC networks' and the conv VAE's Adam over one flat parameter vector each "
-                             "(optax.flatten: fewer, larger kernels per step; the same arithmetic)")
+                        help="on: the conv VAE's Adam over one flat parameter vector (optax.flatten: fewer, larger "
+                             "kernels per step; the same arithmetic); SAC's parameters are one vector either way")
     parser.add_argument("--density-dtype", default="float32", choices=DENSITY_DTYPES,
                         help="the density pass's decoder arithmetic (its K decodes per slot; the posterior comes from "
                              "the latent refresh's encoder pass): float32 (default) or bfloat16 "
