@@ -232,7 +232,8 @@ def _evaluate_task(args: argparse.Namespace, saved: argparse.Namespace, stop, ta
         plots.save_goal_heatmap(path, np.asarray(per_episode[headline]), cell_ids, args.grid_cells, headline, alphas,
                                 metadata["env_steps"])
         print(f"{tag} heat map of {headline} over {len(cell_ids)} goal cells -> "
-              f"{plots.plot_goal_heatmap_file(path, os.path.join(out, 'heatmap.png'))}", flush=True)
+              f"{plots.plot_goal_heatmap_file(path, os.path.join(out, 'heatmap.png'), getattr(saved, 'method', None) or 'skewfit')}",
+              flush=True)
     if args.video:
         k = min(args.video_episodes, np.asarray(frames).shape[2])
         paths = videos.write_run_videos(out, np.asarray(frames)[:, :, :k], np.asarray(goal_images)[:, :, :k],

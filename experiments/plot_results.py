@@ -16,7 +16,8 @@ The task is read from the metric names, so partial runs without a summary.json d
 a `run.json` beside the metrics (card, date, commit, command, protocol, observation) goes into the title.
 A run folder with goal_samples.npz / reached_goals.npz (`compact_run` keeps them) also
 gets `<folder>_goal_samples.png` and `<folder>_reached_goals.png` (Figs. 11-13: the goals
-each method proposes at the end, and goals over the frames the final evaluation reached);
+each method proposes at the end, p_phi's samples and, where goal_samples_method.npz holds
+them, the goal GAN's or DISCERN's own goals; and goals over the frames the final evaluation reached);
 one with heatmap.npz (the newest `experiments.evaluate --goals grid` of the run) gets
 `<folder>_heatmap.png` (Fig. 9b).
 
@@ -309,16 +310,19 @@ def plot_goal_images(folder: str, out: str, name: str) -> list[str]:
     from experiments.runner import plots
 
     figures = []
+    method = run_info(folder).get("method") or "skewfit"
     if os.path.isfile(os.path.join(folder, "goal_samples.npz")):
+        proposed = final_outputs.load_method_goals(os.path.join(folder, final_outputs.METHOD_GOALS_FILE))
         with np.load(os.path.join(folder, "goal_samples.npz")) as data:
             figures.append(os.path.join(out, f"{name}_goal_samples.png"))
-            plots.plot_image_goal_samples(figures[-1], data["samples"], data["alphas"].tolist())
+            plots.plot_image_goal_samples(figures[-1], data["samples"], data["alphas"].tolist(), method=method,
+                                          method_goals=proposed)
     if os.path.isfile(os.path.join(folder, "reached_goals.npz")):
         figures.append(plots.plot_reached_goals_file(os.path.join(folder, "reached_goals.npz"),
-                                                     os.path.join(out, f"{name}_reached_goals.png")))
+                                                     os.path.join(out, f"{name}_reached_goals.png"), method=method))
     if os.path.isfile(os.path.join(folder, "heatmap.npz")):
         figures.append(plots.plot_goal_heatmap_file(os.path.join(folder, "heatmap.npz"),
-                                                    os.path.join(out, f"{name}_heatmap.png")))
+                                                    os.path.join(out, f"{name}_heatmap.png"), method=method))
     return figures
 
 
@@ -349,6 +353,9 @@ def compact_run(run_dir: str, dest: str, info: dict) -> None:
                 alphas = json.load(f)["alphas"]
             np.savez_compressed(os.path.join(dest, "goal_samples.npz"), samples=samples,
                                 alphas=np.asarray(alphas, np.float32))
+            if os.path.isfile(os.path.join(run_dir, final_outputs.METHOD_GOALS_FILE)):  # the method's own goals
+                shutil.copyfile(os.path.join(run_dir, final_outputs.METHOD_GOALS_FILE),
+                                os.path.join(dest, final_outputs.METHOD_GOALS_FILE))
     with open(os.path.join(dest, "run.json"), "w") as f:
         json.dump(info, f, indent=2)
 

@@ -220,3 +220,129 @@ def test_plot_results_redraws_a_run_folder_of_a_release_run(tmp_path):
     with pytest.raises(SystemExit) as stopped:
         plot_results.main([str(folder)])
     assert stopped.value.code == final_outputs.EXIT_OUTPUTS_MISSING
+
+
+def _figure_texts(monkeypatch) -> dict[str, list[str]]:
+    """{png file name: every axis label, title, legend entry and suptitle of the figure saved
+    there}, filled as figures are saved from now on."""
+    import matplotlib
+    matplotlib.use("Agg")
+    from matplotlib.figure import Figure
+
+    texts, save = {}, Figure.savefig
+
+    def recording(fig, path, *args, **kwargs):
+        found = [fig._suptitle.get_text()] if fig._suptitle is not None else []
+        for ax in fig.axes:
+            found += [ax.get_ylabel(), ax.get_xlabel(), ax.get_title()]
+            found += [text.get_text() for text in ax.texts]
+            if ax.get_legend() is not None:
+                found += [text.get_text() for text in ax.get_legend().get_texts()]
+        texts[os.path.basename(str(path))] = found
+        return save(fig, path, *args, **kwargs)
+
+    monkeypatch.setattr(Figure, "savefig", recording)
+    return texts
+
+
+def _method_run_folder(folder, method: str, with_method_goals: bool) -> None:
+    """A run folder of one --method run (α = 0, 2 seeds) as the run's end leaves it: rows,
+    args.json, goal_samples.npy, reached_goals.npz and, with_method_goals, goal_samples_method.npz."""
+    import json
+
+    rng = np.random.default_rng(1)
+    folder.mkdir()
+    rows = [{"chunk": c, "env_steps": 500 * c, "seed": s, "alpha": 0.0, "evaluated": True,
+             "final_angle_difference": 0.5 / c + 0.01 * s} for c in range(1, 4) for s in range(2)]
+    (folder / "metrics.jsonl").write_text("".join(json.dumps(row) + "\n" for row in rows))
+    (folder / "args.json").write_text(json.dumps({"task": "door", "alpha": [0.0], "method": method}))
+    np.save(folder / "goal_samples.npy", rng.integers(0, 256, (1, 2, 4, 48, 48, 3), dtype=np.uint8))
+    images = rng.integers(0, 256, (1, 2, 3, 48, 48, 3), dtype=np.uint8)
+    plots.save_reached_goals(str(folder / "reached_goals.npz"), images, images, np.zeros((1, 2, 3)),
+                             "final_angle_difference", [0.0], 1500)
+    if with_method_goals:
+        baseline = {"goal_gan": types.SimpleNamespace(
+            goal_observations=rng.integers(0, 256, (1, 2, 6, 48, 48, 3), dtype=np.uint8))}
+        assert final_outputs.save_method_goals(str(folder / final_outputs.METHOD_GOALS_FILE), baseline, 4)
+
+
+def test_a_methods_figures_name_the_method_not_rig(tmp_path, monkeypatch):
+    """A --method her run's reached-goals row, learning curve and goal samples say "RIG + HER",
+    never "RIG / MLE"; --method skewfit's α = 0 row stays RIG / MLE, and every method's α = 0
+    label is its title in methods.py."""
+    from experiments.runner import methods
+
+    assert plots.alpha_label(0.0) == plots.alpha_label(0.0, "skewfit") == "RIG / MLE (α=0)"
+    assert plots.alpha_label(-0.5, "skewfit") == "Skew-Fit (α=-0.5)"
+    for name in methods.METHODS:
+        if name != "skewfit":
+            assert plots.alpha_label(0.0, name) == methods.DEFINITIONS[name].title
+    assert plots.alpha_label(0.0, "her") == "RIG + HER"
+    with pytest.raises(ValueError, match="method='nope'"):
+        plots.alpha_label(0.0, "nope")
+    texts = _figure_texts(monkeypatch)
+    _method_run_folder(tmp_path / "her", "her", with_method_goals=False)
+    assert final_outputs.redraw_run_folder(str(tmp_path / "her"), say=lambda line: None) == []
+    assert set(texts) == {"learning_curve.png", "eval_metrics.png", "goal_samples.png", "reached_goals.png"}
+    assert "RIG + HER\ngoal" in texts["reached_goals.png"]
+    assert "RIG + HER" in texts["learning_curve.png"] and "RIG + HER" in texts["goal_samples.png"]
+    for name, found in texts.items():
+        assert not any("MLE" in text or "her (" in text for text in found), (name, found)
+    texts.clear()
+    _method_run_folder(tmp_path / "skewfit", "skewfit", with_method_goals=False)
+    assert final_outputs.redraw_run_folder(str(tmp_path / "skewfit"), say=lambda line: None) == []
+    assert "RIG / MLE (α=0)\ngoal" in texts["reached_goals.png"]
+
+
+def test_the_goals_a_method_proposes_are_drawn_beside_p_phis_samples(tmp_path, monkeypatch):
+    """goal_samples_method.npz (the goal GAN's set, DISCERN's buffer: its first .count rows)
+    adds a row of the method's own goals to goal_samples.png: a figure with them differs from
+    one without, is titled by the method, survives compact_run and plot_results; an old run
+    folder without the file draws as before."""
+    empty = {}
+    assert final_outputs.method_goal_samples(empty, 4) is None
+    assert not final_outputs.save_method_goals(str(tmp_path / "none.npz"), empty, 4)
+    assert not os.path.exists(tmp_path / "none.npz")
+    buffer = types.SimpleNamespace(observations=np.arange(2 * 3 * 5 * 2).reshape(2, 3, 5, 2),
+                                   count=np.array([[0, 2, 5], [1, 3, 4]], np.int32))
+    proposed = final_outputs.method_goal_samples({"goal_buffer": buffer}, 4)
+    assert proposed["goals"].shape == (2, 3, 4, 2)
+    np.testing.assert_array_equal(proposed["valid"].sum(-1), [[0, 2, 4], [1, 3, 4]])
+    np.testing.assert_array_equal(proposed["goals"], buffer.observations[:, :, :4])
+
+    texts = _figure_texts(monkeypatch)
+    drawn = {}
+    for with_goals in (False, True):
+        folder = tmp_path / f"gan_{with_goals}"
+        _method_run_folder(folder, "autogoal-gan", with_method_goals=with_goals)
+        assert os.path.isfile(folder / final_outputs.METHOD_GOALS_FILE) == with_goals
+        assert final_outputs.redraw_run_folder(str(folder), say=lambda line: None) == []
+        drawn[with_goals] = _pixels(str(folder / "goal_samples.png")), texts["goal_samples.png"]
+    assert drawn[True][0].shape[0] > drawn[False][0].shape[0]  # a second row per alpha
+    assert any("proposed goals" in text for text in drawn[True][1])
+    assert not any("proposed goals" in text for text in drawn[False][1])
+    assert "RIG + AutoGoal GAN\np_phi samples" in drawn[True][1]
+    with np.load(tmp_path / "gan_True" / final_outputs.METHOD_GOALS_FILE) as data:
+        assert data["goals"].shape == (1, 2, 4, 48, 48, 3) and data["valid"].all()
+    # the proposed goals' own pixels: other goals, another figure of the same size
+    other = {"goals": np.zeros((1, 2, 4, 48, 48, 3), np.uint8), "valid": np.ones((1, 2, 4), bool)}
+    samples = np.load(tmp_path / "gan_True" / "goal_samples.npy")
+    plots.plot_image_goal_samples(str(tmp_path / "black.png"), samples, [0.0], "autogoal-gan", other)
+    black = _pixels(str(tmp_path / "black.png"))
+    assert black.shape == drawn[True][0].shape and np.mean(np.any(black != drawn[True][0], axis=-1)) > 0.01
+    # an empty DISCERN buffer still draws; states get the method's goals in another colour
+    empty_buffer = {"goals": other["goals"], "valid": np.zeros((1, 2, 4), bool)}
+    plots.plot_image_goal_samples(str(tmp_path / "empty.png"), samples, [0.0], "discern-g", empty_buffer)
+    assert "none yet" in texts["empty.png"]
+    states = np.random.default_rng(0).random((1, 1, 30, 4)).astype(np.float32)
+    _state_plotter()(str(tmp_path / "states.png"), states, [0.0], method="discern",
+                     method_goals={"goals": states[:, :, :5], "valid": np.ones((1, 1, 5), bool)})
+    assert "RIG + DISCERN: proposed goals" in texts["states.png"]
+    # compact_run keeps the file and plot_results draws the method's row from docs/results
+    (tmp_path / "gan_True" / "summary.json").write_text('{"alphas": [0.0]}')
+    plot_results.compact_run(str(tmp_path / "gan_True"), str(tmp_path / "results" / "door_gan"),
+                             {"method": "autogoal-gan"})
+    assert os.path.isfile(tmp_path / "results" / "door_gan" / final_outputs.METHOD_GOALS_FILE)
+    plot_results.main([str(tmp_path / "results")])
+    assert any("proposed goals" in text for text in texts["door_gan_goal_samples.png"])
+    assert "RIG + AutoGoal GAN\ngoal" in texts["door_gan_reached_goals.png"]

@@ -152,5 +152,10 @@ def test_door_with_a_comparison_method_runs_end_to_end_and_records_it(tmp_path, 
         assert os.path.exists(os.path.join(out, name)), name
     with open(os.path.join(out, "args.json")) as f:
         assert json.load(f)["method"] == method
+    proposed = os.path.join(out, "goal_samples_method.npz")  # the goals the GAN and DISCERN's buffer propose
+    assert os.path.isfile(proposed) == (method in ("discern-g", "discern", "autogoal-gan")), method
+    if os.path.isfile(proposed):
+        with np.load(proposed) as data:
+            assert data["goals"].shape[:2] == (1, 1) and data["valid"].shape == data["goals"].shape[:3]
     if method == "her":
         assert evaluate.main([out])["comparison"]["agrees_with_the_run"]

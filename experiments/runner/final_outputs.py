@@ -5,6 +5,8 @@ checkpoint is on disk, and summary.json is written from the rows. Then each deri
 is one step of `write_each`, in this order:
 
     goal_samples.npy        goals sampled from each run's final p_phi (`Trainer.sample_goal_observations`)
+    goal_samples_method.npz the goals the method proposes at the end, where it proposes its own
+                            (`method_goal_samples`: the goal GAN's set, DISCERN's goal buffer)
     final goal set          every goal of a fixed set that --seed does not move, from fresh envs
                             (`final_goal_set_evaluation`; summary.json "final_goal_set")
     videos/final, reached_goals.npz   the frames of the last evaluation (image tasks)
@@ -29,6 +31,8 @@ import numpy as np
 from experiments.runner import plots
 
 EXIT_OUTPUTS_MISSING = 3
+METHOD_GOALS_FILE = "goal_samples_method.npz"
+METHOD_GOAL_STATES = ("goal_gan", "goal_buffer")  # the RunState.baseline entries that hold proposed goals
 FINAL_GOAL_SET_KEY = 20_000  # PRNG key of the final goal set and of its fresh envs: the same for every --seed
 
 
@@ -45,13 +49,49 @@ def write_each(outputs: Sequence[tuple[str, Callable[[], object]]], say: Callabl
     return failures
 
 
+def method_goal_samples(baseline: dict, n: int) -> dict | None:
+    """The goals a comparison method proposes, from its final state (RunState.baseline, leaves
+    with [A, S] axes): the first n of the goal GAN's current set (`goal_gan`.goal_observations)
+    or of DISCERN's diverse goal buffer (`goal_buffer`.observations, the first .count rows
+    held), as {"goals": [A, S, k, *O], "valid": [A, S, k] bool}, k = min(n, the set's size);
+    None for a method without its own goals."""
+    if "goal_gan" in baseline:
+        goals = np.asarray(baseline["goal_gan"].goal_observations)[:, :, :n]
+        valid = np.ones(goals.shape[:3], bool)
+    elif "goal_buffer" in baseline:
+        buffer = baseline["goal_buffer"]
+        goals = np.asarray(buffer.observations)[:, :, :n]
+        valid = np.arange(goals.shape[2]) < np.asarray(buffer.count)[..., None]
+    else:
+        return None
+    return {"goals": goals, "valid": valid}
+
+
+def save_method_goals(path: str, baseline: dict, n: int) -> bool:
+    """`method_goal_samples` into a compressed .npz at path; False (nothing written) without any."""
+    proposed = method_goal_samples(baseline, n)
+    if proposed is not None:
+        np.savez_compressed(path, **proposed)
+    return proposed is not None
+
+
+def load_method_goals(path: str) -> dict | None:
+    """A `save_method_goals` file as {"goals", "valid"}; None where there is none (a method
+    without its own goals, or a run folder from before the file was written)."""
+    if not os.path.isfile(path):
+        return None
+    with np.load(path) as data:
+        return {"goals": data["goals"], "valid": data["valid"]}
+
+
 def figure_outputs(folder: str, task_name: str, headline_metric: str, rows: list[dict], alphas, method: str,
                    iterations_per_chunk: int, plot_goal_samples: Callable | None,
                    into: str | None = None) -> list[tuple[str, Callable]]:
     """The figures of a run folder that need only its files: (file name, write) steps for
     `write_each`, drawn into `into` (default: the folder itself). rows: every metrics.jsonl
     row (pre-collection rows hold no evaluation); plot_goal_samples(path, samples [A, S, n,
-    ...], alphas) draws goal_samples.npy when it exists (None: no goal-samples figure)."""
+    ...], alphas, method=, [method_goals=]) draws goal_samples.npy when it exists (None: no
+    goal-samples figure), with the method's own goals (METHOD_GOALS_FILE) where they exist."""
     source = lambda name: os.path.join(folder, name)  # noqa: E731
     target = lambda name: os.path.join(into or folder, name)  # noqa: E731
     steps = [
@@ -61,11 +101,15 @@ def figure_outputs(folder: str, task_name: str, headline_metric: str, rows: list
         ("eval_metrics.png", lambda: plots.plot_eval_metrics(target("eval_metrics.png"), rows, alphas, method)),
     ]
     if plot_goal_samples is not None and os.path.isfile(source("goal_samples.npy")):
-        steps.append(("goal_samples.png", lambda: plot_goal_samples(target("goal_samples.png"),
-                                                                    np.load(source("goal_samples.npy")), alphas)))
+        def goal_samples() -> None:
+            proposed = load_method_goals(source(METHOD_GOALS_FILE))
+            plot_goal_samples(target("goal_samples.png"), np.load(source("goal_samples.npy")), alphas, method=method,
+                              **({} if proposed is None else {"method_goals": proposed}))
+
+        steps.append(("goal_samples.png", goal_samples))
     if os.path.isfile(source("reached_goals.npz")):
-        steps.append(("reached_goals.png", lambda: plots.plot_reached_goals_file(source("reached_goals.npz"),
-                                                                                 target("reached_goals.png"))))
+        steps.append(("reached_goals.png", lambda: plots.plot_reached_goals_file(
+            source("reached_goals.npz"), target("reached_goals.png"), method=method)))
     if any("train/exploration_final_episode_pickup" in row for row in rows):
         steps.append(("exploration_pickups.png",
                       lambda: plots.plot_exploration_pickups(target("exploration_pickups.png"), rows, alphas,
@@ -92,8 +136,8 @@ def goal_samples_plotter(task_name: str, samples_shape: tuple[int, ...]) -> Call
 
 def redraw_run_folder(folder: str, into: str | None = None, say: Callable[[str], None] = print) -> list[str]:
     """Draw a run folder's figures again from its files (`python -m experiments.plot_results
-    RUN_DIR`): metrics.jsonl, args.json, summary.json if written, goal_samples.npy and
-    reached_goals.npz. Returns the failures as `write_each` does (each also said)."""
+    RUN_DIR`): metrics.jsonl, args.json, summary.json if written, goal_samples.npy (with
+    goal_samples_method.npz where the run wrote one) and reached_goals.npz. Returns the failures as `write_each` does (each also said)."""
     import json
 
     from experiments.runner.run_folder import read_rows

@@ -483,6 +483,9 @@ def _trainer_outputs(task: Task, args, out: str, trainer, carry, alphas, num_see
                 writers.image(a, s, "goal_samples", goal_grid(samples[a, s]), final_env_steps)
 
     steps = [("goal_samples.npy", goal_samples)]
+    if any(name in carry.runs.baseline for name in final_outputs.METHOD_GOAL_STATES):  # GAN, DISCERN goals
+        steps.append((final_outputs.METHOD_GOALS_FILE, lambda: final_outputs.save_method_goals(
+            os.path.join(out, final_outputs.METHOD_GOALS_FILE), carry.runs.baseline, task.num_goal_samples)))
     if task.final_goal_set is not None and last_evaluation is not None:
         steps.append(("the final goal set's evaluation (summary.json final_goal_set)", final_goal_set))
     if make_videos and last_evaluation is not None:

@@ -2,7 +2,9 @@
 
     learning_curve.png       the headline metric vs env steps, mean ± std over seeds, a line per alpha
     eval_metrics.png         every evaluation metric, same layout
-    goal_samples.png         goals sampled from each alpha's final p_phi (paper Figs. 11-13)
+    goal_samples.png         goals sampled from each alpha's final p_phi (paper Figs. 11-13) and, for a
+                             method that proposes its own goals (the goal GAN's set, DISCERN's goal
+                             buffer: goal_samples_method.npz), those goals in a row beside them
     reached_goals.png (+ .npz)  the final evaluation's goals over the frames its episodes ended
                              in (paper Figs. 11-13)
     heatmap.png (+ .npz)     a metric per goal location (`experiments.evaluate --goals grid`; Fig. 9b)
@@ -60,8 +62,43 @@ def series_colour(method: str, alpha: float):
     return METHOD_COLOURS[method]
 
 
-def alpha_label(alpha: float) -> str:
+def method_title(method: str) -> str:
+    """The paper's name of a --method (`experiments.runner.methods`), e.g. "RIG + HER"."""
+    from experiments.runner import methods
+
+    if method not in methods.DEFINITIONS:
+        raise ValueError(f"method={method!r} is not one of {', '.join(methods.METHODS)}")
+    return methods.DEFINITIONS[method].title
+
+
+def alpha_label(alpha: float, method: str = "skewfit") -> str:
+    """A run's name in a figure: --method skewfit's runs are Skew-Fit (α < 0) and RIG / MLE
+    (α = 0); any other method's runs its title ("RIG + HER"), with α where it is not 0."""
+    if method != "skewfit":
+        return method_title(method) if alpha == 0.0 else f"{method_title(method)} (α={alpha:g})"
     return "RIG / MLE (α=0)" if alpha == 0.0 else f"Skew-Fit (α={alpha:g})"
+
+
+def goal_row_label(alpha: float, method: str = "skewfit") -> str:
+    """The goal-samples figures' name of an alpha's row: α=… for --method skewfit (whose rows
+    differ by α alone), the method's title otherwise."""
+    return f"α={alpha:g}" if method == "skewfit" else alpha_label(alpha, method)
+
+
+def method_goals_title(method: str) -> str:
+    return f"{method_title(method)}: proposed goals"
+
+
+def _method_goal_rows(method_goals, alphas) -> tuple[np.ndarray, np.ndarray] | None:
+    """(goals [A, S, k, ...], valid [A, S, k] bool) of a `method_goals` {"goals", "valid"}
+    (goal_samples_method.npz), checked against the alphas; None for None."""
+    if method_goals is None:
+        return None
+    goals, valid = np.asarray(method_goals["goals"]), np.asarray(method_goals["valid"], bool)
+    if goals.shape[:3] != valid.shape or goals.shape[0] != len(alphas):
+        raise ValueError(f"method goals {goals.shape} with valid {valid.shape} must be [A, S, k, ...] and [A, S, k] "
+                         f"with A = {len(alphas)} alphas")
+    return goals, valid
 
 
 def evaluation_metric_names(rows: list[dict]) -> list[str]:
@@ -81,8 +118,7 @@ def _draw_metric(ax, rows: list[dict], name: str, alphas, method: str) -> None:
         mean = np.array([values.mean() for values in by_step])
         std = np.array([values.std() for values in by_step])
         colour = series_colour(method, alpha)
-        ax.plot(steps, mean, label=alpha_label(alpha) if method == "skewfit" else f"{method} (α={alpha:g})",
-                color=colour)
+        ax.plot(steps, mean, label=alpha_label(alpha, method), color=colour)
         ax.fill_between(steps, mean - std, mean + std, alpha=0.25, color=colour)
     ax.set_xlabel("env steps")
     ax.set_ylabel(name)
@@ -155,7 +191,7 @@ def plot_exploration_pickups(path: str, rows: list[dict], alphas, iterations_per
             continue
         mean, std = pickups.mean(0), pickups.std(0)
         colour = series_colour(method, alpha)
-        ax.plot(steps, mean, label=alpha_label(alpha), color=colour)
+        ax.plot(steps, mean, label=alpha_label(alpha, method), color=colour)
         ax.fill_between(steps, mean - std, mean + std, alpha=0.25, color=colour)
     ax.set_xlabel("env steps")
     ax.set_ylabel("cumulative pickups during exploration")
@@ -167,34 +203,57 @@ def plot_exploration_pickups(path: str, rows: list[dict], alphas, iterations_per
     return path
 
 
-def plot_image_goal_samples(path: str, samples: np.ndarray, alphas) -> None:
-    """samples [A, S, n, 48, 48, 3] uint8 -> one row of seed-0 samples per alpha."""
+def plot_image_goal_samples(path: str, samples: np.ndarray, alphas, method: str = "skewfit",
+                            method_goals: dict | None = None) -> None:
+    """samples [A, S, n, 48, 48, 3] uint8 -> one row of seed-0 samples per alpha; with
+    method_goals ({"goals": [A, S, k, 48, 48, 3] uint8, "valid": [A, S, k]}: the goals the
+    method proposed, goal_samples_method.npz) a second row per alpha of seed 0's valid ones."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    num = samples.shape[2]
-    fig, axes = plt.subplots(len(alphas), num, figsize=(0.9 * num, 1.0 * len(alphas) + 0.3), squeeze=False)
+    proposed = _method_goal_rows(method_goals, alphas)
+    per_alpha = 1 if proposed is None else 2
+    num = samples.shape[2] if proposed is None else max(samples.shape[2], proposed[0].shape[2])
+    fig, axes = plt.subplots(per_alpha * len(alphas), num, figsize=(0.9 * num, 1.0 * per_alpha * len(alphas) + 0.3),
+                             squeeze=False)
+    for ax in axes.flat:
+        ax.set_xticks([])
+        ax.set_yticks([])
     for a, alpha in enumerate(alphas):
-        for j in range(num):
-            axes[a, j].imshow(samples[a, 0, j])
-            axes[a, j].set_xticks([])
-            axes[a, j].set_yticks([])
-        axes[a, 0].set_ylabel(f"α={alpha:g}", fontsize=8)
-    fig.suptitle("goals sampled from p_phi (decoded z ~ N(0, I)), seed 0", fontsize=9)
+        rows = [(samples[a, 0], np.ones(samples.shape[2], bool), "p_phi samples")]
+        if proposed is not None:
+            rows.append((proposed[0][a, 0], proposed[1][a, 0], method_goals_title(method).replace(": ", ":\n")))
+        for r, (images, valid, what) in enumerate(rows):
+            row = axes[per_alpha * a + r]
+            for j in range(num):
+                if j < len(images) and valid[j]:
+                    row[j].imshow(images[j])
+                elif j > 0 or np.any(valid):
+                    row[j].axis("off")
+            if not np.any(valid):
+                row[0].text(0.5, 0.5, "none yet", ha="center", va="center", fontsize=7, transform=row[0].transAxes)
+            label = goal_row_label(alpha, method) if proposed is None else (
+                f"{goal_row_label(alpha, method)}\n{what}" if r == 0 else what)  # the method row: its title
+            row[0].set_ylabel(label, fontsize=8 if proposed is None else 6)
+    fig.suptitle("goals sampled from p_phi (decoded z ~ N(0, I))" + ("" if proposed is None else
+                 f" and the goals {method_title(method)} proposed") + ", seed 0", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
-def plot_state_goal_samples(path: str, samples: np.ndarray, alphas, axis_pairs, names) -> None:
+def plot_state_goal_samples(path: str, samples: np.ndarray, alphas, axis_pairs, names, method: str = "skewfit",
+                            method_goals: dict | None = None) -> None:
     """samples [A, S, n, D] float states -> per alpha, seed 0's samples in each plane of
-    axis_pairs ((i, j) dimension pairs), the axes named by names [D]."""
+    axis_pairs ((i, j) dimension pairs), the axes named by names [D]; with method_goals
+    ({"goals": [A, S, k, D], "valid": [A, S, k]}) the method's valid goals in a second colour."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     samples = np.asarray(samples)
+    proposed = _method_goal_rows(method_goals, alphas)
     if samples.ndim != 4 or any(max(pair) >= samples.shape[-1] for pair in axis_pairs):
         raise ValueError(f"samples {samples.shape} must be [A, S, n, D] with every dimension of axis_pairs="
                          f"{axis_pairs} below D")
@@ -203,18 +262,25 @@ def plot_state_goal_samples(path: str, samples: np.ndarray, alphas, axis_pairs, 
     for a, alpha in enumerate(alphas):
         for c, (i, j) in enumerate(axis_pairs):
             ax = axes[a, c]
-            ax.scatter(samples[a, 0, :, i], samples[a, 0, :, j], s=2, alpha=0.4, rasterized=True)
+            ax.scatter(samples[a, 0, :, i], samples[a, 0, :, j], s=2, alpha=0.4, rasterized=True,
+                       label="p_phi samples")
+            if proposed is not None:
+                mine = np.asarray(proposed[0][a, 0], np.float64)[proposed[1][a, 0]]
+                ax.scatter(mine[:, i], mine[:, j], s=4, alpha=0.6, color="tab:red", rasterized=True,
+                           label=method_goals_title(method))
+                ax.legend(fontsize=6)
             ax.set_xlabel(names[i], fontsize=8)
             ax.set_ylabel(names[j], fontsize=8)
             ax.tick_params(labelsize=7)
-            ax.set_title(f"α={alpha:g}", fontsize=8)
-    fig.suptitle("goal states sampled from p_phi, seed 0", fontsize=9)
+            ax.set_title(goal_row_label(alpha, method), fontsize=8)
+    fig.suptitle("goal states sampled from p_phi" + ("" if proposed is None else
+                 f" and the goals {method_title(method)} proposed") + ", seed 0", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
-def plot_pointmass_goal_samples(path: str, samples, alphas) -> None:
+def plot_pointmass_goal_samples(path: str, samples, alphas, method: str = "skewfit") -> None:
     """samples [A, S, n, 2]: scatter of seed 0's p_phi samples per alpha over the point-mass
     corridor (`experiments.pointmass`)."""
     import matplotlib
@@ -229,7 +295,7 @@ def plot_pointmass_goal_samples(path: str, samples, alphas) -> None:
         ax.set_xlim(-1.3, 1.3)
         ax.set_ylim(-1.3, 1.3)
         ax.set_aspect("equal")
-        ax.set_title(alpha_label(alpha), fontsize=9)
+        ax.set_title(alpha_label(alpha, method), fontsize=9)
     fig.suptitle("goals sampled from the final p_phi (seed 0)", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -253,10 +319,11 @@ def save_reached_goals(path_npz: str, goals: np.ndarray, final_frames: np.ndarra
                         env_steps=np.asarray(env_steps, np.int64))
 
 
-def plot_reached_goals_file(path_npz: str, path_png: str, seed: int = 0, max_episodes: int = 8) -> str:
+def plot_reached_goals_file(path_npz: str, path_png: str, seed: int = 0, max_episodes: int = 8,
+                            method: str = "skewfit") -> str:
     """Draw a `save_reached_goals` file: per alpha, the goals of seed `seed`'s first
     `max_episodes` final evaluation episodes (top row) over the frame each episode ended in
-    (bottom row), titled with the episode's final metric."""
+    (bottom row), titled with the episode's final metric; rows named by `alpha_label`."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -276,7 +343,7 @@ def plot_reached_goals_file(path_npz: str, path_png: str, seed: int = 0, max_epi
                 ax.set_xticks([])
                 ax.set_yticks([])
                 if j == 0:
-                    ax.set_ylabel(f"{alpha_label(alpha)}\n{what}" if k == 0 else what, fontsize=7)
+                    ax.set_ylabel(f"{alpha_label(alpha, method)}\n{what}" if k == 0 else what, fontsize=7)
             axes[2 * a, j].set_title(f"{metric[a, seed, j]:.3f}", fontsize=7)
     fig.suptitle(f"final evaluation at {env_steps:,} env steps, seed {seed}: goal over the last frame\n"
                  f"(number: {metric_name} of the episode)", fontsize=8)
@@ -305,7 +372,7 @@ def save_goal_heatmap(path_npz: str, final_metric: np.ndarray, cell_ids: np.ndar
                         env_steps=np.asarray(env_steps, np.int64))
 
 
-def plot_goal_heatmap_file(path_npz: str, path_png: str) -> str:
+def plot_goal_heatmap_file(path_npz: str, path_png: str, method: str = "skewfit") -> str:
     """Draw a `save_goal_heatmap` file: per alpha, the metric per goal location averaged over
     seeds (x to the right, y up, over [-1, 1]^2), one colour scale for every panel."""
     import matplotlib
@@ -323,7 +390,7 @@ def plot_goal_heatmap_file(path_npz: str, path_png: str) -> str:
     for a, alpha in enumerate(alphas):
         ax = axes[0, a]
         image = ax.imshow(per_alpha[a].T, origin="lower", extent=(-1, 1, -1, 1), vmin=0.0, vmax=top, cmap="viridis")
-        ax.set_title(f"{alpha_label(alpha)}\nmean {np.nanmean(per_alpha[a]):.3f} over goals, {grid.shape[1]} seeds",
+        ax.set_title(f"{alpha_label(alpha, method)}\nmean {np.nanmean(per_alpha[a]):.3f} over goals, {grid.shape[1]} seeds",
                      fontsize=8)
         ax.plot([-1], [-1], "r*", ms=9, clip_on=False)  # the start
         ax.set_xticks([-1, 0, 1])
