@@ -7,9 +7,10 @@
                                          else uniform over the written slots (RIG, MLE epochs)
     exploration_goals(spec, run, ...)    the goals (latents [n, Z], observations [n, *O]) the
                                          episodes about to start pursue: the skewed buffer, the
-                                         VAE prior, DISCERN's diverse goal buffer or the goal
-                                         GAN's set (the prior while nothing is written and
-                                         during the release's pre-collection)
+                                         VAE prior, or the method's own (`Method.exploration_goals`,
+                                         e.g. DISCERN's diverse goal buffer or the goal GAN's set);
+                                         the prior while nothing is written and during the
+                                         release's pre-collection
     relabel_goal_sampler(spec, run, ..)  the 50 % "sampled" relabelled goals of SAC batches
     buffer_log_densities(spec, runs)     the density pass p̂ over the buffer [A', S, N] of the
                                          alpha != 0 runs (from the last refresh's posteriors)
@@ -33,7 +34,6 @@ from flax import struct
 
 from skewfit_jax import replay as replay_lib
 from skewfit_jax import runtime, skew
-from skewfit_jax.baselines import diverse_goals, goal_gan
 
 Metrics = dict[str, jax.Array]
 
@@ -69,20 +69,6 @@ def buffer_goal_latents(buffer, cdf, rng, n: int) -> tuple[jax.Array, jax.Array]
     return replay_lib.flat_latents(buffer)[indices], indices
 
 
-def method_goals(spec: LearnerSpec, run: RunState, rng, n: int, for_episodes: bool):
-    """(latents [n, Z], observations [n, *O], available []) from DISCERN's goal buffer (uniform
-    over its entries; not available while empty) or the goal GAN's set: for_episodes, the
-    goals the next n episodes take (`goal_gan.episode_goal_ids`: the set without replacement,
-    rng unused), else uniform over the set (relabelled goals)."""
-    if spec.config.goal_source == "diverse_buffer":
-        buffer = run.baseline["goal_buffer"]
-        latents, observations = diverse_goals.sample_goals(buffer, rng, n)
-        return latents, observations, buffer.count > 0
-    state = run.baseline["goal_gan"]
-    ids = goal_gan.episode_goal_ids(state, n) if for_episodes else goal_gan.sample_goal_ids(state, rng, n)
-    return state.goals[ids], state.goal_observations[ids], jnp.ones((), bool)
-
-
 def exploration_goals(spec: LearnerSpec, run: RunState, clock: Clock, buffer, rng, n: int):
     """(goal latents [n, Z], goal observations [n, *O]) for the episodes about to start."""
     model, config = spec.model, spec.config
@@ -91,8 +77,8 @@ def exploration_goals(spec: LearnerSpec, run: RunState, clock: Clock, buffer, rn
     prior_observations = model.decode_goals(run.model, prior_latents)
     if config.goal_source == "prior":
         return prior_latents, prior_observations
-    if config.goal_source in ("diverse_buffer", "goal_gan"):
-        latents, observations, available = method_goals(spec, run, buffer_key, n, for_episodes=True)
+    if spec.method.exploration_goals is not None:
+        latents, observations, available = spec.method.exploration_goals(spec, run, buffer_key, n)
         use_prior = ~available | (clock.env_steps < config.pre_collection_env_steps)
     else:
         latents, indices = buffer_goal_latents(buffer, goal_sampling_cdf(run, clock, buffer), buffer_key, n)
@@ -106,11 +92,12 @@ def exploration_goals(spec: LearnerSpec, run: RunState, clock: Clock, buffer, rn
 
 
 def relabel_goal_sampler(spec: LearnerSpec, run: RunState, clock: Clock) -> Callable[[jax.Array, int], jax.Array]:
-    """(rng, n) -> [n, Z]: the 50 % "sampled" relabelled goals."""
+    """(rng, n) -> [n, Z]: the 50 % "sampled" relabelled goals: the VAE prior, or the
+    exploration goal source (the method's `relabel_goals`, else the goal-sampling CDF)."""
     if spec.config.relabel_goal_source == "prior" or spec.config.goal_source == "prior":
         return lambda rng, n: spec.model.sample_prior_goals(run.model, rng, n)
-    if spec.config.goal_source in ("diverse_buffer", "goal_gan"):
-        return lambda rng, n: method_goals(spec, run, rng, n, for_episodes=False)[0]
+    if spec.method.relabel_goals is not None:
+        return lambda rng, n: spec.method.relabel_goals(spec, run, rng, n)
     cdf = goal_sampling_cdf(run, clock)  # once per SAC phase, not per batch
     return lambda rng, n: buffer_goal_latents(run.replay, cdf, rng, n)[0]
 

@@ -44,15 +44,16 @@ import numpy as np
 
 from skewfit_jax import replay, runtime, skew
 from skewfit_jax._validate import check_bool, check_choice, check_float, check_int
+from skewfit_jax.baselines import registry
 from skewfit_jax.baselines.count_bonus import CountConfig
 from skewfit_jax.baselines.discern_reward import DiscernConfig
 from skewfit_jax.baselines.diverse_goals import GoalBufferConfig
 from skewfit_jax.baselines.goal_gan import GoalGANConfig
 from skewfit_jax.baselines.icm import ICMConfig
 
-GOAL_SOURCES: tuple[str, ...] = ("skewed_buffer", "prior", "diverse_buffer", "goal_gan")
-EXPLORATION_BONUSES: tuple[str, ...] = ("none", "count", "icm")
-REWARDS: tuple[str, ...] = ("latent_distance", "discern")
+GOAL_SOURCES: tuple[str, ...] = tuple(registry.GOAL_SOURCES)  # the registry's names (`baselines.registry`)
+EXPLORATION_BONUSES: tuple[str, ...] = tuple(registry.EXPLORATION_BONUSES)
+REWARDS: tuple[str, ...] = tuple(registry.REWARDS)
 RELABEL_GOAL_SOURCES: tuple[str, ...] = ("prior", "exploration")
 EVAL_GOAL_ORDERS: tuple[str, ...] = ("cycle", "sample", "fresh")
 ROLLOUT_GOAL_IMAGES: tuple[str, ...] = ("source", "decoded")
@@ -149,6 +150,8 @@ class LearnerConfig:
       (ICM's curiosity, `icm`), added to every relabelled reward.
     reward: "latent_distance" (−‖z_goal − z_next‖) or "discern" (DISCERN's learned reward,
       `discern`; needs goal_source="diverse_buffer", whose entries are its decoys).
+      These three switches are names of `skewfit_jax.baselines.registry`; together they
+      select the learner's `Method` (`method`, `skewfit_jax.method`).
     count, icm, goal_buffer, discern, goal_gan: the comparison methods' settings
       (`skewfit_jax.baselines`), read only where the switches above select them.
     relabel_goal_source: the 50 % "sampled" relabelled goals from the VAE "prior" (the
@@ -240,22 +243,12 @@ class LearnerConfig:
         check_choice(owner, "goal_source", self.goal_source, GOAL_SOURCES)
         check_choice(owner, "exploration_bonus", self.exploration_bonus, EXPLORATION_BONUSES)
         check_choice(owner, "reward", self.reward, REWARDS)
-        if self.reward == "discern" and self.goal_source != "diverse_buffer":
-            raise ValueError(f"{owner}.reward='discern' needs goal_source='diverse_buffer' (its decoys are the "
-                             f"goal buffer's entries), got goal_source={self.goal_source!r}")
         for name, kind in (("count", CountConfig), ("icm", ICMConfig), ("goal_buffer", GoalBufferConfig),
                            ("discern", DiscernConfig), ("goal_gan", GoalGANConfig)):
             if not isinstance(getattr(self, name), kind):
                 raise ValueError(f"{owner}.{name}={getattr(self, name)!r} must be a {kind.__name__}")
-        if self.goal_source == "goal_gan" and self.goal_gan.goal_set_size * self.goal_gan.min_attempts > \
-                self.episodes_per_goal_set:
-            gan = self.goal_gan
-            raise ValueError(
-                f"{owner}.goal_gan: gan_goals + replayed_goals = {gan.goal_set_size} goals × min_attempts="
-                f"{gan.min_attempts} needs more than the {self.episodes_per_goal_set} episodes a goal set gets "
-                f"(num_envs={self.num_envs} · episodes_per_iteration={self.episodes_per_iteration} · "
-                f"goal_gan.iterations_per_goal_set={gan.iterations_per_goal_set}); at most "
-                f"{self.episodes_per_goal_set // gan.min_attempts} goals (goal_gan.goal_set_sizes)")
+        if self.method.validate is not None:  # the selected method's own checks
+            self.method.validate(self)
         if not isinstance(self.vae_schedule, VAESchedule):
             raise ValueError(f"{owner}.vae_schedule={self.vae_schedule!r} must be a VAESchedule")
         for name in ("mle_batches", "skew_batches"):
@@ -286,6 +279,11 @@ class LearnerConfig:
                 raise ValueError(f"{owner}.pre_collection_env_steps={self.pre_collection_env_steps} must be a "
                                  f"multiple of {what}={multiple_of}")
         skew.validate_batch_size(self.sac_batch_size)
+
+    @property
+    def method(self):
+        """The `skewfit_jax.method.Method` these settings select (`baselines.registry.method_of`)."""
+        return registry.method_of(self)
 
     @property
     def env_steps_per_iteration(self) -> int:

@@ -408,11 +408,11 @@ def pointmass_run():
 def _one_run(base, **changes):
     """(spec, run, clock): the point-mass learner with `changes` (SAC's 100 updates of an
     iteration in one block), base's run with that method's fresh state."""
-    from skewfit_jax.learner import baselines
+    from skewfit_jax.learner import pipeline
 
     trainer = _pointmass_trainer(**{"sac_updates_per_block": 100, **changes})
     run, clock = base
-    state = baselines.init_baseline_state(trainer.spec, run.model, jax.random.PRNGKey(2))
+    state = pipeline.init_method_state(trainer.spec, run.model, jax.random.PRNGKey(2))
     return trainer.spec, run.replace(baseline=state), clock
 
 

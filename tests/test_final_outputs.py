@@ -13,7 +13,7 @@ from experiments import plot_results
 from experiments.runner import final_outputs, host_loop, plots, presets, records
 
 PNG = b"\x89PNG\r\n\x1a\n"
-METHOD_TRAIN_METRICS = {  # what each --method adds to the rows (skewfit_jax/learner/baselines.py)
+METHOD_TRAIN_METRICS = {  # what each --method adds to the rows (its Method: skewfit_jax/baselines/)
     "skewfit": (), "rig": (), "her": (), "count": ("train/sac_exploration_bonus",),
     "icm": ("train/sac_exploration_bonus", "train/icm_forward_loss"), "discern-g": ("train/discern_reward",),
     "discern": ("train/discern_reward",), "autogoal-gan": ("train/gan_discriminator_loss",),

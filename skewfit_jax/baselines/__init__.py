@@ -6,7 +6,15 @@
     discern_reward.py  DISCERN's learned reward: an embedding trained against decoys
     goal_gan.py        AutoGoal GAN (Florensa et al. 2018): labels, LSGAN, the goal set
 
-Where they enter the learner's iteration: `skewfit_jax.learner.baselines`; the settings each
-method uses: `LearnerConfig` (`exploration_bonus`, `reward`, `goal_source` and the configs
-these modules define); the command line's `--method`: `experiments/runner/methods.py`.
+Each module ends with its `METHOD`, a `skewfit_jax.method.Method`: the functions through
+which the learner's iteration (`skewfit_jax.learner.iteration`) runs it. `registry.py` maps
+the names `LearnerConfig` accepts (`goal_source`, `exploration_bonus`, `reward`) to them and
+combines a configuration's parts (`registry.method_of`); each method's settings are the
+config dataclass its module defines, a field of `LearnerConfig`; the command line's
+`--method`: `experiments/runner/methods.py`.
+
+Adding a method: a module here with its mechanism and its `METHOD` (the `Method` fields it
+needs, `skewfit_jax.method`), and its entry in the registry table of its kind; a method with
+settings adds its config dataclass as a `LearnerConfig` field, and a `--method` choice is an
+entry of `experiments/runner/methods.py`'s DEFINITIONS.
 """

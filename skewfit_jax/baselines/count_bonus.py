@@ -20,7 +20,9 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
+from skewfit_jax import replay as replay_lib
 from skewfit_jax._validate import check_float, check_int
+from skewfit_jax.method import Method, stream_key
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,3 +60,23 @@ def count_bonus(projection: jax.Array, counts: jax.Array, latents: jax.Array, sc
     """latents [..., Z] -> β / √max(n, 1) [...] float32 (a code never written counts as 1)."""
     n = counts[hash_codes(projection, latents)]
     return scale / jnp.sqrt(jnp.maximum(n, 1).astype(jnp.float32))
+
+
+# ----------------------------------------------------------------------------- the method (`skewfit_jax.method`)
+
+
+def init_state(spec, model_state, rng) -> dict:
+    """{"count_projection": the run's SimHash matrix [k, Z]}."""
+    return {"count_projection": init_projection(stream_key(rng, 0), spec.config.count.bits, spec.model.latent_dim)}
+
+
+def bonus(spec, run):
+    """(state, batches) -> β / √n(code(z′)) [k, B], the counts taken once, from the buffer as
+    the SAC phase finds it."""
+    counts = buffer_counts(run.baseline["count_projection"], replay_lib.flat_latents(run.replay),
+                           replay_lib.written_mask(run.replay).reshape(-1))
+    return lambda state, batches: count_bonus(state["count_projection"], counts, batches.z_next,
+                                              spec.config.count.scale)
+
+
+METHOD = Method(name="count", init_state=init_state, bonus=bonus)  # LearnerConfig(exploration_bonus="count")

@@ -29,7 +29,10 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
+from skewfit_jax import replay as replay_lib
 from skewfit_jax._validate import check_choice, check_float, check_int
+from skewfit_jax.baselines import diverse_goals
+from skewfit_jax.method import Method, stream_key
 
 REWARD_STEPS: tuple[str, ...] = ("final", "every")
 
@@ -113,3 +116,60 @@ def discern_update(state: DiscernState, z_final, goals, decoys) -> tuple[Discern
     updates, opt_state = optax.adam(state.config.learning_rate).update(grads, state.opt_state, state.params)
     return (state.replace(params=optax.apply_updates(state.params, updates), opt_state=opt_state),
             {"discern_loss": loss, "discern_accuracy": accuracy})
+
+
+# ----------------------------------------------------------------------------- the method (`skewfit_jax.method`)
+#
+# DISCERN's reward with its decoys from DISCERN's goal buffer (`diverse_goals.METHOD`, whose
+# state entry "goal_buffer" this method reads): LearnerConfig(reward="discern",
+# goal_source="diverse_buffer").
+
+
+def init_state(spec, model_state, rng) -> dict:
+    """{"discern": the run's DiscernState}."""
+    return {"discern": init_discern(stream_key(rng, 2), spec.model.latent_dim, spec.config.discern)}
+
+
+def base_reward(spec, run):
+    """(state, batches) -> [...]: max(0, ξ(z′)·ξ(g)) on the transitions into an episode's last
+    frame and 0 on the others (discern.reward_steps="final", the DISCERN paper), or on every
+    transition (reward_steps="every")."""
+    every = spec.config.discern.reward_steps == "every"
+
+    def reward(state, batches):
+        learned = discern_reward(state["discern"], batches.z_next, batches.z_goal)
+        return learned if every else jnp.where(batches.next_is_final, learned, 0.0)
+
+    return reward
+
+
+def discern_pairs(spec, run, goal_buffer, rng):
+    """(final latents [b, Z], their episodes' goals [b, Z], decoys [K, Z]) for one embedding step:
+    b stored transitions drawn uniformly, the last frame of each one's episode, and K decoys
+    from the goal buffer."""
+    settings, buffer = spec.config.discern, run.replay
+    slot_key, decoy_key = jax.random.split(rng)
+    rows, envs = replay_lib.sample_transition_slots(buffer, slot_key, settings.batch)
+    final_rows = (rows + replay_lib.episode_end_offsets(buffer, rows, envs)) % buffer.capacity_per_env
+    decoys, _ = diverse_goals.sample_goals(goal_buffer, decoy_key, settings.decoys)
+    return buffer.latents[final_rows, envs], replay_lib.rollout_goal_latents(buffer, rows, envs), decoys
+
+
+def train_on_block(spec, run, state: dict, batches, rng) -> tuple[dict, dict]:
+    """The embedding one step per batch of the block, on pairs of its own (`discern_pairs`;
+    run: the replay buffer they come from); metrics: their means."""
+    def step(discern_state, key):
+        return discern_update(discern_state, *discern_pairs(spec, run, state["goal_buffer"], key))
+
+    discern_state, metrics = jax.lax.scan(step, state["discern"], jax.random.split(rng, batches.reward.shape[0]))
+    return {**state, "discern": discern_state}, {name: jnp.mean(value) for name, value in metrics.items()}
+
+
+def validate(config) -> None:
+    if config.goal_source != "diverse_buffer":
+        raise ValueError(f"LearnerConfig.reward='discern' needs goal_source='diverse_buffer' (its decoys are the "
+                         f"goal buffer's entries), got goal_source={config.goal_source!r}")
+
+
+METHOD = Method(name="discern", init_state=init_state, base_reward=base_reward, train_on_block=train_on_block,
+                validate=validate)

@@ -32,6 +32,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from skewfit_jax._validate import check_float, check_int
+from skewfit_jax.method import Method
 
 
 @dataclasses.dataclass(frozen=True)
@@ -114,3 +115,54 @@ def sample_goals(buffer: DiverseGoalBuffer, rng, n: int) -> tuple[jax.Array, jax
 def refresh(buffer: DiverseGoalBuffer, encode_fn) -> DiverseGoalBuffer:
     """The entries' latents re-encoded from their observations (encode_fn: [M, *O] -> [M, Z])."""
     return buffer.replace(latents=encode_fn(buffer.observations).astype(jnp.float32))
+
+
+# ----------------------------------------------------------------------------- the method (`skewfit_jax.method`)
+
+
+def init_state(spec, model_state, rng) -> dict:
+    """{"goal_buffer": an empty DiverseGoalBuffer}."""
+    return {"goal_buffer": init_goal_buffer(spec.config.goal_buffer.size, spec.model.latent_dim,
+                                            spec.model.observation_shape, spec.model.observation_dtype)}
+
+
+def held_goals(spec, run, rng, n: int):
+    """(latents [n, Z], observations [n, *O], available []): uniform over the held entries,
+    not available while the buffer is empty."""
+    buffer = run.baseline["goal_buffer"]
+    latents, observations = sample_goals(buffer, rng, n)
+    return latents, observations, buffer.count > 0
+
+
+def relabel_goals(spec, run, rng, n: int) -> jax.Array:
+    return held_goals(spec, run, rng, n)[0]
+
+
+def iteration_frames(spec, buffer):
+    """(latents [n, Z], observations [n, *O]) of the frames the iteration's rollout wrote to
+    the replay buffer, in the order written (n = episodes_per_iteration · (H + 1) · E)."""
+    config = spec.config
+    steps = config.episodes_per_iteration * (config.episode_length + 1)
+    rows = (buffer.steps_written - steps + jnp.arange(steps)) % buffer.capacity_per_env
+    latents = buffer.latents[rows].reshape(-1, buffer.latents.shape[-1])
+    return latents, buffer.frames[rows].reshape((-1,) + buffer.frames.shape[2:])
+
+
+def after_rollout(spec, run, clock, rng):
+    """The goal buffer considers the rollout's frames; metrics `goals_held`,
+    `goals_mean_pairwise_distance`."""
+    latents, observations = iteration_frames(spec, run.replay)
+    buffer = consider_all(run.baseline["goal_buffer"], latents, observations, rng, spec.config.goal_buffer)
+    held = jnp.maximum(buffer.count, 2).astype(jnp.float32)
+    metrics = {"goals_held": buffer.count.astype(jnp.float32),
+               "goals_mean_pairwise_distance": total_pairwise_distance(buffer) / (held * (held - 1) / 2)}
+    return run.replace(baseline={**run.baseline, "goal_buffer": buffer}), metrics
+
+
+def refresh_latents(spec, run, encode):
+    return run.replace(baseline={**run.baseline, "goal_buffer": refresh(run.baseline["goal_buffer"], encode)})
+
+
+METHOD = Method(name="diverse_buffer", init_state=init_state, exploration_goals=held_goals,
+                relabel_goals=relabel_goals, after_rollout=after_rollout,
+                refresh_latents=refresh_latents)  # LearnerConfig(goal_source="diverse_buffer")

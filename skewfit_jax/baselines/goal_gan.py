@@ -51,6 +51,7 @@ import optax
 from flax import struct
 
 from skewfit_jax._validate import check_choice, check_float, check_int
+from skewfit_jax.method import Method, Round, stream_key
 
 LSGAN_A, LSGAN_B, LSGAN_C = -1.0, 1.0, 0.0  # the paper's labels for fake, real and the generator's target
 SUCCESS_AT: tuple[str, ...] = ("any_step", "final_step")
@@ -342,3 +343,73 @@ def refresh(state: GoalGANState, encode_fn) -> GoalGANState:
     """The set's and the old goals' latents re-encoded from their observations."""
     return state.replace(goals=encode_fn(state.goal_observations).astype(jnp.float32),
                          old_goals=encode_fn(state.old_observations).astype(jnp.float32))
+
+
+# ----------------------------------------------------------------------------- the method (`skewfit_jax.method`)
+
+
+def init_state(spec, model_state, rng) -> dict:
+    """{"goal_gan": the run's GoalGANState}, its first goal set drawn from the VAE prior."""
+    settings = spec.config.goal_gan
+    goals = spec.model.sample_prior_goals(model_state, stream_key(rng, 4), settings.goal_set_size)
+    return {"goal_gan": init_goal_gan(stream_key(rng, 3), settings, goals, spec.model.decode_goals(model_state, goals))}
+
+
+def episode_goals(spec, run, rng, n: int):
+    """(latents [n, Z], observations [n, *O], available []): the goals the next n episodes take
+    (`episode_goal_ids`: the set without replacement; rng unused)."""
+    state = run.baseline["goal_gan"]
+    ids = episode_goal_ids(state, n)
+    return state.goals[ids], state.goal_observations[ids], jnp.ones((), bool)
+
+
+def relabel_goals(spec, run, rng, n: int) -> jax.Array:
+    """[n, Z] uniform over the goal set."""
+    state = run.baseline["goal_gan"]
+    return state.goals[sample_goal_ids(state, rng, n)]
+
+
+def after_episode(spec, run, clock, distances):
+    """Counts the episode each env just ran: it took the set's goals `episode_goal_ids` (the
+    ones `episode_goals` gave it), succeeded per `episode_success` on distances [H, E] (the
+    latent distance to the goal after each action), and counts only once the pre-collection,
+    whose episodes pursue prior goals, is over."""
+    settings, state = spec.config.goal_gan, run.baseline["goal_gan"]
+    ids = episode_goal_ids(state, distances.shape[1])
+    success = episode_success(distances, settings.success_threshold, settings.success_at)
+    counted = clock.env_steps >= spec.config.pre_collection_env_steps
+    return run.replace(baseline={**run.baseline, "goal_gan": record_episodes(state, ids, success, counted)})
+
+
+def label_round_due(spec, clock):
+    """[] bool: at the end of every iterations_per_goal_set-th iteration after the pre-collection."""
+    config = spec.config
+    counted = clock.env_steps + config.env_steps_per_iteration - config.pre_collection_env_steps
+    return (counted > 0) & (counted % (config.goal_gan.iterations_per_goal_set * config.env_steps_per_iteration) == 0)
+
+
+def run_label_round(spec, run, clock, state: dict, rng):
+    """The label round (`label_round`) on state["goal_gan"], decoding with run's model; metrics `gan_*`."""
+    gan_state, metrics = label_round(state["goal_gan"], spec.config.goal_gan,
+                                     lambda z: spec.model.decode_goals(run.model, z), rng)
+    return {**state, "goal_gan": gan_state}, metrics
+
+
+def refresh_latents(spec, run, encode):
+    return run.replace(baseline={**run.baseline, "goal_gan": refresh(run.baseline["goal_gan"], encode)})
+
+
+def validate(config) -> None:
+    gan = config.goal_gan
+    if gan.goal_set_size * gan.min_attempts > config.episodes_per_goal_set:
+        raise ValueError(
+            f"LearnerConfig.goal_gan: gan_goals + replayed_goals = {gan.goal_set_size} goals × min_attempts="
+            f"{gan.min_attempts} needs more than the {config.episodes_per_goal_set} episodes a goal set gets "
+            f"(num_envs={config.num_envs} · episodes_per_iteration={config.episodes_per_iteration} · "
+            f"goal_gan.iterations_per_goal_set={gan.iterations_per_goal_set}); at most "
+            f"{config.episodes_per_goal_set // gan.min_attempts} goals (goal_gan.goal_set_sizes)")
+
+
+METHOD = Method(name="goal_gan", init_state=init_state, exploration_goals=episode_goals, relabel_goals=relabel_goals,
+                after_episode=after_episode, rounds=(Round("gan", "gan_label_round", label_round_due, run_label_round),),
+                refresh_latents=refresh_latents, validate=validate)  # LearnerConfig(goal_source="goal_gan")

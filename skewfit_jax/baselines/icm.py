@@ -27,6 +27,7 @@ import optax
 from flax import struct
 
 from skewfit_jax._validate import check_float, check_int
+from skewfit_jax.method import Method, stream_key
 
 
 @dataclasses.dataclass(frozen=True)
@@ -122,3 +123,27 @@ def icm_update(state: ICMState, z, action, z_next) -> tuple[ICMState, dict]:
     updates, opt_state = optax.adam(state.config.learning_rate).update(grads, state.opt_state, state.params)
     state = state.replace(params=optax.apply_updates(state.params, updates), opt_state=opt_state)
     return state, {"icm_forward_loss": forward_loss, "icm_inverse_loss": inverse_loss}
+
+
+# ----------------------------------------------------------------------------- the method (`skewfit_jax.method`)
+
+
+def init_state(spec, model_state, rng) -> dict:
+    """{"icm": the run's ICMState}."""
+    return {"icm": init_icm(stream_key(rng, 1), spec.model.latent_dim, spec.replay_config.action_dim, spec.config.icm)}
+
+
+def bonus(spec, run):
+    """(state, batches) -> η/2 ‖f(φ(z), a) − φ(z′)‖² [k, B] with the ICM models as the block finds them."""
+    return lambda state, batches: intrinsic_reward(state["icm"], batches.z_obs, batches.action, batches.z_next)
+
+
+def train_on_block(spec, run, state: dict, batches, rng) -> tuple[dict, dict]:
+    """One ICM step per batch of the block; metrics: their means."""
+    icm_state, metrics = jax.lax.scan(lambda s, b: icm_update(s, *b), state["icm"],
+                                      (batches.z_obs, batches.action, batches.z_next))
+    return {**state, "icm": icm_state}, {name: jnp.mean(value) for name, value in metrics.items()}
+
+
+METHOD = Method(name="icm", init_state=init_state, bonus=bonus,
+                train_on_block=train_on_block)  # LearnerConfig(exploration_bonus="icm")

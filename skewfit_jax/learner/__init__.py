@@ -23,10 +23,10 @@ weights live in `skewfit_jax.goal_distribution`.
                    skippable phase (phase_if) and one trace of the env's step (traced_once)
     iteration.py   one iteration: 1. rollout (run_episode), 2. SAC (sac_phase), 3. VAE and
                    latent refresh (train_vae), 4. the skew refresh of the grid; iterate_run
-                   (one run), iterate_all (every run)
-    baselines.py   the comparison methods' state (RunState.baseline) and their steps in an
-                   iteration: goal buffer and GAN rounds after the rollout, rewards and the
-                   ICM / DISCERN steps in SAC, their latents at a refresh
+                   (one run), iterate_all (every run); the method's own steps in them
+                   (after_rollout, reward_function, refresh_method_latents) call the
+                   functions of `LearnerSpec.method`, a `skewfit_jax.method.Method` that
+                   `skewfit_jax.baselines.registry` builds from the config
     evaluation.py  the deterministic policy's episodes: PolicySnapshot, EpisodeRequest (a
                    run's own evaluation, or fresh envs towards given goals), Episodes,
                    evaluation_goals, run_episodes, evaluate_snapshots (the `evaluate` program)

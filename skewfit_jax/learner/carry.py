@@ -21,7 +21,7 @@ obs [*O] = [48, 48, 3] uint8 images or [2] float32 states.
     RunState.skew            SkewCache: cdf [N] float32 of p_skewed at the last refresh, ready []
     RunState.alpha           [] float32
     RunState.baseline        dict: the comparison method's state ({} for Skew-Fit, RIG and
-                             RIG + HER; `skewfit_jax.learner.baselines`)
+                             RIG + HER; `LearnerSpec.method`, `skewfit_jax.method`)
 Per-iteration metrics are scalars per run ([T, A, S] per chunk), with per-iteration phase
 flags [T] saying which groups were measured (`skew_*` metrics are NaN for alpha = 0 runs,
 which have no density pass).
@@ -40,6 +40,7 @@ from skewfit_jax import replay as replay_lib
 from skewfit_jax import sharding
 from skewfit_jax.goal_distribution import SkewCache
 from skewfit_jax.learner_config import LearnerConfig
+from skewfit_jax.method import Method
 from skewfit_jax.observation_models import ObservationModel
 from skewfit_jax.sac import SACConfig
 
@@ -139,6 +140,11 @@ class LearnerSpec(NamedTuple):
     skewed_rows: tuple[int, ...]
     buffer_metrics: Callable[[jax.Array, jax.Array], Metrics] | None
     devices: tuple | None = None  # more than one: the runs are sharded over them (`skewfit_jax.sharding`)
+
+    @property
+    def method(self) -> Method:
+        """The method the config selects (`LearnerConfig.method`): the functions the phases call."""
+        return self.config.method
 
 
 def run_mesh_of(spec: LearnerSpec, carry: LearnerCarry):

@@ -4,7 +4,7 @@ The phases are module-level pure functions of a `LearnerSpec` (the static settin
 run's state; `iterate_run` is one iteration of one run, `iterate_all` one iteration of every
 run. Where goals come from and the skew weights live in `skewfit_jax.goal_distribution`.
 
-One ITERATION of one run (`learner_config` module docstring has the counts):
+One ITERATION of one run (`learner_config` module docstring has the numbers):
   1. rollout (`run_episode`): E envs × `episodes_per_iteration` episodes × H steps
      (`lax.scan`). Each episode starts by drawing one goal per env from the configured
      source (`exploration_goals`): the skewed buffer (latents of buffer slots drawn from
@@ -12,8 +12,9 @@ One ITERATION of one run (`learner_config` module docstring has the counts):
      env.step, or the 2-D state) is encoded (z_obs = encoder mean), the stochastic policy
      acts on (z_obs, z_goal), and the frame, action and z_obs are written to the replay
      buffer, the goal latent and the goal's observation once per episode; after H steps
-     the final frame is written (H + 1 frames per episode). The goal GAN's success count
-     (`baselines.after_episode`) gets the latent distance to the goal after each action.
+     the final frame is written (H + 1 frames per episode). A method with an
+     `after_episode` (`LearnerSpec.method`) gets the latent distance to the goal after each
+     action.
   2. SAC (`sac_phase`): `sac_updates_per_env_step` updates per env step, as
      `sac_update_block` over presampled [k, B] blocks of relabelled batches (20 % rollout
      goal, 50 % sampled goal from `relabel_goal_source`, 30 % future state of the same
@@ -48,7 +49,6 @@ import jax.numpy as jnp
 from skewfit_jax import replay as replay_lib
 from skewfit_jax import runtime, skew
 from skewfit_jax.goal_distribution import exploration_goals, goal_sampling_cdf, relabel_goal_sampler, skew_refresh
-from skewfit_jax.learner import baselines
 from skewfit_jax.learner.carry import Clock, LearnerCarry, LearnerSpec, Metrics, RunState, over_runs
 from skewfit_jax.learner.schedule import advance_clock, batches_due, phase_flags, phase_if, traced_once, zeros_of
 from skewfit_jax.sac import SACBatch, policy_action, sac_update_block
@@ -73,7 +73,7 @@ def run_episode(spec: LearnerSpec, run: RunState, clock: Clock, rng) -> tuple[Ru
     # The env's own goal is irrelevant to the learner (it acts on latent goals): keep it.
     env_state = jax.vmap(traced_once(env.begin_episode))(run.env_state, run.env_state.goal)
     policy_params = run.sac.policy_params
-    tracks_distances = baselines.tracks_episode_distances(spec)
+    tracks_distances = spec.method.tracks_episode_distances
 
     def env_step(carry, inputs):
         env_state, buffer = carry
@@ -98,12 +98,12 @@ def run_episode(spec: LearnerSpec, run: RunState, clock: Clock, rng) -> tuple[Ru
     metrics["exploration_final_latent_distance"] = jnp.mean(jnp.linalg.norm(z_final - goal_latents, axis=-1))
     if tracks_distances:  # frames 1 … H: the scan's frames 1 … H − 1 and the final one, [H, E]
         final_distance = jnp.linalg.norm(z_final - goal_latents, axis=-1)
-        run = baselines.after_episode(spec, run, clock, distances_after_actions(distances, final_distance))
+        run = spec.method.after_episode(spec, run, clock, distances_after_actions(distances, final_distance))
     return run.replace(env_state=env_state, replay=buffer), metrics
 
 
 def rollout(spec: LearnerSpec, run: RunState, clock: Clock, rng) -> tuple[RunState, Metrics]:
-    """`episodes_per_iteration` episodes; metrics averaged over them, plus the episode count."""
+    """`episodes_per_iteration` episodes; metrics averaged over them, plus the number of episodes."""
     config = spec.config
     run, metrics = jax.lax.scan(lambda r, key: run_episode(spec, r, clock, key), run,
                                 jax.random.split(rng, config.episodes_per_iteration))
@@ -112,15 +112,34 @@ def rollout(spec: LearnerSpec, run: RunState, clock: Clock, rng) -> tuple[RunSta
     return run, metrics
 
 
+def after_rollout(spec: LearnerSpec, run: RunState, clock: Clock, flags, rng) -> tuple[RunState, Metrics]:
+    """The method's steps after the rollout: its `after_rollout`, then each of its rounds where
+    the schedule's flags say so (`phase_if`: zero metrics otherwise). All take the same rng."""
+    method, metrics = spec.method, {}
+    if method.after_rollout is not None:
+        run, metrics = method.after_rollout(spec, run, clock, rng)
+    for method_round in method.rounds:
+        state, round_metrics = phase_if(method_round.name, flags[method_round.flag],
+                                        round_phase(spec, method_round, run, clock, rng), run.baseline)
+        run, metrics = run.replace(baseline=state), {**metrics, **round_metrics}
+    return run, metrics
+
+
+def round_phase(spec: LearnerSpec, method_round, run: RunState, clock: Clock, rng):
+    """baseline state -> (state, metrics): one of the method's rounds on the run."""
+    return lambda state: method_round.run(spec, run, clock, state, rng)
+
+
 # ----------------------------------------------------------------------------- 2. SAC
 
 
 def sac_phase(spec: LearnerSpec, run: RunState, clock: Clock, rng) -> tuple[RunState, Metrics]:
-    """`sac_updates_per_iteration` updates in blocks; the rewards, and the comparison methods'
-    models trained on the same batches, from `baselines` (nothing for Skew-Fit and RIG)."""
-    config = spec.config
+    """`sac_updates_per_iteration` updates in blocks; the rewards (`reward_function`), and the
+    method's models trained on the same batches (`Method.train_on_block`; nothing for Skew-Fit
+    and RIG)."""
+    config, train_on_block = spec.config, spec.method.train_on_block
     sampler = relabel_goal_sampler(spec, run, clock)
-    rewards_of = baselines.reward_function(spec, run)
+    rewards_of = reward_function(spec, run)
     block_size = config.sac_updates_per_block
 
     def update_block(carry, key):
@@ -133,8 +152,9 @@ def sac_phase(spec: LearnerSpec, run: RunState, clock: Clock, rng) -> tuple[RunS
         block = SACBatch(obs=batches.z_obs, action=batches.action, next_obs=batches.z_next,
                          goal=batches.z_goal, reward=reward)
         sac_state, metrics = sac_update_block(sac_state, block, update_key)
-        baseline_state, trained = baselines.train_on_block(spec, run, baseline_state, batches,
-                                                           jax.random.fold_in(key, 2))
+        trained = {}
+        if train_on_block is not None:
+            baseline_state, trained = train_on_block(spec, run, baseline_state, batches, jax.random.fold_in(key, 2))
         return (sac_state, baseline_state), {**metrics, **reward_metrics, **trained}
 
     num_blocks = config.sac_updates_per_iteration // block_size
@@ -142,6 +162,26 @@ def sac_phase(spec: LearnerSpec, run: RunState, clock: Clock, rng) -> tuple[RunS
                                                         jax.random.split(rng, num_blocks))
     return (run.replace(sac=sac_state, baseline=baseline_state),
             {f"sac_{name}": jnp.mean(value) for name, value in metrics.items()})
+
+
+def reward_function(spec: LearnerSpec, run: RunState):
+    """(baseline state, block of batches [k, B]) -> (rewards [k, B], metrics of []): reward_scale ×
+    base + the exploration bonus. base: −latent distance (`batches.reward`), or the method's
+    `base_reward`; the bonus: the method's `bonus`, if any (metric `exploration_bonus`). Both
+    are built once per SAC phase, from the run as the phase finds it."""
+    method, scale = spec.method, spec.config.reward_scale
+    base_of = None if method.base_reward is None else method.base_reward(spec, run)
+    bonus_of = None if method.bonus is None else method.bonus(spec, run)
+
+    def rewards(state: dict, batches: replay_lib.RLBatch):
+        base = batches.reward if base_of is None else base_of(state, batches)
+        reward, metrics = scale * base, {"relabelled_reward": jnp.mean(base)}
+        if bonus_of is None:
+            return reward, metrics
+        bonus = bonus_of(state, batches)
+        return reward + bonus, dict(metrics, exploration_bonus=jnp.mean(bonus))
+
+    return rewards
 
 
 # ----------------------------------------------------------------------------- 3. VAE
@@ -162,7 +202,7 @@ def train_vae(spec: LearnerSpec, run: RunState, clock: Clock, rng, num_batches) 
     max_batches = config.max_epoch_ends_per_iteration * max(schedule.mle_batches, schedule.skew_batches)
     batch_keys = jax.vmap(lambda i: jax.random.split(jax.random.fold_in(rng, i)))(jnp.arange(max_batches))
     batch_indices = skew.sample_index_blocks(batch_keys[:, 0], cdf, config.vae_batch_size)  # [max, B]
-    unroll = config.vae_loop_unroll  # divides every batch count the schedule gives (LearnerConfig)
+    unroll = config.vae_loop_unroll  # divides the batches of every phase the schedule gives (LearnerConfig)
 
     with runtime.matmul_precision_scope(config.vae_matmul_precision):
         train_step = jax.jit(model.train_step)  # one trace for the shape query and the loop body
@@ -198,7 +238,18 @@ def refresh_run_latents(spec: LearnerSpec, run: RunState) -> RunState:
         else:
             buffer = replay_lib.refresh_latents(run.replay, lambda obs: model.encode(run.model, obs),
                                                 spec.config.full_buffer_chunk_size)
-        return baselines.refresh_latents(spec, run.replace(replay=buffer))
+        return refresh_method_latents(spec, run.replace(replay=buffer))
+
+
+def refresh_method_latents(spec: LearnerSpec, run: RunState) -> RunState:
+    """The latents the method holds (`Method.refresh_latents`) re-encoded with the run's current
+    encoder, `full_buffer_chunk_size` observations at a time."""
+    refresh = spec.method.refresh_latents
+    if refresh is None:
+        return run
+    encode = lambda obs: jax.lax.map(lambda chunk: spec.model.encode(run.model, chunk[None])[0], obs,  # noqa: E731
+                                     batch_size=min(spec.config.full_buffer_chunk_size, obs.shape[0]))
+    return refresh(spec, run, encode)
 
 
 # ----------------------------------------------------------------------------- iteration
@@ -209,8 +260,8 @@ def iterate_run(spec: LearnerSpec, run: RunState, clock: Clock) -> tuple[RunStat
     rng, rollout_key, sac_key, vae_key = jax.random.split(run.rng, 4)
     with jax.named_scope("rollout"):
         run, rollout_metrics = rollout(spec, run.replace(rng=rng), clock, rollout_key)
-    run, method_metrics = baselines.after_rollout(spec, run, clock, jax.random.fold_in(rollout_key, 1))
     flags = phase_flags(spec, clock)
+    run, method_metrics = after_rollout(spec, run, clock, flags, jax.random.fold_in(rollout_key, 1))
 
     run, sac_metrics = phase_if("sac", flags["sac"], lambda r, c, k: sac_phase(spec, r, c, k), run, clock, sac_key)
     run, vae_metrics = phase_if("vae", flags["vae"], lambda r, c, k, n: train_vae(spec, r, c, k, n),

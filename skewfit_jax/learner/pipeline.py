@@ -27,7 +27,6 @@ from envs_mjx.base import Goal
 from skewfit_jax import replay as replay_lib
 from skewfit_jax import sharding, skew
 from skewfit_jax.goal_distribution import SkewCache, skew_refresh
-from skewfit_jax.learner import baselines
 from skewfit_jax.learner.carry import (
     PHASES,
     ChunkOutputs,
@@ -186,8 +185,14 @@ def init_run(spec: LearnerSpec, rng, alpha, env_state, eval_env_state) -> RunSta
         skew=SkewCache.empty(config.replay_capacity),
         model=model_state,
         sac=init_sac(keys["sac"], latent_dim, latent_dim, spec.replay_config.action_dim, spec.sac_config),
-        baseline=baselines.init_baseline_state(spec, model_state, keys["baseline"]),
+        baseline=init_method_state(spec, model_state, keys["baseline"]),
     )
+
+
+def init_method_state(spec: LearnerSpec, model_state, rng) -> dict:
+    """A fresh run's `RunState.baseline`: the method's `init_state` ({} without one)."""
+    init_state = spec.method.init_state
+    return {} if init_state is None else init_state(spec, model_state, rng)
 
 
 def reset_envs(spec: LearnerSpec, env_keys):

@@ -51,17 +51,14 @@ def batches_due(spec: LearnerSpec, clock: Clock) -> jax.Array:
 
 def phase_flags(spec: LearnerSpec, clock: Clock) -> dict[str, jax.Array]:
     """Which phases the iteration starting at `clock` runs: [] bools "sac", "vae", "skew", and
-    "gan" (the goal GAN's label round) where goal_source="goal_gan": at the end of every
-    iterations_per_goal_set-th iteration after the pre-collection."""
+    one per round of the method (`Method.rounds`, e.g. "gan": the goal GAN's label round)."""
     config = spec.config
     steps_after = clock.env_steps + config.env_steps_per_iteration
     vae = batches_due(spec, clock) > 0
     sac = (steps_after >= config.min_env_steps_before_training) & (steps_after > config.pre_collection_env_steps)
     flags = {"sac": sac, "vae": vae, "skew": vae & (steps_after >= config.skew_start_env_steps)}
-    if config.goal_source == "goal_gan":  # every iterations_per_goal_set iterations after the pre-collection
-        counted = steps_after - config.pre_collection_env_steps
-        flags["gan"] = (counted > 0) & (counted % (config.goal_gan.iterations_per_goal_set
-                                                   * config.env_steps_per_iteration) == 0)
+    for method_round in spec.method.rounds:
+        flags[method_round.flag] = method_round.due(spec, clock)
     return flags
 
 
