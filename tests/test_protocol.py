@@ -172,8 +172,7 @@ def test_the_goal_gans_label_rounds_count_their_iterations_from_the_end_of_the_p
                           goal_gan=GoalGANConfig(gan_goals=1, replayed_goals=1, iterations_per_goal_set=2))
     spec = argparse.Namespace(config=config)  # phase_flags reads the static settings only
     flags = [phase_flags(spec, Clock(iteration=jnp.asarray(i), env_steps=jnp.asarray(100 * i),
-                                     vae_phases=jnp.asarray(0), evaluations=jnp.asarray(0),
-                                     evaluation_owed=jnp.asarray(False))) for i in range(10)]
+                                     vae_phases=jnp.asarray(0))) for i in range(10)]
     assert [i for i, f in enumerate(flags) if bool(f["gan"])] == [4, 6, 8]
     assert [i for i, f in enumerate(flags) if bool(f["sac"])] == list(range(3, 10))
 

@@ -57,7 +57,7 @@ def phase_flags(spec: LearnerSpec, clock: Clock) -> dict[str, jax.Array]:
     vae = batches_due(spec, clock) > 0
     sac = (steps_after >= config.min_env_steps_before_training) & (steps_after > config.pre_collection_env_steps)
     flags = {"sac": sac, "vae": vae, "skew": vae & (steps_after >= config.skew_start_env_steps)}
-    for method_round in spec.method.rounds:
+    for method_round in spec.config.method.rounds:
         flags[method_round.flag] = method_round.due(spec, clock)
     return flags
 
