@@ -240,9 +240,9 @@ class LearnerConfig:
                              f"{self.num_envs} with eval_on_exploration_envs (rounds of one episode per env)")
         check_float(owner, "reward_scale", self.reward_scale, 0.0, low_open=True)
         replay.validate_relabel_fractions(self.relabel_fractions)
-        check_choice(owner, "goal_source", self.goal_source, GOAL_SOURCES)
-        check_choice(owner, "exploration_bonus", self.exploration_bonus, EXPLORATION_BONUSES)
-        check_choice(owner, "reward", self.reward, REWARDS)
+        for name, table in (("goal_source", registry.GOAL_SOURCES), ("exploration_bonus", registry.EXPLORATION_BONUSES),
+                            ("reward", registry.REWARDS)):
+            check_choice(owner, name, getattr(self, name), tuple(table))
         for name, kind in (("count", CountConfig), ("icm", ICMConfig), ("goal_buffer", GoalBufferConfig),
                            ("discern", DiscernConfig), ("goal_gan", GoalGANConfig)):
             if not isinstance(getattr(self, name), kind):
