@@ -29,7 +29,7 @@ weights live in `skewfit_jax.goal_distribution`.
                    `skewfit_jax.baselines.registry` builds from the config
     evaluation.py  the deterministic policy's episodes: PolicySnapshot, EpisodeRequest (a
                    run's own evaluation, or fresh envs towards given goals), Episodes,
-                   evaluation_goals, run_episodes, evaluate_snapshots (the `evaluate` program)
+                   evaluation_goals, evaluate_snapshots (the `evaluate` program)
     pipeline.py    a chunk (train_chunk), run_chunk, play_fresh_episodes, start_grid,
                    make_train and the Trainer, compile_chunk_programs, phase_alone,
                    summarise_chunk
@@ -56,7 +56,6 @@ from skewfit_jax.learner.evaluation import (
     fresh_episodes,
     own_evaluation,
     policy_snapshot,
-    run_episodes,
 )
 from skewfit_jax.learner.iteration import iterate_all, iterate_run, rollout, sac_phase, train_vae
 from skewfit_jax.learner.pipeline import (
@@ -82,7 +81,7 @@ __all__ = [
     # iteration.py
     "rollout", "sac_phase", "train_vae", "iterate_run", "iterate_all",
     # evaluation.py
-    "PolicySnapshot", "EpisodeRequest", "Episodes", "policy_snapshot", "evaluation_goals", "run_episodes",
+    "PolicySnapshot", "EpisodeRequest", "Episodes", "policy_snapshot", "evaluation_goals",
     "own_evaluation", "fresh_episodes",
     # pipeline.py
     "Trainer", "make_train", "train_chunk", "chunk_end", "run_chunk", "compile_chunk_programs", "play_fresh_episodes",

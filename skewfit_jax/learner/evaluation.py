@@ -138,37 +138,42 @@ def evaluation_episode(spec: LearnerSpec, model_state, policy_params, env_state,
     return env_state, metrics, frames
 
 
-def run_episodes(spec: LearnerSpec, snapshot: PolicySnapshot, request: EpisodeRequest) -> Episodes:
-    """One run's num_eval_envs episodes of `request` (`Episodes` without the [A, S] axes).
-    Episode i went towards goal i; on the exploration envs the episodes are num_eval_rounds
-    rounds of E, each round starting where the last ended (its own evaluation) or from fresh
-    envs (fresh)."""
+def evaluate_snapshots(spec: LearnerSpec, snapshots: PolicySnapshot, request: EpisodeRequest) -> Episodes:
+    """The `evaluate` program: num_eval_envs episodes of `request` for every run of snapshots
+    ([A, S]). Episode i went towards goal i; on the exploration envs the episodes are
+    num_eval_rounds rounds of E, each round starting where the last ended (a run's own
+    evaluation) or from fresh envs (fresh). The choice between the two is made once for all
+    runs, outside their vmap (an env outside JAX calls back to the host, and a callback
+    cannot sit in a vmapped branch), and fresh envs are reset once and shared by the runs."""
     config, env = spec.config, spec.env
     count, rounds = config.num_eval_envs, config.num_eval_rounds
-    goals = jax.lax.cond(request.fresh, lambda: request.goals,
-                         lambda: evaluation_goals(spec, snapshot.rng, request.index))
+    num_alphas, num_seeds = snapshots.rng.shape[:2]
+    every_run = lambda tree: jax.tree.map(  # noqa: E731  [...] -> [A, S, ...]
+        lambda leaf: jnp.broadcast_to(leaf, (num_alphas, num_seeds) + leaf.shape), tree)
+    goals = jax.lax.cond(request.fresh, lambda: every_run(request.goals), lambda: over_runs(
+        lambda snapshot, _: evaluation_goals(spec, snapshot.rng, request.index))(snapshots, None))  # [A, S, n]
     keys = jax.vmap(lambda i: jax.random.fold_in(request.key, i))(request.first_episode + jnp.arange(count))
-    by_round = lambda leaf: leaf.reshape((rounds, count // rounds) + leaf.shape[1:])  # noqa: E731
+    per_round = count // rounds
+    by_round = lambda leaf, axis: jnp.moveaxis(  # noqa: E731  [.., n, ...] -> [R, .., n / R, ...]
+        leaf.reshape(leaf.shape[:axis] + (rounds, per_round) + leaf.shape[axis + 1:]), axis, 0)
 
-    def one_round(env_state, round_inputs):
+    def one_round(env_state, round_inputs):  # env_state [A, S, n / R]
         round_goals, round_keys = round_inputs
-        start = jax.lax.cond(request.fresh, lambda: jax.vmap(traced_once(env.reset))(round_keys), lambda: env_state)
-        env_state, metrics, frames = evaluation_episode(spec, snapshot.model, snapshot.policy_params, start,
-                                                        round_goals)
+        start = jax.lax.cond(request.fresh, lambda: every_run(jax.vmap(traced_once(env.reset))(round_keys)),
+                             lambda: env_state)
+        env_state, metrics, frames = over_runs(lambda run, _: evaluation_episode(
+            spec, run["snapshot"].model, run["snapshot"].policy_params, run["start"], run["goals"]))(
+            {"snapshot": snapshots, "start": start, "goals": round_goals}, None)
         return env_state, (metrics, frames)
 
-    env_state, (metrics, frames) = jax.lax.scan(one_round, snapshot.start_env_state,
-                                                (jax.tree.map(by_round, goals), by_round(keys)))
-    flatten = lambda leaf: leaf.reshape((count,) + leaf.shape[2:])  # noqa: E731  [R, n / R, ...] -> [n, ...]
+    env_state, (metrics, frames) = jax.lax.scan(
+        one_round, snapshots.start_env_state, (jax.tree.map(lambda leaf: by_round(leaf, 2), goals), by_round(keys, 0)))
+    flatten = lambda leaf: jnp.moveaxis(leaf, 0, 2).reshape(  # noqa: E731  [R, A, S, n / R, ...] -> [A, S, n, ...]
+        (num_alphas, num_seeds, count) + leaf.shape[4:])
     metrics = {name: flatten(value) for name, value in metrics.items()}
     return Episodes(final_env_state=env_state, metrics=metrics,
-                    means={name: jnp.mean(value) for name, value in metrics.items()},
+                    means={name: jnp.mean(value, axis=-1) for name, value in metrics.items()},
                     frames=flatten(frames), goal_observations=goals.image)
-
-
-def evaluate_snapshots(spec: LearnerSpec, snapshots: PolicySnapshot, request: EpisodeRequest) -> Episodes:
-    """`run_episodes` for every run of snapshots ([A, S]): the `evaluate` program."""
-    return over_runs(lambda snapshot, _: run_episodes(spec, snapshot, request))(snapshots, None)
 
 
 def own_evaluation(spec: LearnerSpec, index: int) -> EpisodeRequest:

@@ -48,7 +48,6 @@ from skewfit_jax.learner.evaluation import (
     fresh_episodes,
     own_evaluation,
     policy_snapshot,
-    run_episodes,
 )
 from skewfit_jax.learner.iteration import iterate_all, refresh_run_latents, rollout, sac_phase, train_vae
 from skewfit_jax.learner.schedule import evaluation_due, evaluation_index, traced_once
@@ -401,8 +400,7 @@ def phase_alone(spec: LearnerSpec, name: str):
         "vae": lambda run, clock, key: train_vae(spec, run, clock, key, skew_batches),
         "refresh": lambda run, clock, key: (refresh_run_latents(spec, run), {}),
         "density": None,
-        "evaluate": lambda run, clock, key: (run, run_episodes(spec, policy_snapshot(spec, run),
-                                                               own_evaluation(spec, 0)).means),
+        "evaluate": None,
     }[name]
     with_skew = name in ("vae", "refresh", "density")
 
@@ -414,6 +412,8 @@ def phase_alone(spec: LearnerSpec, name: str):
         if with_skew:
             runs, skew_metrics = skew_refresh(spec, runs)
             metrics = {**metrics, **skew_metrics}
+        if name == "evaluate":
+            metrics = evaluate_snapshots(spec, chunk_end(spec, carry)[0], own_evaluation(spec, 0)).means
         return carry.replace(runs=runs), metrics
 
     return jax.jit(named(f"phase_{name}", apply), donate_argnums=0)
